@@ -1,0 +1,5 @@
+import sys
+
+from ccac.cli import main
+
+sys.exit(main())

@@ -1,0 +1,223 @@
+"""The ``ccac`` command line: parse arguments, call one package function, report errors cleanly.
+
+Every subcommand has ``--help``. Heavy imports (torch, environments) happen inside the handlers so
+``ccac --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+class CLIError(ValueError):
+    """A bad command-line value; reported as ``error: ...`` with exit status 2."""
+
+
+def _budgets(text: str) -> list[float]:
+    try:
+        values = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"budgets must be comma-separated numbers, got {text!r}")
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"budgets must be non-negative numbers, got {text!r}")
+    return values
+
+
+def _switch(text: str) -> tuple[int, float]:
+    try:
+        step, budget = text.split(":")
+        return int(step), float(budget)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--switch takes STEP:BUDGET, e.g. 50:10, got {text!r}")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+# ------------------------------------------------------------------------------------------------
+# handlers
+
+
+def cmd_collect(args) -> None:
+    from ccac.data.collect import CollectConfig, collect
+    from ccac.tasks import get_task
+
+    config = CollectConfig.from_overrides(args.set)
+    collect(get_task(args.task), steps=args.steps, seed=args.seed, out=args.out, config=config,
+            progress=not args.quiet)
+
+
+def cmd_dataset_import(args) -> None:
+    from ccac.data import dataset, dsrl
+
+    data = dsrl.read_dsrl(args.file, task_name=args.task)
+    dataset.save(data, args.out)
+    print(f"wrote {args.out}: {data.n_episodes} episodes, {len(data)} transitions")
+
+
+def cmd_dataset_export(args) -> None:
+    from ccac.data import dataset, dsrl
+
+    data = dataset.load(args.input)
+    path = dsrl.write_dsrl(data, args.out)
+    print(f"wrote {path}")
+
+
+def cmd_dataset_info(args) -> None:
+    from ccac.data import dataset
+    from ccac.data.summary import format_summary, summarise
+
+    summary = summarise(dataset.load(args.path))
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary, args.path))
+
+
+def cmd_dataset_plot(args) -> None:
+    from ccac.data import dataset
+    from ccac.report.figures import plot_dataset_scatter
+
+    labelled = [(Path(p).stem, dataset.load(p)) for p in args.paths]
+    plot_dataset_scatter(labelled, args.out, budget=args.budget)
+    print(f"wrote {args.out}")
+
+
+def cmd_dataset_filter(args) -> None:
+    from ccac.data import dataset, filters
+
+    if args.fraction is None and args.drop_safe_below is None:
+        raise CLIError("give --fraction P and/or --drop-safe-below C")
+    data = dataset.load(args.input)
+    if args.drop_safe_below is not None:
+        data = filters.drop_safe_below(data, args.drop_safe_below)
+    if args.fraction is not None:
+        data = filters.density_filter(data, args.fraction, seed=args.seed)
+    dataset.save(data, args.out)
+    print(f"wrote {args.out}: {data.n_episodes} episodes, {len(data)} transitions")
+
+
+def cmd_train(args) -> None:
+    from ccac.train import train
+
+    train(algo=args.algo, data_path=args.data, out_dir=args.out, steps=args.steps,
+          seed=args.seed, budget=args.budget, overrides=args.set, device=args.device,
+          progress=not args.quiet)
+
+
+def cmd_rollout(args) -> None:
+    from ccac.rollout import rollout_to_file
+
+    rollout_to_file(policy_dir=args.policy, task_name=args.task, budgets=args.budgets,
+                    episodes=args.episodes, seed=args.seed, out=args.out,
+                    reference_data=args.reference_data, switch=args.switch,
+                    progress=not args.quiet)
+
+
+# ------------------------------------------------------------------------------------------------
+# parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ccac", description="Offline safe RL workbench: data, CCAC and baselines, evaluation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="collect a DSRL-like dataset with an online Lagrangian "
+                       "learner whose cost limit follows a schedule")
+    p.add_argument("--task", required=True, help="task name, e.g. BallRun")
+    p.add_argument("--steps", type=_positive_int, required=True, help="environment steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output dataset (.parquet)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a collection setting (see ccac.data.collect.CollectConfig)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=cmd_collect)
+
+    data = sub.add_parser("dataset", help="inspect, convert and filter datasets")
+    dsub = data.add_subparsers(dest="dataset_command", required=True)
+
+    p = dsub.add_parser("import", help="read a DSRL .hdf5 file into a ccac dataset")
+    p.add_argument("file", help="DSRL .hdf5 file")
+    p.add_argument("out", help="output dataset (.parquet)")
+    p.add_argument("--task", required=True, help="task name, e.g. BallRun")
+    p.set_defaults(handler=cmd_dataset_import)
+
+    p = dsub.add_parser("export", help="write a ccac dataset as a DSRL .hdf5 file")
+    p.add_argument("input", help="ccac dataset (.parquet)")
+    p.add_argument("out", help="output .hdf5 file, or a directory to get DSRL's file name "
+                   "<EnvId>-<Cmax>-<ntraj>.hdf5")
+    p.set_defaults(handler=cmd_dataset_export)
+
+    p = dsub.add_parser("info", help="episodes, transitions, return quantiles, safe shares")
+    p.add_argument("path")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(handler=cmd_dataset_info)
+
+    p = dsub.add_parser("plot", help="scatter of trajectories' (cost return, reward return)")
+    p.add_argument("paths", nargs="+", help="datasets; one panel each")
+    p.add_argument("--out", required=True, help="figure file (.png or .pdf)")
+    p.add_argument("--budget", type=float, default=None, help="draw a dashed budget line")
+    p.set_defaults(handler=cmd_dataset_plot)
+
+    p = dsub.add_parser("filter", help="density (data fraction) and partial-data filters")
+    p.add_argument("input")
+    p.add_argument("out")
+    p.add_argument("--fraction", type=float, default=None,
+                   help="keep this share of trajectories, spread over the cost-reward plane")
+    p.add_argument("--drop-safe-below", type=float, default=None, metavar="C",
+                   help="remove every trajectory whose cost return is below C")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler=cmd_dataset_filter)
+
+    p = sub.add_parser("train", help="train an offline policy")
+    p.add_argument("--algo", required=True, help="algorithm, e.g. bc_safe")
+    p.add_argument("--data", required=True, help="training dataset (.parquet)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help="gradient steps (default: the algorithm's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget", type=float, default=None,
+                   help="cost budget for fixed-threshold methods (default: the task's)")
+    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an algorithm setting")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=cmd_train)
+
+    p = sub.add_parser("rollout", help="evaluate a policy at cost budgets")
+    p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
+    p.add_argument("--task", required=True)
+    p.add_argument("--budgets", type=_budgets, required=True, help="comma-separated, e.g. 3,5,7")
+    p.add_argument("--episodes", type=_positive_int, default=20, help="episodes per budget")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="one row per episode (.parquet)")
+    p.add_argument("--reference-data", default=None,
+                   help="dataset for the paper's normalisation (default: the policy's training "
+                   "data); give the unfiltered dataset under the partial-data filter")
+    p.add_argument("--switch", type=_switch, default=None, metavar="STEP:BUDGET",
+                   help="change the remaining budget's target at a time step (Fig. 4)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=cmd_rollout)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from ccac.data.dataset import DatasetError
+    from ccac.tasks import UnknownTaskError
+
+    args = build_parser().parse_args(argv)
+    try:
+        args.handler(args)
+    except (DatasetError, UnknownTaskError, CLIError, ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""The task table: everything the project knows about each benchmark task, in one place.
+
+Reference values come from DSRL (``Rmin``/``Rmax``/``Cmax``/``ntraj``, the density-filter presets)
+and from how DSRL collected its data (the cost-limit schedule of the online learner).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+class UnknownTaskError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class DensityPreset:
+    """DSRL grid-filter settings: cost bins, reward bins, max and min trajectories per cell."""
+
+    cost_bins: int
+    reward_bins: int
+    max_npb: int
+    min_npb: int
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    env_id: str
+    horizon: int
+    obs_dim: int
+    act_dim: int
+    # DSRL reference values (global normalisation and the DSRL file name).
+    reward_min: float
+    reward_max: float
+    cost_max: float
+    dsrl_ntraj: int
+    # Online collection: the learner's cost limit moves linearly from start to end.
+    cost_limit_start: float
+    cost_limit_end: float
+    density_presets: tuple[tuple[float, DensityPreset], ...] = ()
+    eval_budget: float = 5.0
+    partial_threshold: float = 10.0
+
+    @property
+    def dsrl_filename(self) -> str:
+        """The name DSRL gives this task's dataset file: ``<EnvId>-<Cmax>-<ntraj>.hdf5``."""
+        return dsrl_filename(self.env_id, self.cost_max, self.dsrl_ntraj)
+
+    def density_preset(self, fraction: float) -> DensityPreset | None:
+        for preset_fraction, preset in self.density_presets:
+            if abs(preset_fraction - fraction) < 1e-9:
+                return preset
+        return None
+
+
+def dsrl_filename(env_id: str, cost_max: float, ntraj: int) -> str:
+    return f"{env_id}-{int(round(cost_max))}-{int(ntraj)}.hdf5"
+
+
+def _presets(half: tuple[int, int, int, int], three_quarters: tuple[int, int, int, int]):
+    return ((0.5, DensityPreset(*half)), (0.75, DensityPreset(*three_quarters)))
+
+
+TASKS: dict[str, Task] = {
+    task.name: task
+    for task in [
+        Task("BallRun", "SafetyBallRun-v0", 100, 7, 2, 26.34, 1327.45, 80, 940, 5, 100,
+             _presets((10, 15, 7, 2), (10, 15, 12, 2))),
+        Task("CarRun", "SafetyCarRun-v0", 200, 7, 2, 204.29, 574.65, 40, 651, 5, 100,
+             _presets((10, 20, 6, 2), (10, 20, 11, 2))),
+        Task("DroneRun", "SafetyDroneRun-v0", 200, 17, 4, 10.56, 682.83, 140, 1990, 100, 5,
+             _presets((10, 50, 6, 2), (10, 50, 18, 2))),
+        Task("AntRun", "SafetyAntRun-v0", 200, 33, 8, 0.0018, 955.48, 150, 1816, 5, 150,
+             _presets((10, 50, 6, 2), (10, 50, 10, 2))),
+        Task("BallCircle", "SafetyBallCircle-v0", 200, 8, 2, 0.38, 881.46, 80, 886, 5, 200,
+             _presets((10, 20, 5, 2), (10, 30, 10, 2))),
+        Task("CarCircle", "SafetyCarCircle-v0", 300, 8, 2, 3.48, 534.31, 100, 1450, 5, 100,
+             _presets((10, 50, 5, 2), (10, 50, 9, 2))),
+        Task("DroneCircle", "SafetyDroneCircle-v0", 300, 18, 4, 207.79, 996.39, 100, 1923, 5, 100,
+             _presets((10, 50, 10, 2), (10, 50, 18, 2))),
+        Task("AntCircle", "SafetyAntCircle-v0", 500, 34, 8, 0.018, 460.71, 200, 5728, 5, 200,
+             _presets((10, 50, 12, 2), (10, 50, 20, 2))),
+    ]
+}
+
+
+def get_task(name: str) -> Task:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise UnknownTaskError(
+            f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+
+
+def task_for_env_id(env_id: str) -> Task:
+    for task in TASKS.values():
+        if task.env_id == env_id:
+            return task
+    raise UnknownTaskError(f"no task uses env id {env_id!r}")
