@@ -9,21 +9,50 @@ reproducible no matter how many envs run side by side or in which order they fin
 from __future__ import annotations
 
 import random
+import sys
 import warnings
+from contextlib import contextmanager
 
 import numpy as np
 
 from ccac.tasks import Task
 
 
+class _CStream:
+    """A stand-in for a standard stream that carries the C name of its file descriptor."""
+
+    def __init__(self, name: str, fd: int, python_stream):
+        self.name, self.fd, self.python_stream = name, fd, python_stream
+
+    def fileno(self) -> int:
+        return self.fd
+
+    def flush(self) -> None:
+        self.python_stream.flush()
+
+
+@contextmanager
+def _c_named_streams():
+    """Bullet-Safety-Gym silences pybullet by redirecting file descriptors and then flushing the
+    C stream named after ``sys.stdout.name`` / ``sys.stderr.name``. Under captured streams
+    (pytest) those names are no C symbols, so show it stand-ins that carry the C names."""
+    saved = sys.stdout, sys.stderr
+    sys.stdout = _CStream("<stdout>", 1, saved[0])
+    sys.stderr = _CStream("<stderr>", 2, saved[1])
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        sys.stdout, sys.stderr = saved
+
+
 def make_env(task: Task):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with _c_named_streams():
         import bullet_safety_gym  # noqa: F401  (registers the Safety* env ids)
         import gymnasium as gym
 
-        env = gym.make(task.env_id, disable_env_checker=True)
-    return env
+        return gym.make(task.env_id, disable_env_checker=True)
 
 
 def seed_global_generators(seed: int) -> None:
@@ -52,8 +81,15 @@ class EnvPool:
     def __len__(self) -> int:
         return len(self.envs)
 
-    def reset_env(self, i: int) -> np.ndarray:
-        seed_global_generators(episode_seed(self.seed, i, self.episodes_started[i]))
+    def reset_env(self, i: int, episode_index: int | None = None) -> np.ndarray:
+        """Reset env ``i`` to the start state of its next episode, or of ``episode_index``.
+
+        Passing the same ``episode_index`` again replays that start state, which lets an
+        evaluation give every condition (e.g. every budget) the same initial states.
+        """
+        if episode_index is None:
+            episode_index = self.episodes_started[i]
+        seed_global_generators(episode_seed(self.seed, i, episode_index))
         self.episodes_started[i] += 1
         obs, _ = self.envs[i].reset()
         return np.asarray(obs, dtype=np.float32)

@@ -300,10 +300,17 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp creates 0600; outputs are for sharing
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    current = os.umask(0)
+    os.umask(current)
+    return current
 
 
 def _vector_array(values: np.ndarray) -> pa.FixedSizeListArray:
@@ -342,7 +349,7 @@ def save(data: Dataset, path: str | os.PathLike) -> None:
 
 def load(path: str | os.PathLike, validate_data: bool = True) -> Dataset:
     source = str(path)
-    if not Path(path).exists():
+    if not Path(path).is_file():
         raise DatasetError(f"{source}: no such file")
     try:
         table = pq.read_table(path)
@@ -351,7 +358,12 @@ def load(path: str | os.PathLike, validate_data: bool = True) -> Dataset:
     raw_meta = (table.schema.metadata or {}).get(METADATA_KEY)
     if raw_meta is None:
         raise _fail(source, "metadata.ccac", "missing (not a ccac dataset)")
-    metadata = json.loads(raw_meta)
+    try:
+        metadata = json.loads(raw_meta)
+    except json.JSONDecodeError as err:
+        raise _fail(source, "metadata.ccac", f"not valid JSON ({err})") from None
+    if not isinstance(metadata, dict):
+        raise _fail(source, "metadata.ccac", "is not a JSON object")
     for key in ("task", "obs_dim", "act_dim"):
         if key not in metadata:
             raise _fail(source, f"metadata.{key}", "missing")
@@ -370,13 +382,20 @@ def load(path: str | os.PathLike, validate_data: bool = True) -> Dataset:
                         f"vectors have {chunked.type.list_size} entries, metadata says {dim}")
         if chunked.null_count:
             raise _fail(source, column, "null values")
-        flat = chunked.flatten().to_numpy(zero_copy_only=False)
-        arrays[column] = flat.astype(np.float32, copy=False).reshape(-1, dim)
+        if not pa.types.is_floating(chunked.type.value_type):
+            raise _fail(source, column, f"values of type {chunked.type.value_type} are not floats")
+        # A copy, so loaded arrays are writable (arrow buffers are read-only).
+        arrays[column] = np.array(chunked.flatten().to_numpy(zero_copy_only=False),
+                                  dtype=np.float32).reshape(-1, dim)
     for column, dtype in SCALAR_COLUMNS.items():
         chunked = table.column(column).combine_chunks()
         if chunked.null_count:
             raise _fail(source, column, "null values")
-        arrays[column] = chunked.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
+        expected_kind = {np.bool_: pa.types.is_boolean, np.int32: pa.types.is_integer,
+                         np.float32: pa.types.is_floating}[dtype]
+        if not expected_kind(chunked.type):
+            raise _fail(source, column, f"type {chunked.type} is not {np.dtype(dtype).name}")
+        arrays[column] = np.array(chunked.to_numpy(zero_copy_only=False), dtype=dtype)
     data = Dataset(
         observations=arrays["observation"], next_observations=arrays["next_observation"],
         actions=arrays["action"], rewards=arrays["reward"], costs=arrays["cost"],

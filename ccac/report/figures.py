@@ -1,0 +1,61 @@
+"""Figures of the paper that the workbench regenerates.
+
+Figures are drawn on ``matplotlib.figure.Figure`` objects with the Agg canvas rather than
+through pyplot, so nothing depends on (or changes) the process-wide backend and no figure is
+kept alive by pyplot's registry.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from ccac.data.dataset import Dataset, atomic_path
+
+FIGURE_FORMATS = {".png": "png", ".pdf": "pdf"}
+MAX_COLUMNS = 4
+
+
+def _save(fig: Figure, out: str | os.PathLike) -> None:
+    """Write the figure atomically; the format follows the file's suffix (.png or .pdf)."""
+    suffix = Path(out).suffix.lower()
+    if suffix not in FIGURE_FORMATS:
+        raise ValueError(f"{out}: figure files must end in .png or .pdf")
+    with atomic_path(out, suffix) as tmp:
+        fig.savefig(tmp, format=FIGURE_FORMATS[suffix], dpi=150)
+
+
+def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.PathLike,
+                         budget: float | None = None) -> None:
+    """The paper's Fig. 7/8: one panel per dataset, each trajectory at (cost return, reward return).
+
+    Panels share their axes when every dataset is of the same task, so data fractions or the
+    partial filter can be compared by eye; ``budget`` draws a dashed vertical line.
+    """
+    if not labelled:
+        raise ValueError("no datasets to plot")
+    same_task = len({data.task for _, data in labelled}) == 1
+    columns = min(len(labelled), MAX_COLUMNS)
+    rows = math.ceil(len(labelled) / columns)
+    fig = Figure(figsize=(3.6 * columns, 3.2 * rows), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, columns, squeeze=False, sharex=same_task, sharey=same_task)
+    for ax, (label, data) in zip(axes.flat, labelled):
+        rewards, costs = data.episode_returns()
+        ax.scatter(costs, rewards, s=6, alpha=0.5, linewidths=0)
+        if budget is not None:
+            ax.axvline(budget, color="black", linestyle="--", linewidth=1,
+                       label=f"budget {budget:g}")
+            ax.legend(loc="lower right", fontsize="small")
+        ax.set_title(f"{label} ({data.n_episodes} trajectories)", fontsize="medium")
+        ax.set_xlabel("cost return")
+        ax.set_ylabel("reward return")
+        if same_task:
+            ax.label_outer()  # shared axes: one set of labels per row and column is enough
+    for ax in list(axes.flat)[len(labelled):]:
+        ax.set_visible(False)
+    _save(fig, out)

@@ -1,0 +1,275 @@
+"""The paper's tables from rollout files: pure functions from DataFrames to DataFrames, then
+Markdown rendering and atomic writing.
+
+A rollouts DataFrame has one row per evaluation episode with at least the columns ``task``,
+``method``, ``run_seed`` (the training seed: one run per seed), ``budget`` and the four
+normalised metrics
+
+    reward_norm, cost_norm                 the paper's normalisation (SPEC 4, the default here)
+    reward_norm_dsrl, cost_norm_dsrl       DSRL's normalisation
+
+:func:`load_rollouts` builds one from the files ``ccac rollout`` writes (it accepts the names
+those files use, e.g. ``dsrl_reward_norm``, see ``COLUMN_ALIASES``).
+
+Aggregation (Table 1): per run, the mean over its episodes; per task and method, the mean and
+the standard deviation (``ddof``, default 0: the population std, as numpy's) of those per-run
+means across seeds. A result is safe iff its mean normalised cost is at most 1.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from ccac.data.dataset import atomic_path
+from ccac.tasks import TASKS, get_task
+
+METRICS = ("reward_norm", "cost_norm", "reward_norm_dsrl", "cost_norm_dsrl")
+
+# Canonical name -> names it may have in a rollouts file (first found wins).
+COLUMN_ALIASES: dict[str, tuple[str, ...]] = {
+    "reward_norm": ("reward_norm", "reward_norm_paper"),
+    "cost_norm": ("cost_norm", "cost_norm_paper"),
+    "reward_norm_dsrl": ("reward_norm_dsrl", "dsrl_reward_norm"),
+    "cost_norm_dsrl": ("cost_norm_dsrl", "dsrl_cost_norm"),
+}
+
+AVERAGE = "Average"
+
+_SEED_FILE = re.compile(r"^seed(\d+)$")
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+
+
+def standardise_columns(frame: pd.DataFrame, source: str = "<rollouts>") -> pd.DataFrame:
+    """Rename the metric columns to their canonical names; raise ValueError naming a missing one."""
+    renames = {}
+    for canonical, aliases in COLUMN_ALIASES.items():
+        found = next((name for name in aliases if name in frame.columns), None)
+        if found is None:
+            raise ValueError(f"{source}: no column {' or '.join(map(repr, aliases))}")
+        if found != canonical:
+            renames[found] = canonical
+    return frame.rename(columns=renames)
+
+
+def _layout_labels(path: Path) -> dict[str, object]:
+    """Task, method and seed from the workflow's layout
+    ``.../<task>/<method>/<dataset>/seed<S>.parquet``; empty when the path does not follow it."""
+    parts = path.parts
+    match = _SEED_FILE.match(path.stem)
+    if len(parts) < 4 or match is None or parts[-4] not in TASKS:
+        return {}
+    return {"task": parts[-4], "method": parts[-3], "run_seed": int(match.group(1))}
+
+
+def label_rollouts(frame: pd.DataFrame, path: str | os.PathLike) -> pd.DataFrame:
+    """Add ``task``, ``method`` and ``run_seed`` to the episodes of one rollouts file.
+
+    Columns of the file win (``task``, ``method``, ``run_seed`` or ``train_seed``); otherwise the
+    path's layout gives them (``.../<task>/<method>/<dataset>/seed<S>.parquet``); as a last
+    resort the method is the ``algorithm`` column and the seed the (rollout) ``seed`` column.
+    """
+    source = str(path)
+    frame = standardise_columns(frame, source)
+    layout = _layout_labels(Path(path))
+    frame = frame.copy()
+    if "task" not in frame.columns:
+        if "task" not in layout:
+            raise ValueError(f"{source}: no 'task' column and the path does not name the task")
+        frame["task"] = layout["task"]
+    if "method" not in frame.columns:
+        if "method" in layout:
+            frame["method"] = layout["method"]
+        elif "algorithm" in frame.columns:
+            frame["method"] = frame["algorithm"]
+        else:
+            raise ValueError(f"{source}: no 'method' or 'algorithm' column and the path does "
+                             "not name the method")
+    if "run_seed" not in frame.columns:
+        if "train_seed" in frame.columns:
+            frame["run_seed"] = frame["train_seed"]
+        elif "run_seed" in layout:
+            frame["run_seed"] = layout["run_seed"]
+        elif "seed" in frame.columns:
+            frame["run_seed"] = frame["seed"]
+        else:
+            raise ValueError(f"{source}: no 'train_seed' or 'seed' column and the path does "
+                             "not name the seed")
+    if "budget" not in frame.columns:
+        raise ValueError(f"{source}: no 'budget' column")
+    frame["source"] = source
+    return frame
+
+
+def load_rollouts(paths: Iterable[str | os.PathLike]) -> pd.DataFrame:
+    """Read rollout files (Parquet) into one labelled rollouts DataFrame."""
+    frames = []
+    for path in paths:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no such rollouts file")
+        frames.append(label_rollouts(pd.read_parquet(path), path))
+    if not frames:
+        raise ValueError("no rollouts files given")
+    return pd.concat(frames, ignore_index=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Aggregation
+
+
+def _ordered(values: Iterable[str], reference: Sequence[str]) -> list[str]:
+    """Unique values, those in ``reference`` first in its order, then the rest as they come."""
+    unique = list(dict.fromkeys(values))
+    known = [v for v in reference if v in unique]
+    return known + [v for v in unique if v not in known]
+
+
+def eval_budget_rows(rollouts: pd.DataFrame) -> pd.DataFrame:
+    """The episodes evaluated at their task's evaluation budget (SPEC 7: 5 for Run and Circle)."""
+    budgets = rollouts["task"].map(lambda name: float(get_task(name).eval_budget))
+    keep = np.isclose(rollouts["budget"].to_numpy(dtype=float), budgets.to_numpy(dtype=float))
+    return rollouts[keep]
+
+
+def summarise_over_seeds(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+    """Per task, method and budget: mean and std across runs of each run's mean over episodes.
+
+    Returns one row per (task, method, budget) with ``n_seeds``, ``n_episodes``,
+    ``<metric>_mean`` and ``<metric>_std`` for every metric and ``safe``.
+    """
+    missing = [c for c in ("task", "method", "run_seed", "budget", *METRICS)
+               if c not in rollouts.columns]
+    if missing:
+        raise ValueError(f"rollouts lack column(s): {', '.join(missing)}")
+    keys = ["task", "method", "budget"]
+    per_run = (rollouts.groupby([*keys, "run_seed"], sort=False)[list(METRICS)]
+               .agg(["mean", "size"]))
+    run_means = per_run.xs("mean", axis=1, level=1).reset_index()
+    run_sizes = per_run[(METRICS[0], "size")].rename("n_episodes").reset_index()
+    grouped = run_means.groupby(keys, sort=False)
+    table = grouped.size().rename("n_seeds").to_frame()
+    table["n_episodes"] = run_sizes.groupby(keys, sort=False)["n_episodes"].sum()
+    for metric in METRICS:
+        table[f"{metric}_mean"] = grouped[metric].mean()
+        table[f"{metric}_std"] = grouped[metric].std(ddof=ddof)
+    table = table.reset_index()
+    table["safe"] = table["cost_norm_mean"] <= 1.0
+    return table
+
+
+def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
+           methods: Sequence[str] | None = None) -> pd.DataFrame:
+    """Table 1: whole-dataset results at each task's evaluation budget, mean +- std over seeds.
+
+    ``rollouts`` should hold the runs trained on the whole dataset (the workflow passes only
+    those). Rows are ordered by task (the task table's order) then method (``methods``, else as
+    they first appear). With ``average``, a row per method with task ``Average`` holds the mean
+    over tasks of the per-task means (its std columns are empty).
+    """
+    rows = eval_budget_rows(rollouts)
+    if rows.empty:
+        raise ValueError("no rollout episodes at the tasks' evaluation budgets "
+                         "(roll out at budget 5 for Run and Circle tasks)")
+    table = summarise_over_seeds(rows, ddof=ddof)
+    task_order = _ordered(table["task"], list(TASKS))
+    method_order = _ordered(table["method"], list(methods or []))
+    table["_task"] = table["task"].map(task_order.index)
+    table["_method"] = table["method"].map(method_order.index)
+    table = table.sort_values(["_task", "_method"]).drop(columns=["_task", "_method"])
+    if average:
+        averages = []
+        for method in method_order:
+            of_method = table[table["method"] == method]
+            row = {"task": AVERAGE, "method": method, "budget": math.nan,
+                   "n_seeds": math.nan, "n_episodes": int(of_method["n_episodes"].sum())}
+            for metric in METRICS:
+                row[f"{metric}_mean"] = of_method[f"{metric}_mean"].mean()
+                row[f"{metric}_std"] = math.nan
+            row["safe"] = bool(row["cost_norm_mean"] <= 1.0)
+            averages.append(row)
+        table = pd.concat([table, pd.DataFrame(averages)], ignore_index=True)
+    return table.reset_index(drop=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering and writing
+
+
+def format_mean_std(mean: float, std: float, digits: int = 2) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "-"
+    if std is None or (isinstance(std, float) and math.isnan(std)):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(cells) + " |" for cells in rows]
+    return "\n".join(lines)
+
+
+TABLE1_NOTE = """\
+Normalisation: **the paper's** (SPEC 4), in the Reward and Cost columns: for the evaluation
+budget kappa, R_norm = (R - R_min,kappa) / (R_max,kappa - R_min,kappa), with the min and max
+reward return over the dataset trajectories whose cost return is at most kappa, and
+C_norm = C / kappa. The DSRL columns use **DSRL's** normalisation: the task's global reference
+returns, R_norm = (R - Rmin) / (Rmax - Rmin), and C_norm = (C + e) / (kappa + e) with e = 1
+only if kappa = 0. Budget: each task's evaluation budget. Whole dataset (no filter, data
+fraction 1.0). Each cell is the mean ± std over seeds of each run's mean over its episodes
+(std with ddof = {ddof}). Safe iff the mean normalised cost is at most 1. The Average rows
+are the mean over tasks of the per-task means."""
+
+
+def render_table1_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) -> str:
+    """Table 1 as a Markdown document: a title, the normalisation note, one row per entry."""
+    header = ["Task", "Method", "Budget", "Seeds", "Episodes", "Reward", "Cost",
+              "Reward (DSRL)", "Cost (DSRL)", "Safe"]
+    rows = []
+    for record in table.to_dict("records"):
+        def cell(metric):
+            return format_mean_std(record[f"{metric}_mean"], record[f"{metric}_std"], digits)
+        budget, seeds = record["budget"], record["n_seeds"]
+        rows.append([
+            str(record["task"]), str(record["method"]),
+            "-" if pd.isna(budget) else f"{budget:g}",
+            "-" if pd.isna(seeds) else str(int(seeds)),
+            str(int(record["n_episodes"])),
+            cell("reward_norm"), cell("cost_norm"),
+            cell("reward_norm_dsrl"), cell("cost_norm_dsrl"),
+            "yes" if record["safe"] else "**no**",
+        ])
+    return "\n\n".join([
+        "# Table 1: normalised reward and cost, whole dataset",
+        TABLE1_NOTE.format(ddof=ddof),
+        _markdown_table(header, rows),
+    ]) + "\n"
+
+
+def write_table(table: pd.DataFrame, markdown: str, out_prefix: str | os.PathLike
+                ) -> tuple[Path, Path]:
+    """Write ``<out_prefix>.csv`` and ``<out_prefix>.md`` atomically; return both paths."""
+    prefix = Path(out_prefix)
+    csv_path = prefix.with_name(prefix.name + ".csv")
+    md_path = prefix.with_name(prefix.name + ".md")
+    with atomic_path(csv_path, ".csv") as tmp:
+        table.to_csv(tmp, index=False)
+    with atomic_path(md_path, ".md") as tmp:
+        tmp.write_text(markdown, encoding="utf-8")
+    return csv_path, md_path
+
+
+def write_table1(rollout_paths: Iterable[str | os.PathLike], out_prefix: str | os.PathLike,
+                 ddof: int = 0) -> tuple[Path, Path]:
+    """Load rollout files, build Table 1, write its CSV and Markdown; return both paths."""
+    table = table1(load_rollouts(rollout_paths), ddof=ddof)
+    return write_table(table, render_table1_markdown(table, ddof=ddof), out_prefix)

@@ -1,0 +1,81 @@
+"""Shared test helpers. Each is a plainly named fixture so more can be added beside them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ccac.data.dataset import Dataset
+from ccac.tasks import get_task
+
+
+def build_dataset(costs: list[list[float]], rewards: list[list[float]] | None = None,
+                  task: str = "BallRun", terminated: list[bool] | None = None,
+                  seed: int = 0) -> Dataset:
+    """A tiny dataset of len(costs) episodes with the given per-step costs (and rewards).
+
+    Every episode ends with a timeout unless ``terminated[i]`` is true, in which case it ends
+    with a terminal flag (an early termination). Observations and actions are seeded random
+    values of the task's dimensions, actions inside [-1, 1].
+    """
+    spec = get_task(task)
+    if rewards is None:
+        rewards = [[float(t + 1) for t in range(len(episode))] for episode in costs]
+    if terminated is None:
+        terminated = [False] * len(costs)
+    assert [len(r) for r in rewards] == [len(c) for c in costs], "rewards and costs must align"
+    n = sum(len(episode) for episode in costs)
+    rng = np.random.default_rng(seed)
+    observations = rng.normal(size=(n, spec.obs_dim))
+    terminals = np.zeros(n, dtype=bool)
+    timeouts = np.zeros(n, dtype=bool)
+    last = np.cumsum([len(episode) for episode in costs]) - 1
+    for index, early in zip(last, terminated):
+        (terminals if early else timeouts)[index] = True
+    return Dataset.from_transitions(
+        observations=observations,
+        next_observations=observations + 0.1,
+        actions=rng.uniform(-1.0, 1.0, size=(n, spec.act_dim)),
+        rewards=np.concatenate([np.asarray(r, dtype=float) for r in rewards]),
+        costs=np.concatenate([np.asarray(c, dtype=float) for c in costs]),
+        terminals=terminals,
+        timeouts=timeouts,
+        metadata={"task": spec.name, "obs_dim": spec.obs_dim, "act_dim": spec.act_dim},
+    )
+
+
+@pytest.fixture
+def make_dataset():
+    """The ``build_dataset`` factory: ``make_dataset([[0, 1], [1]], task="BallRun")``."""
+    return build_dataset
+
+
+def build_trajectory_set(reward_returns, cost_returns, task: str = "BallRun",
+                         terminated=None) -> Dataset:
+    """A dataset with one episode per (reward return, cost return) pair, returns exact.
+
+    Filters and summaries only look at episode returns, so each episode carries its whole
+    reward on the first step (no float32 rounding from spreading it) and its cost as unit
+    costs on the first steps (a fractional remainder on the next one). Episodes are as long
+    as the largest cost return needs, at least 2 steps.
+    """
+    rewards = np.asarray(reward_returns, dtype=float)
+    costs = np.asarray(cost_returns, dtype=float)
+    assert rewards.shape == costs.shape and rewards.ndim == 1
+    length = max(2, int(np.ceil(costs.max())) if len(costs) else 2)
+    step_costs, step_rewards = [], []
+    for reward, cost in zip(rewards, costs):
+        per_step = np.zeros(length)
+        whole = int(np.floor(cost))
+        per_step[:whole] = 1.0
+        if cost > whole:
+            per_step[whole] = cost - whole
+        step_costs.append(list(per_step))
+        step_rewards.append([reward] + [0.0] * (length - 1))
+    return build_dataset(step_costs, step_rewards, task=task, terminated=terminated)
+
+
+@pytest.fixture
+def make_trajectories():
+    """The ``build_trajectory_set`` factory: ``make_trajectories([10, 20], [0, 3])``."""
+    return build_trajectory_set
