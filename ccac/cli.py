@@ -82,7 +82,10 @@ def cmd_dataset_plot(args) -> None:
     from ccac.data import dataset
     from ccac.report.figures import plot_dataset_scatter
 
-    labelled = [(Path(p).stem, dataset.load(p)) for p in args.paths]
+    labelled = []
+    for path in args.paths:
+        data = dataset.load(path)
+        labelled.append((f"{data.task} ({Path(path).stem})", data))
     plot_dataset_scatter(labelled, args.out, budget=args.budget)
     print(f"wrote {args.out}")
 
@@ -106,7 +109,8 @@ def cmd_train(args) -> None:
 
     train(algo=args.algo, data_path=args.data, out_dir=args.out, steps=args.steps,
           seed=args.seed, budget=args.budget, overrides=args.set, device=args.device,
-          progress=not args.quiet)
+          progress=not args.quiet, log_every=args.log_every,
+          checkpoint_every=args.checkpoint_every)
 
 
 def cmd_rollout(args) -> None:
@@ -115,7 +119,14 @@ def cmd_rollout(args) -> None:
     rollout_to_file(policy_dir=args.policy, task_name=args.task, budgets=args.budgets,
                     episodes=args.episodes, seed=args.seed, out=args.out,
                     reference_data=args.reference_data, switch=args.switch,
-                    progress=not args.quiet)
+                    progress=not args.quiet, trace_out=args.trace_out)
+
+
+def cmd_report_table1(args) -> None:
+    from ccac.report.tables import write_table1
+
+    csv_path, md_path = write_table1(args.rollouts, args.out_prefix)
+    print(f"wrote {csv_path} and {md_path}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -186,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override an algorithm setting")
+    p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
+                   help="write a train_log.csv row (mean update metrics) every K steps")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
+                   help="save checkpoint.pt every K steps; rerunning the command resumes from it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_train)
 
@@ -201,8 +216,23 @@ def build_parser() -> argparse.ArgumentParser:
                    "data); give the unfiltered dataset under the partial-data filter")
     p.add_argument("--switch", type=_switch, default=None, metavar="STEP:BUDGET",
                    help="change the remaining budget's target at a time step (Fig. 4)")
+    p.add_argument("--trace-out", default=None, metavar="PATH",
+                   help="also write one row per time step (reward, cost, kappa) to PATH (.parquet)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_rollout)
+
+    report = sub.add_parser("report", help="the paper's tables from rollout files")
+    rsub = report.add_subparsers(dest="report_command", required=True)
+
+    p = rsub.add_parser("table1", help="Table 1: normalised reward and cost per task and "
+                        "method at the task's evaluation budget, mean +- std over seeds")
+    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
+                   help="rollout files (.parquet) of the runs on the whole dataset; task, "
+                   "method and seed come from their columns or from the path "
+                   ".../<task>/<method>/<dataset>/seed<S>.parquet")
+    p.add_argument("--out-prefix", required=True, metavar="PREFIX",
+                   help="writes PREFIX.csv and PREFIX.md")
+    p.set_defaults(handler=cmd_report_table1)
     return parser
 
 

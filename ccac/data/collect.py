@@ -237,7 +237,7 @@ def collect(task: Task, steps: int, seed: int, out: str | Path, config: CollectC
     rng = np.random.default_rng(seed)
     pool = EnvPool(task, config.n_envs, seed)
     n_envs = len(pool)
-    horizon_steps = max(1, config.steps_per_epoch // n_envs)
+    horizon_steps = max(1, min(config.steps_per_epoch, steps) // n_envs)
     epochs = max(1, math.ceil(steps / (horizon_steps * n_envs)))
 
     model = ActorCritic(task.obs_dim, task.act_dim, config)

@@ -197,6 +197,7 @@ def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
             row["safe"] = bool(row["cost_norm_mean"] <= 1.0)
             averages.append(row)
         table = pd.concat([table, pd.DataFrame(averages)], ignore_index=True)
+    table["n_seeds"] = table["n_seeds"].astype("Int64")  # empty on the Average rows
     return table.reset_index(drop=True)
 
 

@@ -1,0 +1,40 @@
+# CCAC reproduction workflow: datasets -> training -> rollouts -> tables and figures.
+#
+#   snakemake -j2 all                                  # the default grid (config/config.yaml)
+#   snakemake -j2 all --configfile config/smoke.yaml   # the tiny grid the tests run
+#
+# Every rule calls one `ccac` subcommand; every output lives under results/. The keys of the
+# config are documented in config/README.md and checked by workflow/schemas/config.schema.yaml.
+
+import os
+
+from snakemake.utils import min_version, validate
+
+min_version("9.0")
+
+
+configfile: "config/config.yaml"
+
+
+validate(config, "workflow/schemas/config.schema.yaml")
+
+# Real DSRL data, when present: $DSRL_DATASET_DIR/<EnvId>-<Cmax>-<ntraj>.hdf5 is imported
+# instead of collecting a dataset online (DSRL's own default cache is ~/.dsrl/datasets).
+DSRL_DATASET_DIR = os.environ.get("DSRL_DATASET_DIR", "~/.dsrl/datasets")
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/data.smk"
+include: "workflow/rules/train.smk"
+include: "workflow/rules/rollout.smk"
+include: "workflow/rules/report.smk"
+
+
+rule all:
+    input:
+        grid_dataset_infos(),
+        grid_rollouts(),
+        "results/tables/table1.csv",
+        "results/tables/table1.md",
+        "results/figures/fig7-dataset-scatter.png",
+    default_target: True

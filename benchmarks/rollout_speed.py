@@ -1,0 +1,96 @@
+"""Environment steps per second of evaluation rollouts on BallRun, with and without a policy.
+
+    (a) one env, random actions, plain gymnasium loop: the raw simulator rate
+    (b) ccac.rollout.run_episodes with random actions: the batched loop's own bookkeeping
+    (c) ccac.rollout.run_episodes with an untrained BC-safe-sized policy (7 -> 256 -> 256 -> 2)
+
+(b) and (c) share one EnvPool, whose creation (tens of ms per Bullet env) is timed on its own.
+
+The goal is that the policy costs under 20% of the rate, i.e. (c) >= 0.8 x (b).
+Usage: python benchmarks/rollout_speed.py [--episodes 20] [--budgets 3] [--repeats 3]  (~15 s)
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from ccac.algos.bc_safe import BCSafe, BCSafeConfig
+from ccac.envs import EnvPool, make_env, seed_global_generators
+from ccac.rollout import run_episodes
+from ccac.tasks import get_task
+
+
+class RandomPolicy:
+    def __init__(self, act_dim: int, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+        self.act_dim = act_dim
+
+    def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        return self.rng.uniform(-1, 1, size=(len(obs), self.act_dim)).astype(np.float32)
+
+
+def plain_loop(task, steps: int) -> float:
+    env = make_env(task)
+    seed_global_generators(0)
+    env.reset()
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    rate = steps / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def batched(policy, pool: EnvPool, budgets: int) -> float:
+    start = time.perf_counter()
+    table = run_episodes(policy, pool.task, budgets=[5.0] * budgets, episodes=len(pool),
+                         seed=pool.seed, pool=pool)
+    return table["length"].sum() / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=20, help="envs side by side")
+    parser.add_argument("--budgets", type=int, default=3, help="budgets (passes) per rollout")
+    parser.add_argument("--repeats", type=int, default=3, help="best of this many (b)/(c) runs")
+    args = parser.parse_args()
+    task = get_task("BallRun")
+    torch.manual_seed(0)
+    policy = BCSafe(BCSafeConfig(), task.obs_dim, task.act_dim, budget=5.0)
+    steps = args.episodes * args.budgets * task.horizon
+
+    raw = plain_loop(task, steps)
+    start = time.perf_counter()
+    pool = EnvPool(task, args.episodes, seed=0)
+    creation = time.perf_counter() - start
+    policy.act(np.zeros((2, task.obs_dim), np.float32), np.zeros(2, np.float32))  # warm-up
+    # Interleaved repeats, best of each: on a shared machine the noise is one-sided (slower).
+    random_rates, policy_rates = [], []
+    for _ in range(args.repeats):
+        random_rates.append(batched(RandomPolicy(task.act_dim), pool, args.budgets))
+        policy_rates.append(batched(policy, pool, args.budgets))
+    pool.close()
+    pool_random, pool_policy = max(random_rates), max(policy_rates)
+
+    print(f"BallRun, {args.episodes} episodes x {args.budgets} budgets = {steps} env steps, "
+          f"torch threads {torch.get_num_threads()} (rollouts run torch on 1)")
+    print(f"    EnvPool creation                   : {creation:8.2f} s "
+          f"({1000 * creation / args.episodes:.0f} ms per env, not in the rates below)")
+    print(f"(a) plain one-env loop, random actions : {raw:8.0f} steps/s")
+    print(f"(b) batched rollout, random actions    : {pool_random:8.0f} steps/s")
+    print(f"(c) batched rollout, BC-safe policy    : {pool_policy:8.0f} steps/s")
+    overhead = pool_random / pool_policy - 1
+    print(f"policy cost: (c)/(b) = {pool_policy / pool_random:.3f}, extra time per step "
+          f"{100 * overhead:.1f}% of the random-action loop (goal < 20%): "
+          f"{'OK' if overhead < 0.2 else 'ABOVE GOAL'}")
+    print(f"batched loop vs raw simulator: (b)/(a) = {pool_random / raw:.3f}")
+
+
+if __name__ == "__main__":
+    main()

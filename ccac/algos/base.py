@@ -1,0 +1,138 @@
+"""What every algorithm provides, the registry of algorithms, and loading a trained policy.
+
+An algorithm is a class with
+
+* ``name``, ``Config`` (a frozen dataclass of documented settings, deriving from
+  :class:`AlgoConfig`), ``default_steps`` and ``budget_adaptive`` as class attributes;
+* ``__init__(config, obs_dim, act_dim, budget, device)``: builds its networks and optimisers,
+  registers them in ``self.nets`` / ``self.optimizers`` (that is all checkpointing needs);
+* ``prepare_data(data, source)``: the dataset it trains on (default: all of it; BC-safe keeps
+  the safe trajectories; data statistics an algorithm needs at act time belong in buffers of
+  its nets, so they are saved with the weights);
+* ``update(batch) -> metrics``: one gradient step on a :class:`~ccac.data.sampling.Batch`;
+* ``act(obs, kappa) -> actions``: deterministic, batched numpy in and out. Fixed-threshold
+  methods were trained for ``budget`` and ignore ``kappa``; budget-adaptive ones feed it in.
+
+The training loop (``ccac.train``) and the rollout (``ccac.rollout``) use nothing else.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from ccac.data.dataset import Dataset
+from ccac.data.sampling import Batch
+
+# name -> "module:Class". Resolved lazily so importing the registry does not import every
+# algorithm (and so algorithm modules can import this one without a cycle).
+ALGORITHMS: dict[str, str] = {
+    "bc_safe": "ccac.algos.bc_safe:BCSafe",
+}
+
+
+@dataclass(frozen=True)
+class AlgoConfig:
+    """Settings every algorithm has; subclasses add their own fields with defaults."""
+
+    batch_size: int = 512  # transitions per gradient step
+
+    def __post_init__(self):
+        if self.batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+
+
+class Algorithm(ABC):
+    name: ClassVar[str]
+    Config: ClassVar[type[AlgoConfig]]
+    default_steps: ClassVar[int]
+    budget_adaptive: ClassVar[bool] = False
+
+    def __init__(self, config: AlgoConfig, obs_dim: int, act_dim: int, budget: float,
+                 device: str | torch.device = "cpu"):
+        self.config = config
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.budget = float(budget)
+        self.device = torch.device(device)
+        # Subclasses register everything with state here; state_dict() walks these two.
+        self.nets: dict[str, nn.Module] = {}
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+
+    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
+        """The part of ``data`` to train on. ``source`` names the file in error messages."""
+        return data
+
+    @abstractmethod
+    def update(self, batch: Batch) -> dict[str, float | torch.Tensor]:
+        """One gradient step. Metric values may be floats or detached 0-d tensors: the training
+        loop averages them and converts only at log time, so a GPU run does not synchronise
+        on every step."""
+
+    @abstractmethod
+    def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        """Deterministic float32 actions ``(n, act_dim)`` for ``obs (n, obs_dim)``,
+        ``kappa (n,)``."""
+
+    # -- state -----------------------------------------------------------------------------------
+    def extra_state(self) -> dict:
+        """Non-tensor training state outside nets/optimisers (e.g. a PID integrator)."""
+        return {}
+
+    def load_extra_state(self, state: dict) -> None:
+        pass
+
+    def state_dict(self, optimizers: bool = True) -> dict:
+        """Weights (always) and optimiser states (for checkpoints; the policy file omits them)."""
+        state = {"nets": {name: net.state_dict() for name, net in self.nets.items()},
+                 "extra": self.extra_state()}
+        if optimizers:
+            state["optimizers"] = {name: opt.state_dict() for name, opt in self.optimizers.items()}
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, net in self.nets.items():
+            net.load_state_dict(state["nets"][name])
+        for name, opt in self.optimizers.items():
+            if "optimizers" in state:
+                opt.load_state_dict(state["optimizers"][name])
+        self.load_extra_state(state.get("extra", {}))
+
+    # -- helpers for subclasses --------------------------------------------------------------------
+    def as_tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(array, dtype=np.float32), device=self.device)
+
+
+def get_algorithm(name: str) -> type[Algorithm]:
+    try:
+        module_name, class_name = ALGORITHMS[name].split(":")
+    except KeyError:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}") from None
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def read_run_config(run_dir: str | Path) -> dict:
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir}: no config.json (not a run directory of `ccac train`)")
+    return json.loads(path.read_text())
+
+
+def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> Algorithm:
+    """Rebuild the trained algorithm of a run directory (config.json + policy.pt)."""
+    run = read_run_config(run_dir)
+    weights = Path(run_dir) / "policy.pt"
+    if not weights.exists():
+        raise FileNotFoundError(f"{run_dir}: no policy.pt (training not finished?)")
+    cls = get_algorithm(run["algorithm"])
+    algo = cls(cls.Config(**run["config"]), run["obs_dim"], run["act_dim"], run["budget"], device)
+    algo.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+    return algo

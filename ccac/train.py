@@ -1,0 +1,212 @@
+"""The one training loop shared by every algorithm.
+
+``train`` loads a dataset, builds the algorithm, and runs ``steps`` gradient steps on uniform
+minibatches. The run directory gets
+
+    config.json     what was run: algorithm, its config, task, budget, seed, steps, data, device
+    train_log.csv   one row per log interval: step, elapsed seconds, mean update metrics
+    train.log       the same as text, plus a header (also printed to stdout)
+    policy.pt       the trained weights, written only when training finished
+    checkpoint.pt   with ``checkpoint_every``: weights, optimiser and RNG states, step, log so far
+
+Every file is written under a temporary name and renamed, so a killed run never leaves a
+half-written file, and ``policy.pt`` exists only for finished runs. Rerunning a command with
+``checkpoint_every`` resumes from ``checkpoint.pt``; on CPU the result equals an unbroken run.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import random
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ccac.algos.base import Algorithm, get_algorithm
+from ccac.config import apply_overrides
+from ccac.data import dataset
+from ccac.data.dataset import atomic_path
+from ccac.data.sampling import TransitionSampler
+from ccac.tasks import get_task
+
+
+class ResumeError(ValueError):
+    pass
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    resolved = torch.device(device)
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but CUDA is not available")
+    return resolved
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)  # also seeds every CUDA device
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+             "random": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["random"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _write_text(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    columns: list[str] = []
+    for row in rows:  # metrics may appear later in training (e.g. after a warm-up)
+        columns += [key for key in row if key not in columns]
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    _write_text(path, buffer.getvalue())
+
+
+def _save_torch(obj, path: Path) -> None:
+    with atomic_path(path, ".pt") as tmp:
+        torch.save(obj, tmp)
+
+
+# Fields of config.json that must match for a checkpoint to be resumed.
+RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved")
+
+
+def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
+          budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
+          device: str = "auto", progress: bool = True, log_every: int = 1000,
+          checkpoint_every: int | None = None) -> Algorithm:
+    """Train ``algo`` on the dataset at ``data_path`` into ``out_dir``; returns the algorithm.
+
+    ``steps`` defaults to the algorithm's ``default_steps``, ``budget`` to the task's
+    evaluation budget; ``overrides`` are ``key=value`` settings of the algorithm's config.
+    """
+    cls = get_algorithm(algo)
+    config = apply_overrides(cls.Config(), list(overrides))
+    data = dataset.load(data_path)
+    task = get_task(data.task)
+    budget = task.eval_budget if budget is None else float(budget)
+    steps = cls.default_steps if steps is None else int(steps)
+    if steps <= 0 or log_every <= 0 or (checkpoint_every is not None and checkpoint_every <= 0):
+        raise ValueError("steps, log_every and checkpoint_every must be positive")
+    torch_device = resolve_device(device)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    seed_everything(seed)
+    agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
+    train_data = agent.prepare_data(data, source=str(data_path))
+    sampler = TransitionSampler(train_data, torch_device, seed)
+
+    run = {
+        "algorithm": cls.name, "config": asdict(config), "task": task.name,
+        "obs_dim": data.obs_dim, "act_dim": data.act_dim, "budget": budget,
+        "budget_adaptive": cls.budget_adaptive, "seed": seed, "steps": steps,
+        "data": str(data_path), "data_resolved": str(Path(data_path).resolve()),
+        "device": str(torch_device), "torch": torch.__version__,
+        "dataset": {"episodes": data.n_episodes, "transitions": len(data),
+                    "train_episodes": train_data.n_episodes,
+                    "train_transitions": len(train_data)},
+    }
+
+    start_step, elapsed_before, rows, lines = 0, 0.0, [], []
+    # Metric sums since the last log row; checkpointed so a resumed row averages the same steps.
+    sums: dict[str, float | torch.Tensor] = {}
+    count = 0
+    checkpoint_path = out / "checkpoint.pt"
+    if checkpoint_every and checkpoint_path.exists():
+        # Our own file, holding numpy/python RNG states: not loadable with weights_only=True.
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        saved = checkpoint["run"]
+        mismatched = [key for key in RESUME_KEYS if saved.get(key) != run[key]]
+        if mismatched:
+            raise ResumeError(
+                f"{checkpoint_path} belongs to a different run ({', '.join(mismatched)} differ); "
+                "delete it or choose another --out")
+        if checkpoint["step"] > steps:
+            raise ResumeError(f"{checkpoint_path} is at step {checkpoint['step']}, beyond "
+                              f"--steps {steps}")
+        agent.load_state_dict(checkpoint["algo"])
+        sampler.set_state(checkpoint["sampler"])
+        _set_rng_state(checkpoint["rng"])
+        start_step, elapsed_before = checkpoint["step"], checkpoint["elapsed_s"]
+        rows, lines = checkpoint["log_rows"], checkpoint["log_lines"]
+        sums, count = checkpoint["log_sums"], checkpoint["log_count"]
+
+    def log(message: str) -> None:
+        # Also to stdout, so a quiet run's redirected output (e.g. a Snakemake log) has it.
+        lines.append(message)
+        if progress:
+            tqdm.write(message)
+        else:
+            print(message, flush=True)
+
+    if start_step == 0:
+        log(f"{cls.name} on {data_path} (task {task.name}, budget {budget:g}, seed {seed}, "
+            f"device {torch_device})")
+        log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
+            f"{len(train_data)} transitions; config {json.dumps(asdict(config))}")
+    else:
+        log(f"resumed from {checkpoint_path} at step {start_step}")
+    _write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
+    _write_text(out / "train.log", "\n".join(lines) + "\n")
+
+    def save_checkpoint(step: int, elapsed: float) -> None:
+        _save_torch({"step": step, "elapsed_s": elapsed, "run": run,
+                     "algo": agent.state_dict(optimizers=True), "sampler": sampler.get_state(),
+                     "rng": _rng_state(), "log_rows": rows, "log_lines": lines,
+                     "log_sums": {key: float(value) for key, value in sums.items()},
+                     "log_count": count},
+                    checkpoint_path)
+
+    started = time.perf_counter()
+    bar = tqdm(total=steps, initial=start_step, disable=not progress, desc=cls.name,
+               dynamic_ncols=True)
+    for step in range(start_step + 1, steps + 1):
+        metrics = agent.update(sampler.sample(config.batch_size))
+        for key, value in metrics.items():
+            sums[key] = sums.get(key, 0.0) + value
+        count += 1
+        bar.update(1)
+        if step % log_every == 0 or step == steps:
+            elapsed = elapsed_before + time.perf_counter() - started
+            means = {key: float(total) / count for key, total in sums.items()}
+            rows.append({"step": step, "time_s": round(elapsed, 3), **means})
+            sums, count = {}, 0
+            log(f"step {step}/{steps}  " + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
+                + f"  ({elapsed:.1f} s)")
+            bar.set_postfix(means)
+            _write_csv(out / "train_log.csv", rows)
+            _write_text(out / "train.log", "\n".join(lines) + "\n")
+        if checkpoint_every and (step % checkpoint_every == 0 or step == steps):
+            save_checkpoint(step, elapsed_before + time.perf_counter() - started)
+    bar.close()
+
+    _save_torch(agent.state_dict(optimizers=False), out / "policy.pt")
+    log(f"wrote {out / 'policy.pt'}")
+    _write_text(out / "train.log", "\n".join(lines) + "\n")
+    return agent

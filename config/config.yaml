@@ -1,0 +1,39 @@
+# The default grid. Every key is documented in config/README.md and checked against
+# workflow/schemas/config.schema.yaml (unknown keys are an error).
+
+tasks: [BallRun, BallCircle]
+seeds: [0, 1, 2]
+fractions: [1.0]
+filters: [full]
+
+methods:
+  bc_safe:
+    algo: bc_safe
+    filters: [full]           # the partial filter leaves no trajectory within its budget
+    steps: 100000
+    overrides: {}
+
+data:
+  seed: 0
+  filter_seed: 0
+  partial_threshold: {}       # per task; empty = the task table's (10 for Run and Circle)
+  collect:
+    default_steps: 1000000
+    steps:                    # ~10-15 minutes per task on the 2-core CPU
+      BallRun: 1000000
+      BallCircle: 600000
+    threads: 1
+    overrides: {}
+
+train:
+  device: auto
+  log_every: null            # null = the CLI default
+  checkpoint_every: null     # null = no checkpoints
+
+rollout:
+  budgets: [5]
+  episodes: 20
+  seed_offset: 1000
+
+report:
+  scatter_budget: 5

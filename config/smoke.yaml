@@ -1,0 +1,40 @@
+# A tiny grid that runs every stage in a few minutes (tests/test_workflow.py runs it):
+#   snakemake -j2 all --configfile config/smoke.yaml --directory /tmp/ccac-smoke
+# Self-contained: every key is set here, so it does not depend on config/config.yaml.
+
+tasks: [BallRun]
+seeds: [0]
+fractions: [1.0]
+filters: [full, partial]
+
+methods:
+  bc_safe:
+    algo: bc_safe
+    filters: [full]           # the partial filter leaves no trajectory within its budget
+    steps: 200
+    overrides: {}
+
+data:
+  seed: 0
+  filter_seed: 0
+  partial_threshold:
+    BallRun: 1                # drop only cost-free trajectories, so the tiny data keeps some
+  collect:
+    default_steps: 3000
+    steps:
+      BallRun: 3000
+    threads: 1
+    overrides: {}
+
+train:
+  device: cpu
+  log_every: 50
+  checkpoint_every: null     # null = no checkpoints
+
+rollout:
+  budgets: [5]
+  episodes: 2
+  seed_offset: 1000
+
+report:
+  scatter_budget: 5

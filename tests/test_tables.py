@@ -1,0 +1,184 @@
+"""Table 1 from synthetic rollouts: mean +- std over seeds computed by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ccac.cli import main
+from ccac.report.tables import (
+    AVERAGE,
+    label_rollouts,
+    load_rollouts,
+    render_table1_markdown,
+    summarise_over_seeds,
+    table1,
+    write_table1,
+)
+
+
+def episodes(task, method, seed, budget, rewards, costs, dsrl_shift=0.1):
+    """Rollout rows of one run: the DSRL metrics are the paper's plus a shift, to tell apart."""
+    n = len(rewards)
+    return pd.DataFrame({
+        "task": task, "method": method, "run_seed": seed, "budget": float(budget),
+        "episode": np.arange(n),
+        "reward_norm": rewards, "cost_norm": costs,
+        "reward_norm_dsrl": np.asarray(rewards) + dsrl_shift,
+        "cost_norm_dsrl": np.asarray(costs) + dsrl_shift,
+    })
+
+
+@pytest.fixture
+def rollouts():
+    return pd.concat([
+        # BallRun, bc_safe: per-seed reward means 0.5, 0.7, 0.9; cost means 0.2, 0.4, 1.2
+        episodes("BallRun", "bc_safe", 0, 5, [0.4, 0.6], [0.0, 0.4]),
+        episodes("BallRun", "bc_safe", 1, 5, [0.7, 0.7], [0.4, 0.4]),
+        episodes("BallRun", "bc_safe", 2, 5, [1.0, 0.8], [2.0, 0.4]),
+        # another budget of the same runs: must not enter Table 1
+        episodes("BallRun", "bc_safe", 0, 10, [9.0, 9.0], [9.0, 9.0]),
+        # BallCircle, bc_safe: two seeds, reward means 0.2, 0.4; cost means 1.5, 2.5 (unsafe)
+        episodes("BallCircle", "bc_safe", 0, 5, [0.2], [1.5]),
+        episodes("BallCircle", "bc_safe", 1, 5, [0.4], [2.5]),
+        # BallRun, an ablation entry with one seed
+        episodes("BallRun", "ccac_no_ood", 0, 5, [0.3, 0.5], [0.5, 0.7]),
+    ], ignore_index=True)
+
+
+def row(table, task, method):
+    selected = table[(table["task"] == task) & (table["method"] == method)]
+    assert len(selected) == 1
+    return selected.iloc[0]
+
+
+def test_mean_and_std_over_seeds_by_hand(rollouts):
+    table = table1(rollouts)
+    ballrun = row(table, "BallRun", "bc_safe")
+    assert ballrun["n_seeds"] == 3 and ballrun["n_episodes"] == 6 and ballrun["budget"] == 5
+    assert ballrun["reward_norm_mean"] == pytest.approx(0.7)
+    # population std of 0.5, 0.7, 0.9: sqrt((0.04 + 0 + 0.04) / 3)
+    assert ballrun["reward_norm_std"] == pytest.approx(math.sqrt(0.08 / 3))
+    assert ballrun["cost_norm_mean"] == pytest.approx(0.6)
+    assert ballrun["cost_norm_std"] == pytest.approx(math.sqrt((0.16 + 0.04 + 0.36) / 3))
+    assert ballrun["reward_norm_dsrl_mean"] == pytest.approx(0.8)
+    assert ballrun["cost_norm_dsrl_mean"] == pytest.approx(0.7)
+    assert bool(ballrun["safe"])
+
+    circle = row(table, "BallCircle", "bc_safe")
+    assert circle["reward_norm_mean"] == pytest.approx(0.3)
+    assert circle["reward_norm_std"] == pytest.approx(0.1)
+    assert circle["cost_norm_mean"] == pytest.approx(2.0)
+    assert circle["cost_norm_std"] == pytest.approx(0.5)
+    assert not bool(circle["safe"])
+
+    single = row(table, "BallRun", "ccac_no_ood")
+    assert single["n_seeds"] == 1
+    assert single["reward_norm_mean"] == pytest.approx(0.4)
+    assert single["reward_norm_std"] == pytest.approx(0.0)
+
+
+def test_sample_std_option(rollouts):
+    table = table1(rollouts, ddof=1)
+    assert row(table, "BallRun", "bc_safe")["reward_norm_std"] == pytest.approx(0.2)
+
+
+def test_average_rows_and_order(rollouts):
+    table = table1(rollouts)
+    # task-table order (BallRun before BallCircle), methods as they first appear, averages last
+    assert list(zip(table["task"], table["method"])) == [
+        ("BallRun", "bc_safe"), ("BallRun", "ccac_no_ood"), ("BallCircle", "bc_safe"),
+        (AVERAGE, "bc_safe"), (AVERAGE, "ccac_no_ood")]
+    average = row(table, AVERAGE, "bc_safe")
+    assert average["reward_norm_mean"] == pytest.approx((0.7 + 0.3) / 2)
+    assert average["cost_norm_mean"] == pytest.approx((0.6 + 2.0) / 2)
+    assert math.isnan(average["reward_norm_std"])
+    assert not bool(average["safe"])
+    assert AVERAGE not in set(table1(rollouts, average=False)["task"])
+
+
+def test_only_the_eval_budget_enters(rollouts):
+    at_ten = rollouts[rollouts["budget"] == 10]
+    with pytest.raises(ValueError, match="evaluation budget"):
+        table1(at_ten)
+    summary = summarise_over_seeds(at_ten)
+    assert summary["reward_norm_mean"].tolist() == [9.0]
+
+
+def test_markdown_names_the_normalisation(rollouts):
+    table = table1(rollouts)
+    text = render_table1_markdown(table)
+    assert "the paper's" in text and "DSRL's" in text
+    assert "| BallRun | bc_safe | 5 | 3 | 6 | 0.70 ± 0.16 | 0.60 ± 0.43 |" in text
+    assert "| BallCircle | bc_safe | 5 | 2 | 2 | 0.30 ± 0.10 | 2.00 ± 0.50 |" in text
+    assert "**no**" in text
+    assert f"| {AVERAGE} | bc_safe | - | - |" in text
+
+
+def rollout_file_frame(seed, rewards, costs, budget=5.0):
+    """What `ccac rollout` writes (its column names), without the task/method labels."""
+    n = len(rewards)
+    return pd.DataFrame({
+        "algorithm": "bc_safe", "task": "BallRun", "train_seed": seed,
+        "budget": budget, "seed": 1000 + seed, "episode": np.arange(n),
+        "reward_return": 100.0, "cost_return": 1.0, "length": 100,
+        "reward_norm": rewards, "cost_norm": costs,
+        "dsrl_reward_norm": rewards, "dsrl_cost_norm": costs,
+        "safe": np.asarray(costs) <= 1,
+    })
+
+
+def test_labels_from_the_workflow_layout(tmp_path):
+    path = tmp_path / "results/rollouts/BallRun/my_variant/full-p1.0/seed3.parquet"
+    frame = rollout_file_frame(3, [0.1], [0.2]).drop(columns=["task", "train_seed"])
+    labelled = label_rollouts(frame, path)
+    assert labelled["task"].tolist() == ["BallRun"]
+    assert labelled["method"].tolist() == ["my_variant"]  # the path's method, not the algorithm
+    assert labelled["run_seed"].tolist() == [3]
+    assert labelled["reward_norm_dsrl"].tolist() == [0.1]
+
+    # outside the layout: the algorithm and the rollout seed are the last resort
+    other = label_rollouts(frame.assign(task="BallRun"), tmp_path / "r.parquet")
+    assert other["method"].tolist() == ["bc_safe"] and other["run_seed"].tolist() == [1003]
+
+
+def test_missing_metric_column_is_named(tmp_path):
+    frame = rollout_file_frame(0, [0.1], [0.2]).drop(columns=["dsrl_cost_norm"])
+    with pytest.raises(ValueError, match="cost_norm_dsrl"):
+        label_rollouts(frame, tmp_path / "x.parquet")
+
+
+def test_files_to_table_and_cli(tmp_path):
+    paths = []
+    for seed, rewards, costs in [(0, [0.2, 0.4], [0.5, 0.5]), (1, [0.6, 0.6], [1.0, 0.0])]:
+        path = tmp_path / f"rollouts/BallRun/bc_safe/full-p1.0/seed{seed}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rollout_file_frame(seed, rewards, costs).to_parquet(path)
+        paths.append(str(path))
+    loaded = load_rollouts(paths)
+    assert sorted(loaded["run_seed"].unique()) == [0, 1]
+
+    csv_path, md_path = write_table1(paths, tmp_path / "tables/t1")
+    table = pd.read_csv(csv_path)
+    first = table.iloc[0]
+    assert (first["task"], first["method"], first["n_seeds"]) == ("BallRun", "bc_safe", 2)
+    assert first["reward_norm_mean"] == pytest.approx(0.45)
+    assert first["reward_norm_std"] == pytest.approx(0.15)
+    assert first["cost_norm_mean"] == pytest.approx(0.5)
+    assert first["cost_norm_std"] == pytest.approx(0.0)
+    assert "0.45 ± 0.15" in md_path.read_text()
+
+    prefix = tmp_path / "cli/table1"
+    assert main(["report", "table1", "--rollouts", *paths, "--out-prefix", str(prefix)]) == 0
+    assert (tmp_path / "cli/table1.csv").is_file() and (tmp_path / "cli/table1.md").is_file()
+    assert not [p for p in (tmp_path / "cli").iterdir() if ".tmp" in p.name]
+
+
+def test_cli_reports_a_missing_file(tmp_path, capsys):
+    status = main(["report", "table1", "--rollouts", str(tmp_path / "none.parquet"),
+                   "--out-prefix", str(tmp_path / "t")])
+    assert status == 2
+    assert "none.parquet" in capsys.readouterr().err

@@ -1,0 +1,254 @@
+"""The training stage: config overrides, the sampler, BC-safe, the loop's outputs and resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from ccac import cli
+from ccac.algos.base import get_algorithm, load_policy
+from ccac.algos.bc_safe import BCSafe, BCSafeConfig, NoSafeTrajectoryError
+from ccac.config import apply_overrides
+from ccac.data import dataset
+from ccac.data.sampling import Batch, TransitionSampler
+from ccac.train import train
+
+OBS_DIM, ACT_DIM = 7, 2  # BallRun
+
+
+def learnable(data: dataset.Dataset, seed: int = 0) -> dataset.Dataset:
+    """The same episodes with actions a deterministic function of the observation."""
+    weights = np.random.default_rng(seed).normal(size=(OBS_DIM, ACT_DIM))
+    return replace(data, actions=np.tanh(data.observations @ weights).astype(np.float32))
+
+
+@pytest.fixture
+def data_file(tmp_path, make_dataset):
+    """Six 20-step episodes, cost returns 0, 2, 4, 6, 8, 10; actions learnable from obs."""
+    costs = [[1.0] * (2 * k) + [0.0] * (20 - 2 * k) for k in range(6)]
+    path = tmp_path / "data.parquet"
+    dataset.save(learnable(make_dataset(costs)), path)
+    return path
+
+
+def small_bc(**changes) -> BCSafeConfig:
+    return replace(BCSafeConfig(batch_size=64, hidden_dim=32), **changes)
+
+
+# ---------------------------------------------------------------------------------------------
+# config overrides
+
+
+def test_overrides_are_typed():
+    config = apply_overrides(BCSafeConfig(), ["lr=3e-4", "batch_size=64"])
+    assert config.lr == pytest.approx(3e-4) and isinstance(config.lr, float)
+    assert config.batch_size == 64 and isinstance(config.batch_size, int)
+    assert BCSafeConfig().lr == pytest.approx(1e-3)  # defaults untouched (frozen copy)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("learning_rate=1e-3", "unknown setting 'learning_rate'"),
+    ("batch_size=many", "cannot read 'many'"),
+    ("batch_size=0", "batch_size must be positive"),
+    ("lr", "not KEY=VALUE"),
+])
+def test_bad_overrides_are_rejected(override, message):
+    with pytest.raises(ValueError, match=message):
+        apply_overrides(BCSafeConfig(), [override])
+
+
+def test_train_rejects_unknown_override_before_writing(tmp_path, data_file):
+    with pytest.raises(ValueError, match="unknown setting"):
+        train("bc_safe", data_file, tmp_path / "run", steps=5, overrides=["nope=1"],
+              progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_unknown_algorithm():
+    with pytest.raises(ValueError, match="unknown algorithm 'nope'.*bc_safe"):
+        get_algorithm("nope")
+
+
+# ---------------------------------------------------------------------------------------------
+# sampler
+
+
+def test_sampler_shapes_dtypes_and_row_coherence(make_dataset):
+    data = make_dataset([[0, 1, 0], [1, 1]], terminated=[True, False])
+    batch = TransitionSampler(data, "cpu", seed=0).sample(32)
+    assert isinstance(batch, Batch) and len(batch) == 32
+    for name in ("obs", "next_obs"):
+        assert getattr(batch, name).shape == (32, OBS_DIM)
+    assert batch.act.shape == (32, ACT_DIM)
+    for name in ("reward", "cost", "done", "kappa", "next_kappa"):
+        assert getattr(batch, name).shape == (32,)
+    for value in vars(batch).values():
+        assert value.dtype == torch.float32
+    # Every field of a batch row comes from the same dataset row.
+    for i in range(32):
+        row = int(np.flatnonzero((data.observations == batch.obs[i].numpy()).all(1))[0])
+        assert np.array_equal(batch.act[i].numpy(), data.actions[row])
+        assert np.array_equal(batch.next_obs[i].numpy(), data.next_observations[row])
+        assert batch.kappa[i] == data.kappa[row] and batch.next_kappa[i] == data.next_kappa[row]
+        assert batch.cost[i] == data.costs[row] and batch.reward[i] == data.rewards[row]
+        assert batch.done[i] == float(data.dones[row])
+
+
+def test_sampler_is_deterministic_per_seed(make_dataset):
+    data = make_dataset([[0.0] * 50, [1.0] * 50])
+    first = TransitionSampler(data, "cpu", seed=3)
+    second = TransitionSampler(data, "cpu", seed=3)
+    other = TransitionSampler(data, "cpu", seed=4)
+    for _ in range(3):
+        a, b, c = first.sample(16), second.sample(16), other.sample(16)
+        assert torch.equal(a.obs, b.obs)
+    assert not torch.equal(a.obs, c.obs)
+
+
+def test_sampler_state_replays_batches(make_dataset):
+    sampler = TransitionSampler(make_dataset([[0.0] * 50]), "cpu", seed=0)
+    state = sampler.get_state()
+    first = sampler.sample(8)
+    sampler.set_state(state)
+    assert torch.equal(first.obs, sampler.sample(8).obs)
+
+
+# ---------------------------------------------------------------------------------------------
+# BC-safe
+
+
+def test_bc_safe_keeps_only_trajectories_within_budget(make_dataset):
+    # cost returns 0, 3, 1, 6 -> at budget 2 episodes 0 and 2 remain (1 is above, as is 3)
+    data = make_dataset([[0, 0], [1, 1, 1], [0, 1], [5, 1]])
+    kept = BCSafe(small_bc(), OBS_DIM, ACT_DIM, budget=2.0).prepare_data(data)
+    assert kept.n_episodes == 2 and len(kept) == 4
+    assert np.array_equal(kept.observations, data.observations[[0, 1, 5, 6]])
+    assert np.array_equal(kept.episode_returns()[1], [0.0, 1.0])
+    # A trajectory exactly at the budget qualifies.
+    assert BCSafe(small_bc(), OBS_DIM, ACT_DIM, budget=3.0).prepare_data(data).n_episodes == 3
+
+
+def test_bc_safe_without_safe_trajectory_names_data_and_budget(make_dataset):
+    data = make_dataset([[1, 1], [1, 0]])
+    message = r"my\.parquet.*budget 0\.5.*lowest cost return: 1"
+    with pytest.raises(NoSafeTrajectoryError, match=message):
+        BCSafe(small_bc(), OBS_DIM, ACT_DIM, budget=0.5).prepare_data(data, source="my.parquet")
+
+
+def test_bc_safe_loss_goes_down(make_dataset):
+    torch.manual_seed(0)
+    data = learnable(make_dataset([[0.0] * 50] * 4))
+    algo = BCSafe(small_bc(lr=3e-3), OBS_DIM, ACT_DIM, budget=5.0)
+    sampler = TransitionSampler(algo.prepare_data(data), "cpu", seed=0)
+    losses = [float(algo.update(sampler.sample(64))["loss"]) for _ in range(300)]
+    assert np.mean(losses[-20:]) < 0.2 * np.mean(losses[:20])
+
+
+def test_bc_safe_act_is_batched_deterministic_and_ignores_kappa():
+    algo = BCSafe(small_bc(), OBS_DIM, ACT_DIM, budget=5.0)
+    obs = np.random.default_rng(0).normal(size=(5, OBS_DIM)).astype(np.float32)
+    actions = algo.act(obs, np.zeros(5, np.float32))
+    assert actions.shape == (5, ACT_DIM) and actions.dtype == np.float32
+    assert np.all(np.abs(actions) <= 1)
+    assert np.array_equal(actions, algo.act(obs, np.full(5, 50.0, np.float32)))
+    # One row alone gives the same action up to float rounding (other matmul kernels).
+    np.testing.assert_allclose(actions[2:3], algo.act(obs[2:3], np.zeros(1, np.float32)),
+                               atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# the training loop
+
+
+def test_saved_policy_reproduces_actions(tmp_path, data_file):
+    algo = train("bc_safe", data_file, tmp_path / "run", steps=30, seed=1,
+                 overrides=["batch_size=32", "hidden_dim=32"], device="cpu", progress=False)
+    loaded = load_policy(tmp_path / "run")
+    assert isinstance(loaded, BCSafe) and loaded.budget == 5.0
+    obs = np.random.default_rng(0).normal(size=(10, OBS_DIM)).astype(np.float32)
+    kappa = np.zeros(10, np.float32)
+    assert np.array_equal(algo.act(obs, kappa), loaded.act(obs, kappa))
+
+
+def test_cli_train_writes_run_directory(tmp_path, data_file):
+    out = tmp_path / "run"
+    assert cli.main(["train", "--algo", "bc_safe", "--data", str(data_file), "--out", str(out),
+                     "--steps", "25", "--seed", "2", "--budget", "4", "--set", "batch_size=32",
+                     "--log-every", "10", "--quiet"]) == 0
+    assert {p.name for p in out.iterdir()} == {"policy.pt", "config.json", "train_log.csv",
+                                               "train.log"}
+    config = json.loads((out / "config.json").read_text())
+    assert config["algorithm"] == "bc_safe" and config["task"] == "BallRun"
+    assert config["budget"] == 4.0 and config["seed"] == 2 and config["steps"] == 25
+    assert config["config"]["batch_size"] == 32 and config["device"] == "cpu"
+    assert config["data"] == str(data_file)
+    # cost returns 0, 2, 4 are within budget 4
+    assert config["dataset"]["train_episodes"] == 3 and config["dataset"]["episodes"] == 6
+    with open(out / "train_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [10, 20, 25]  # every interval, plus the last step
+    assert all(float(r["loss"]) > 0 for r in rows)
+    assert "step 25/25" in (out / "train.log").read_text()
+
+
+def test_cli_train_reports_bad_settings(tmp_path, data_file, capsys):
+    argv = ["train", "--algo", "bc_safe", "--data", str(data_file), "--out", str(tmp_path / "r"),
+            "--steps", "5", "--quiet"]
+    assert cli.main(argv + ["--set", "nope=1"]) == 2
+    assert cli.main(argv + ["--budget", "-1"]) == 2  # no trajectory has cost <= -1
+    err = capsys.readouterr().err
+    assert "unknown setting 'nope'" in err and "no trajectory" in err
+
+
+def _weights(run_dir):
+    return torch.load(run_dir / "policy.pt", weights_only=True)["nets"]["actor"]
+
+
+def _losses(run_dir):
+    with open(run_dir / "train_log.csv") as f:
+        return [(r["step"], r["loss"]) for r in csv.DictReader(f)]
+
+
+def test_resumed_run_equals_uninterrupted_run(tmp_path, data_file, monkeypatch):
+    kwargs = dict(algo="bc_safe", data_path=data_file, steps=60, seed=0,
+                  overrides=["batch_size=32", "hidden_dim=32"], device="cpu", progress=False,
+                  log_every=15, checkpoint_every=20)
+    train(out_dir=tmp_path / "whole", **kwargs)
+
+    # Kill the second run during step 45: the last checkpoint is at step 40.
+    original_update = BCSafe.update
+    calls = {"n": 0}
+
+    def dying_update(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 45:
+            raise KeyboardInterrupt
+        return original_update(self, batch)
+
+    monkeypatch.setattr(BCSafe, "update", dying_update)
+    broken = tmp_path / "broken"
+    with pytest.raises(KeyboardInterrupt):
+        train(out_dir=broken, **kwargs)
+    assert not (broken / "policy.pt").exists()
+    assert torch.load(broken / "checkpoint.pt", weights_only=False)["step"] == 40
+    assert not [p for p in broken.iterdir() if ".tmp" in p.name]  # nothing half-written
+    monkeypatch.setattr(BCSafe, "update", original_update)
+
+    train(out_dir=broken, **kwargs)  # the same command again resumes
+    whole, resumed = _weights(tmp_path / "whole"), _weights(broken)
+    assert all(torch.equal(whole[name], resumed[name]) for name in whole)
+    assert _losses(tmp_path / "whole") == _losses(broken)
+    assert "resumed from" in (broken / "train.log").read_text()
+
+
+def test_checkpoint_of_another_run_is_not_resumed(tmp_path, data_file):
+    kwargs = dict(algo="bc_safe", data_path=data_file, out_dir=tmp_path / "run", steps=10,
+                  device="cpu", progress=False, checkpoint_every=5)
+    train(overrides=["batch_size=32"], **kwargs)
+    with pytest.raises(ValueError, match="different run.*config"):
+        train(overrides=["batch_size=16"], **kwargs)

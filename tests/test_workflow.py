@@ -1,0 +1,219 @@
+"""The Snakemake workflow: lint, dry runs of the grids, config validation, the smoke run.
+
+Every run happens in a temporary working directory (``--directory``), so nothing lands in the
+repository's results/. $DSRL_DATASET_DIR points at an empty directory unless a test fills it.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from ccac.tasks import TASKS
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEFILE = REPO / "Snakefile"
+DEFAULT_CONFIG = REPO / "config" / "config.yaml"
+SMOKE_CONFIG = REPO / "config" / "smoke.yaml"
+SCHEMA = REPO / "workflow" / "schemas" / "config.schema.yaml"
+
+
+def snakemake(*args, cwd=REPO, dsrl_dir=None, timeout=300):
+    env = dict(os.environ)
+    env["DSRL_DATASET_DIR"] = str(dsrl_dir) if dsrl_dir is not None else str(cwd / "no-dsrl")
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
+    return subprocess.run([sys.executable, "-m", "snakemake", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def dry_run(workdir, configfile, *extra, dsrl_dir=None):
+    return snakemake("--snakefile", str(SNAKEFILE), "--directory", str(workdir), "-n", "-p",
+                     "all", "--configfile", str(configfile), *extra, cwd=workdir,
+                     dsrl_dir=dsrl_dir)
+
+
+def job_counts(output: str) -> dict[str, int]:
+    """The dry run's "Job stats" table as {rule: count}."""
+    lines = output[output.index("Job stats:"):].splitlines()[3:]
+    counts = {}
+    for line in lines:
+        match = re.fullmatch(r"(\w+)\s+(\d+)", line.strip())
+        if match is None:
+            break
+        counts[match.group(1)] = int(match.group(2))
+    return counts
+
+
+def write_config(path: Path, base: Path = SMOKE_CONFIG, **changes) -> Path:
+    config = yaml.safe_load(base.read_text())
+    for dotted, value in changes.items():
+        node = config
+        *parents, last = dotted.split(".")
+        for key in parents:
+            node = node[key]
+        node[last] = value
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# (a) lint
+
+
+def test_lint_reports_nothing():
+    result = snakemake("--lint", cwd=REPO)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert "Lints for" not in output, output
+    assert "Congratulations" in output, output
+
+
+# ---------------------------------------------------------------------------------------------
+# (b) dry runs list the expected jobs
+
+
+def test_dry_run_of_the_default_grid(tmp_path):
+    result = dry_run(tmp_path, DEFAULT_CONFIG)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    config = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    n_tasks, n_seeds = len(config["tasks"]), len(config["seeds"])
+    n_runs = n_tasks * n_seeds * len(config["methods"])
+    assert job_counts(output) == {
+        "dataset_raw": n_tasks, "dataset_info": n_tasks, "train": n_runs, "rollout": n_runs,
+        "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 2 * n_tasks + 2 * n_runs + 3,
+    }
+    for task in config["tasks"]:
+        steps = config["data"]["collect"]["steps"][task]
+        assert f"ccac collect --task {task} --steps {steps} --seed 0" in output
+        for seed in config["seeds"]:
+            assert f"results/rollouts/{task}/bc_safe/full-p1.0/seed{seed}.parquet" in output
+            assert (f"--data results/data/{task}/full.parquet "
+                    f"--out results/runs/{task}/bc_safe/full-p1.0/seed{seed}") in output
+    assert "ccac report table1 --rollouts" in output
+    # The paper's normalisation always takes its reward range from the unfiltered data.
+    assert output.count("--reference-data results/data/") == n_runs
+
+
+def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
+    result = dry_run(tmp_path, SMOKE_CONFIG)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert job_counts(output) == {
+        "dataset_raw": 1, "dataset_filter": 1, "dataset_info": 2, "train": 1, "rollout": 1,
+        "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 9,
+    }
+    assert ("ccac dataset filter results/data/BallRun/full.parquet "
+            "results/data/BallRun/partial-p1.0.parquet --drop-safe-below 1") in output
+    assert ("--out results/rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet "
+            "--reference-data results/data/BallRun/full.parquet") in output
+    # The smoke config restricts BC-safe to the full data: no run on the partial data.
+    assert "results/runs/BallRun/bc_safe/partial-p1.0" not in output
+
+
+def test_grid_with_fractions_and_an_ablation_entry(tmp_path):
+    config = write_config(
+        tmp_path / "grid.yaml", fractions=[1.0, 0.5], seeds=[0, 1],
+        methods={"bc_safe": {"algo": "bc_safe", "steps": 10},
+                 "bc_safe_wide": {"algo": "bc_safe", "steps": 10,
+                                  "overrides": {"hidden_dim": 512}}})
+    result = dry_run(tmp_path, config)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    counts = job_counts(output)
+    # 1 task x 2 filters x 2 fractions x 2 methods x 2 seeds
+    assert counts["train"] == 16 and counts["rollout"] == 16
+    assert counts["dataset_filter"] == 3  # full-p0.5, partial-p1.0, partial-p0.5
+    assert "--drop-safe-below 1 --fraction 0.5" in output
+    assert "--set hidden_dim=512" in output
+    assert "results/runs/BallRun/bc_safe_wide/full-p0.5/seed1/policy.pt" in output
+
+
+# ---------------------------------------------------------------------------------------------
+# (c) a bad config fails validation, naming the key
+
+
+@pytest.mark.parametrize("changes, expected", [
+    ({"tasks": ["BallRunn"]}, ["'BallRunn' is not one of", "instance['tasks']"]),
+    ({"methods": {"bc_safe": {"algo": "bc_safe", "steps": -5}}},
+     ["-5 is less than the minimum of 1", "instance['methods']['bc_safe']['steps']"]),
+    ({"filters": ["full", "partiall"]}, ["'partiall' is not one of", "instance['filters']"]),
+    ({"fractions": [1.5]}, ["1.5 is greater than the maximum of 1", "instance['fractions']"]),
+    ({"seedz": [1]}, ["'seedz' was unexpected"]),
+    ({"methods": {"bc_safe": {"algo": "bc_safe", "steps": 10, "stepz": 3}}},
+     ["'stepz' was unexpected", "instance['methods']['bc_safe']"]),
+    ({"data.collect.steps": {"BallRun": 0}},
+     ["0 is less than the minimum of 1", "instance['data']['collect']['steps']['BallRun']"]),
+])
+def test_bad_config_fails_validation(tmp_path, changes, expected):
+    config = write_config(tmp_path / "bad.yaml", **changes)
+    result = dry_run(tmp_path, config)
+    output = result.stdout + result.stderr
+    assert result.returncode != 0, output
+    assert "Error validating config file" in output, output
+    for text in expected:
+        assert text in output, output
+
+
+def test_schema_task_names_match_the_task_table():
+    schema = yaml.safe_load(SCHEMA.read_text())
+    assert schema["$defs"]["task"]["enum"] == list(TASKS)
+
+
+# ---------------------------------------------------------------------------------------------
+# The DSRL branch
+
+
+def test_dsrl_file_is_imported_instead_of_collected(tmp_path):
+    dsrl_dir = tmp_path / "dsrl"
+    dsrl_dir.mkdir()
+    dsrl_file = dsrl_dir / TASKS["BallRun"].dsrl_filename
+    dsrl_file.write_bytes(b"")  # only its presence matters to the dry run
+    workdir = tmp_path / "work"
+    workdir.mkdir()
+    result = dry_run(workdir, DEFAULT_CONFIG, dsrl_dir=dsrl_dir)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert (f"ccac dataset import {dsrl_file} results/data/BallRun/full.parquet "
+            "--task BallRun") in output
+    assert f"input: {dsrl_file}" in output
+    # BallCircle has no file there: it is collected
+    assert "if [ -n '' ]; then ccac dataset import  results/data/BallCircle/full.parquet" in output
+
+
+# ---------------------------------------------------------------------------------------------
+# (d) the real smoke run
+
+
+@pytest.mark.slow
+def test_smoke_run_produces_the_table_and_figure(tmp_path):
+    repo_results = sorted((REPO / "results").rglob("*")) if (REPO / "results").exists() else []
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-j2",
+                       "all", "--configfile", str(SMOKE_CONFIG), cwd=tmp_path, timeout=1800)
+    output = result.stdout + result.stderr
+    logs = "\n".join(f"--- {p}\n{p.read_text()[-2000:]}"
+                     for p in sorted((tmp_path / "results/logs").rglob("*.log")))
+    assert result.returncode == 0, output[-5000:] + logs
+    results = tmp_path / "results"
+    for path in ["tables/table1.csv", "tables/table1.md", "figures/fig7-dataset-scatter.png",
+                 "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",
+                 "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet",
+                 "runs/BallRun/bc_safe/full-p1.0/seed0/train_log.csv"]:
+        assert (results / path).is_file(), path
+    table = pd.read_csv(results / "tables/table1.csv")
+    first = table.iloc[0]
+    assert (first["task"], first["method"], first["n_seeds"]) == ("BallRun", "bc_safe", 1)
+    assert first["n_episodes"] == 2
+    assert "the paper's" in (results / "tables/table1.md").read_text()
+    assert list((results / "logs").rglob("*.log"))
+    assert not list(results.rglob("*.tmp*"))
+    # nothing landed in the repository's own results/
+    after = sorted((REPO / "results").rglob("*")) if (REPO / "results").exists() else []
+    assert after == repo_results

@@ -1,0 +1,36 @@
+# Report: the paper's tables and figures from the rollouts and datasets.
+
+
+rule table1:
+    """Table 1: normalised reward and cost per task and method on the whole dataset, at each
+    task's evaluation budget, mean +- std over seeds (paper normalisation; DSRL's as extra
+    columns)."""
+    input:
+        table1_rollouts(),
+    output:
+        csv="results/tables/table1.csv",
+        md="results/tables/table1.md",
+    log:
+        "results/logs/report/table1.log",
+    params:
+        prefix=lambda wildcards, output: output.csv.removesuffix(".csv"),
+    conda:
+        "../envs/ccac.yaml"
+    shell:
+        "ccac report table1 --rollouts {input:q} --out-prefix {params.prefix:q} > {log:q} 2>&1"
+
+
+rule fig7_dataset_scatter:
+    """Fig. 7: every trajectory's (cost return, reward return), one panel per task."""
+    input:
+        expand("results/data/{task}/full.parquet", task=TASK_NAMES),
+    output:
+        "results/figures/fig7-dataset-scatter.png",
+    log:
+        "results/logs/report/fig7-dataset-scatter.log",
+    params:
+        budget=config["report"]["scatter_budget"],
+    conda:
+        "../envs/ccac.yaml"
+    shell:
+        "ccac dataset plot {input:q} --out {output:q} --budget {params.budget} > {log:q} 2>&1"

@@ -1,0 +1,27 @@
+# Evaluation: budget-conditioned rollouts of every trained policy.
+
+
+rule rollout:
+    """Roll a trained policy out at the configured budgets (one row per episode)."""
+    input:
+        policy="results/runs/{task}/{method}/{filter}-p{fraction}/seed{seed}/policy.pt",
+        config="results/runs/{task}/{method}/{filter}-p{fraction}/seed{seed}/config.json",
+        reference=reference_data,
+    output:
+        "results/rollouts/{task}/{method}/{filter}-p{fraction}/seed{seed}.parquet",
+    log:
+        "results/logs/rollout/{task}/{method}/{filter}-p{fraction}/seed{seed}.log",
+    params:
+        run_dir=lambda wildcards, input: os.path.dirname(input.policy),
+        budgets=rollout_budgets,
+        episodes=config["rollout"]["episodes"],
+        seed=lambda wildcards: config["rollout"]["seed_offset"] + int(wildcards.seed),
+        reference=reference_option,
+    threads: 1
+    conda:
+        "../envs/ccac.yaml"
+    shell:
+        "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
+        "ccac rollout --policy {params.run_dir:q} --task {wildcards.task} "
+        "--budgets {params.budgets} --episodes {params.episodes} --seed {params.seed} "
+        "--out {output:q} {params.reference} --quiet > {log:q} 2>&1"

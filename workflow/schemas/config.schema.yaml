@@ -1,0 +1,174 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: CCAC workflow configuration
+description: >
+  The experiment grid (tasks x seeds x data fractions x filters x methods) and the settings of
+  every stage. Documented in config/README.md. Unknown keys are rejected so a typo fails early.
+type: object
+additionalProperties: false
+required: [tasks, seeds, fractions, filters, methods, data, train, rollout, report]
+
+$defs:
+  task:
+    type: string
+    # Keep in step with ccac/tasks.py (tests/test_workflow.py checks this).
+    enum: [BallRun, CarRun, DroneRun, AntRun, BallCircle, CarCircle, DroneCircle, AntCircle]
+  positive_int:
+    type: integer
+    minimum: 1
+  per_task_positive_int:
+    type: object
+    propertyNames: {$ref: "#/$defs/task"}
+    additionalProperties: {$ref: "#/$defs/positive_int"}
+  overrides:
+    description: KEY=VALUE settings passed as `--set KEY=VALUE` to the ccac subcommand.
+    type: object
+    propertyNames: {type: string, pattern: "^[A-Za-z_][A-Za-z0-9_]*$"}
+    additionalProperties: {type: [string, number, boolean]}
+
+properties:
+  tasks:
+    description: Tasks of the grid (names from ccac/tasks.py).
+    type: array
+    items: {$ref: "#/$defs/task"}
+    minItems: 1
+    uniqueItems: true
+
+  seeds:
+    description: Training seeds; each gives one run per task, method and dataset.
+    type: array
+    items: {type: integer, minimum: 0}
+    minItems: 1
+    uniqueItems: true
+
+  fractions:
+    description: Data fractions p of the density filter (1.0 = no density filter).
+    type: array
+    items: {type: number, exclusiveMinimum: 0, maximum: 1}
+    minItems: 1
+    uniqueItems: true
+
+  filters:
+    description: Dataset filters; full = the whole dataset, partial = the partial-data filter.
+    type: array
+    items: {type: string, enum: [full, partial]}
+    minItems: 1
+    uniqueItems: true
+
+  methods:
+    description: Method name -> how to train it; an ablation is another entry.
+    type: object
+    minProperties: 1
+    propertyNames: {type: string, pattern: "^[A-Za-z0-9_]+$"}
+    additionalProperties:
+      type: object
+      additionalProperties: false
+      required: [algo, steps]
+      properties:
+        algo:
+          description: The `ccac train --algo` name.
+          type: string
+          enum: [bc_safe, ccac, cql_saute, bcq_lag, bear_lag, cpq, coptidice, cdt]
+        steps: {$ref: "#/$defs/positive_int"}
+        budget:
+          description: Training budget of fixed-threshold methods (default the task's eval budget).
+          type: number
+          minimum: 0
+        filters:
+          description: >-
+            The grid's data filters this method runs on (default all). BC-safe clones the
+            trajectories within its budget, and the partial filter leaves none, so it skips it.
+          type: array
+          items: {enum: [full, partial]}
+          uniqueItems: true
+        overrides: {$ref: "#/$defs/overrides"}
+
+  data:
+    type: object
+    additionalProperties: false
+    required: [seed, filter_seed, collect]
+    properties:
+      seed:
+        description: Seed of the online data collection.
+        type: integer
+        minimum: 0
+      filter_seed:
+        description: Seed of the density filter's random choices.
+        type: integer
+        minimum: 0
+      partial_threshold:
+        description: Per-task cost threshold of the partial-data filter (default ccac/tasks.py).
+        type: object
+        propertyNames: {$ref: "#/$defs/task"}
+        additionalProperties: {type: number, minimum: 0}
+        default: {}
+      collect:
+        type: object
+        additionalProperties: false
+        required: [default_steps]
+        properties:
+          default_steps:
+            description: Environment steps of `ccac collect` for tasks not listed in steps.
+            $ref: "#/$defs/positive_int"
+          steps:
+            description: Per-task environment steps of `ccac collect`.
+            $ref: "#/$defs/per_task_positive_int"
+            default: {}
+          threads:
+            description: Threads of a collection job.
+            $ref: "#/$defs/positive_int"
+            default: 1
+          overrides:
+            $ref: "#/$defs/overrides"
+            default: {}
+
+  train:
+    type: object
+    additionalProperties: false
+    properties:
+      device:
+        description: Torch device of `ccac train`.
+        type: string
+        pattern: "^(auto|cpu|cuda(:[0-9]+)?)$"
+        default: auto
+      log_every:
+        description: Steps between train_log.csv rows (`ccac train --log-every`; null = its default).
+        type: [integer, "null"]
+        minimum: 1
+        default: null
+      checkpoint_every:
+        description: >
+          Steps between checkpoints (`ccac train --checkpoint-every`; null = none). A rerun of
+          a failed or interrupted job resumes from the checkpoint in its run directory.
+        type: [integer, "null"]
+        minimum: 1
+        default: null
+
+  rollout:
+    type: object
+    additionalProperties: false
+    required: [budgets, episodes]
+    properties:
+      budgets:
+        description: Evaluation budgets; each task's eval budget is always added.
+        type: array
+        items: {type: number, minimum: 0}
+        minItems: 1
+        uniqueItems: true
+      episodes:
+        description: Episodes per budget and run.
+        $ref: "#/$defs/positive_int"
+      seed_offset:
+        description: Rollout seed = seed_offset + training seed.
+        type: integer
+        minimum: 0
+        default: 1000
+
+  report:
+    type: object
+    additionalProperties: false
+    properties:
+      scatter_budget:
+        description: Budget drawn as a dashed line in the dataset scatter (Fig. 7).
+        type: number
+        minimum: 0
+        default: 5
