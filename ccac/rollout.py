@@ -26,7 +26,7 @@ from tqdm import tqdm
 from ccac import metrics
 from ccac.algos.base import load_policy, read_run_config
 from ccac.data import dataset
-from ccac.data.dataset import atomic_path
+from ccac.io import atomic_path
 from ccac.envs import EnvPool
 from ccac.tasks import Task, get_task
 

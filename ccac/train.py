@@ -16,8 +16,6 @@ half-written file, and ``policy.pt`` exists only for finished runs. Rerunning a 
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import random
 import time
@@ -31,8 +29,8 @@ from tqdm import tqdm
 from ccac.algos.base import Algorithm, get_algorithm
 from ccac.config import apply_overrides
 from ccac.data import dataset
-from ccac.data.dataset import atomic_path
 from ccac.data.sampling import TransitionSampler
+from ccac.io import atomic_path, write_csv, write_text
 from ccac.tasks import get_task
 
 
@@ -69,22 +67,6 @@ def _set_rng_state(state: dict) -> None:
     random.setstate(state["random"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _write_text(path: Path, text: str) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    columns: list[str] = []
-    for row in rows:  # metrics may appear later in training (e.g. after a warm-up)
-        columns += [key for key in row if key not in columns]
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=columns)
-    writer.writeheader()
-    writer.writerows(rows)
-    _write_text(path, buffer.getvalue())
 
 
 def _save_torch(obj, path: Path) -> None:
@@ -172,8 +154,8 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
             f"{len(train_data)} transitions; config {json.dumps(asdict(config))}")
     else:
         log(f"resumed from {checkpoint_path} at step {start_step}")
-    _write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
-    _write_text(out / "train.log", "\n".join(lines) + "\n")
+    write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
+    write_text(out / "train.log", "\n".join(lines) + "\n")
 
     def save_checkpoint(step: int, elapsed: float) -> None:
         _save_torch({"step": step, "elapsed_s": elapsed, "run": run,
@@ -200,13 +182,13 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
             log(f"step {step}/{steps}  " + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
                 + f"  ({elapsed:.1f} s)")
             bar.set_postfix(means)
-            _write_csv(out / "train_log.csv", rows)
-            _write_text(out / "train.log", "\n".join(lines) + "\n")
+            write_csv(out / "train_log.csv", rows)
+            write_text(out / "train.log", "\n".join(lines) + "\n")
         if checkpoint_every and (step % checkpoint_every == 0 or step == steps):
             save_checkpoint(step, elapsed_before + time.perf_counter() - started)
     bar.close()
 
     _save_torch(agent.state_dict(optimizers=False), out / "policy.pt")
     log(f"wrote {out / 'policy.pt'}")
-    _write_text(out / "train.log", "\n".join(lines) + "\n")
+    write_text(out / "train.log", "\n".join(lines) + "\n")
     return agent

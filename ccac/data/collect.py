@@ -14,7 +14,6 @@ multiplier), and we need the episode stream and our own seeded env pool anyway.
 
 from __future__ import annotations
 
-import csv
 import math
 import random
 import sys
@@ -27,8 +26,10 @@ import torch
 from torch import nn
 
 from ccac.data import dataset as ds
+from ccac.data.filters import grid_cells, grid_filter
 from ccac.config import apply_overrides
 from ccac.envs import EnvPool
+from ccac.io import write_csv
 from ccac.tasks import Task
 
 
@@ -144,13 +145,7 @@ def thin_on_grid(reward_returns, cost_returns, capacity, rng, bins=None) -> np.n
     if n <= capacity:
         return np.arange(n)
     bins = bins or math.ceil(math.sqrt(capacity))
-
-    def cell(values):
-        low, high = float(np.min(values)), float(np.max(values))
-        step = (high - low) / bins or 1.0
-        return np.minimum(((values - low) / step).astype(int), bins - 1)
-
-    cells = cell(np.asarray(reward_returns)) * bins + cell(np.asarray(cost_returns))
+    cells = grid_cells(cost_returns, reward_returns, bins, bins)
     members: dict[int, list[int]] = {}
     for index in rng.permutation(n):
         members.setdefault(int(cells[index]), []).append(int(index))
@@ -202,17 +197,8 @@ class TrajectoryBuffer:
 def final_grid_filter(data: ds.Dataset, max_per_cell: int, rng: np.random.Generator) -> ds.Dataset:
     """DSRL's offline pass: at most ``max_per_cell`` trajectories per cell of a 60 x 50 grid."""
     rewards, costs = data.episode_returns()
-
-    def cell(values, bins):
-        low, high = values.min(), values.max()
-        step = (high - low) / bins or 1.0
-        return np.minimum(((values - low) / step).astype(int), bins - 1)
-
-    cells = cell(costs, 60) * 50 + cell(rewards, 50)
-    keep = np.zeros(len(cells), dtype=bool)
-    for c in np.unique(cells):
-        members = np.flatnonzero(cells == c)
-        keep[rng.permutation(members)[:max_per_cell]] = True
+    keep = grid_filter(costs, rewards, cost_bins=60, reward_bins=50, max_npb=max_per_cell,
+                       min_npb=0, rng=rng)
     return data.select_episodes(keep, {"filter": "collection-grid", "max_per_cell": max_per_cell,
                                        "fraction_kept": float(keep.mean())})
 
@@ -342,7 +328,7 @@ def collect(task: Task, steps: int, seed: int, out: str | Path, config: CollectC
     if config.max_per_cell > 0:
         data = final_grid_filter(data, config.max_per_cell, rng)
     ds.save(data, out)
-    _write_log(log_rows, log_path)
+    write_csv(log_path, log_rows)
     return data
 
 
@@ -404,13 +390,3 @@ def _progress_bar(total: int, enabled: bool, label: str):
 
     return tqdm(total=total, disable=not enabled, desc=f"collect {label}", unit="step",
                 unit_scale=True, dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
-
-
-def _write_log(rows: list[dict], path: Path) -> None:
-    if not rows:
-        return
-    with ds.atomic_path(path, ".csv") as tmp:
-        with open(tmp, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)

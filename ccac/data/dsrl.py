@@ -21,7 +21,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ccac.data.dataset import Dataset, DatasetError, atomic_path, episode_ends, validate
+from ccac.data.dataset import Dataset, DatasetError, episode_ends, validate
+from ccac.io import atomic_path
 from ccac.tasks import dsrl_filename, get_task
 
 VECTOR_KEYS = ("observations", "next_observations", "actions")

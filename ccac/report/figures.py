@@ -14,7 +14,8 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from ccac.data.dataset import Dataset, atomic_path
+from ccac.data.dataset import Dataset
+from ccac.io import atomic_path
 
 FIGURE_FORMATS = {".png": "png", ".pdf": "pdf"}
 MAX_COLUMNS = 4

@@ -27,7 +27,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from ccac.data.dataset import atomic_path
+from ccac.io import atomic_path
 from ccac.tasks import TASKS, get_task
 
 METRICS = ("reward_norm", "cost_norm", "reward_norm_dsrl", "cost_norm_dsrl")
