@@ -25,6 +25,7 @@ DSRL_DATASET_DIR = os.environ.get("DSRL_DATASET_DIR", "~/.dsrl/datasets")
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/data.smk"
+include: "workflow/rules/generator.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/rollout.smk"
 include: "workflow/rules/report.smk"

@@ -110,7 +110,16 @@ def cmd_train(args) -> None:
     train(algo=args.algo, data_path=args.data, out_dir=args.out, steps=args.steps,
           seed=args.seed, budget=args.budget, overrides=args.set, device=args.device,
           progress=not args.quiet, log_every=args.log_every,
-          checkpoint_every=args.checkpoint_every)
+          checkpoint_every=args.checkpoint_every, generator=args.generator)
+
+
+def cmd_train_generator(args) -> None:
+    from ccac.generator import DEFAULT_STEPS, train_generator
+
+    train_generator(data_path=args.data, out=args.out,
+                    steps=DEFAULT_STEPS if args.steps is None else args.steps, seed=args.seed,
+                    overrides=args.set, device=args.device, progress=not args.quiet,
+                    log_every=args.log_every)
 
 
 def cmd_rollout(args) -> None:
@@ -194,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--budget", type=float, default=None,
                    help="cost budget for fixed-threshold methods (default: the task's)")
+    p.add_argument("--generator", default=None, metavar="G.pt",
+                   help="generator file from `ccac train-generator` (CCAC's OOD pairs; needed "
+                   "unless --set ood_source=offline or none)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override an algorithm setting")
@@ -203,6 +215,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="save checkpoint.pt every K steps; rerunning the command resumes from it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_train)
+
+    p = sub.add_parser("train-generator", help="train CCAC's generator (CVAE + OOD classifier) "
+                       "on a dataset")
+    p.add_argument("--data", required=True, help="training dataset (.parquet)")
+    p.add_argument("--out", required=True, help="generator file, e.g. G.pt; the logs go beside "
+                   "it (G.train_log.csv, G.train.log)")
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help="gradient steps (default: 200000, the reference M)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a generator setting (see ccac.generator.GeneratorConfig)")
+    p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
+                   help="write a log row (mean train losses, held-out metrics) every K steps")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=cmd_train_generator)
 
     p = sub.add_parser("rollout", help="evaluate a policy at cost budgets")
     p.add_argument("--policy", required=True, help="run directory written by `ccac train`")

@@ -1,4 +1,5 @@
-"""Networks shared by every algorithm: a ReLU MLP and the two actor heads built on it.
+"""Networks shared by every algorithm: a ReLU MLP, the two actor heads built on it, batched
+critic ensembles and the budget-conditioned Lagrange multiplier.
 
 Budget-conditioned algorithms feed kappa as one extra raw input column (SPEC 5.1), so nothing
 here knows about budgets: callers concatenate ``[obs, kappa]`` themselves.
@@ -6,6 +7,7 @@ here knows about budgets: callers concatenate ``[obs, kappa]`` themselves.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import torch
@@ -45,13 +47,23 @@ class SquashedGaussianActor(nn.Module):
         self.mean = nn.Linear(hidden[-1], act_dim)
         self.log_std = nn.Linear(hidden[-1], act_dim)
 
+    def _mean_log_std(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # The trunk's last layer is linear in mlp(); the ReLU makes it a hidden layer here.
+        h = torch.relu(self.trunk(x))
+        return self.mean(h), self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, x: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """The action alone, reparameterised: for losses without an entropy term, which
+        need not pay for the log-probability."""
+        mean, log_std = self._mean_log_std(x)
+        if deterministic:
+            return torch.tanh(mean)
+        return torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
+
     def forward(self, x: torch.Tensor, deterministic: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """(action, log-probability of the action), reparameterised so gradients flow."""
-        # The trunk's last layer is linear in mlp(); the ReLU makes it a hidden layer here.
-        h = torch.relu(self.trunk(x))
-        mean = self.mean(h)
-        log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        mean, log_std = self._mean_log_std(x)
         std = log_std.exp()
         u = mean if deterministic else mean + std * torch.randn_like(mean)
         log_prob = torch.distributions.Normal(mean, std).log_prob(u).sum(-1)
@@ -59,3 +71,170 @@ class SquashedGaussianActor(nn.Module):
         # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)).
         log_prob = log_prob - (2 * (math.log(2.0) - u - nn.functional.softplus(-2 * u))).sum(-1)
         return torch.tanh(u), log_prob
+
+
+# ------------------------------------------------------------------------------------------------
+# Batched ensembles and the multiplier network (CCAC, SPEC 5.1)
+
+
+def _uniform_like_linear(tensor: torch.Tensor, fan_in: int) -> None:
+    # nn.Linear's default initialisation, so an ensemble member starts like a plain MLP would.
+    bound = 1.0 / math.sqrt(fan_in)
+    nn.init.uniform_(tensor, -bound, bound)
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: (E, B, in) -> (E, B, out).
+
+    A 2-d input (B, in) is shared by every member (the usual case: all critics see the same
+    pairs); it is broadcast without a copy.
+    """
+
+    def __init__(self, members: int, in_dim: int, out_dim: int):
+        super().__init__()
+        self.members, self.in_dim, self.out_dim = members, in_dim, out_dim
+        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_dim))
+        _uniform_like_linear(self.weight, in_dim)
+        _uniform_like_linear(self.bias, in_dim)
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        weight, bias = self.weight, self.bias
+        if detach_params:
+            weight, bias = weight.detach(), bias.detach()
+        if x.dim() == 2:
+            x = x.expand(self.members, *x.shape)
+        return torch.baddbmm(bias, x, weight)
+
+    def extra_repr(self) -> str:
+        return f"members={self.members}, in_dim={self.in_dim}, out_dim={self.out_dim}"
+
+
+class EnsembleMLP(nn.Module):
+    """E ReLU MLPs of the same shape evaluated together: (B, in) or (E, B, in) -> (E, B, out).
+
+    One batched matmul per layer instead of one matmul per member and layer: at CCAC's sizes
+    (4 members, 256 units, batch 512) the per-op overhead of a member-by-member loop is a
+    visible share of an update (benchmarks/update_speed.py measures both).
+    """
+
+    def __init__(self, members: int, in_dim: int, out_dim: int,
+                 hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        widths = (in_dim, *hidden, out_dim)
+        self.members = members
+        self.layers = nn.ModuleList(EnsembleLinear(members, a, b)
+                                    for a, b in itertools.pairwise(widths))
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        """``detach_params``: gradients reach the input but not the weights (an actor loss
+        differentiates through a critic it does not train; this skips the weight gradients)."""
+        for layer in self.layers[:-1]:
+            # In place: baddbmm's backward needs its inputs, not its output, and these
+            # activations are the largest tensors of an update (allocating them anew is slower).
+            x = layer(x, detach_params).relu_()
+        return self.layers[-1](x, detach_params)
+
+    def member(self, index: int) -> nn.Sequential:
+        """A standalone copy of one member as a plain ``mlp`` (for checks and comparisons)."""
+        linears = []
+        for layer in self.layers:
+            linear = nn.Linear(layer.in_dim, layer.out_dim)
+            with torch.no_grad():
+                linear.weight.copy_(layer.weight[index].T)
+                linear.bias.copy_(layer.bias[index, 0])
+            linears.append(linear)
+        modules: list[nn.Module] = []
+        for linear in linears[:-1]:
+            modules += [linear, nn.ReLU()]
+        return nn.Sequential(*modules, linears[-1]).to(self.layers[0].weight.device)
+
+
+class EnsembleCritic(nn.Module):
+    """Q^1..Q^E(x) >= 0 with x = [s, kappa, a]: an ensemble MLP with a softplus output, (E, B)."""
+
+    def __init__(self, in_dim: int, members: int = 4, hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        self.members = members
+        self.net = EnsembleMLP(members, in_dim, 1, hidden)
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        return nn.functional.softplus(self.net(x, detach_params).squeeze(-1))
+
+
+class LoopEnsembleCritic(nn.Module):
+    """The same function as :class:`EnsembleCritic`, evaluated one member at a time.
+
+    The straightforward implementation, kept as the reference the batched one is checked and
+    timed against; same interface, ``(B, in) -> (E, B)``.
+    """
+
+    def __init__(self, in_dim: int, members: int = 4, hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        self.members = members
+        self.nets = nn.ModuleList(mlp(in_dim, 1, hidden) for _ in range(members))
+
+    @classmethod
+    def from_ensemble(cls, critic: EnsembleCritic) -> LoopEnsembleCritic:
+        loop = cls.__new__(cls)
+        nn.Module.__init__(loop)
+        loop.members = critic.members
+        loop.nets = nn.ModuleList(critic.net.member(i) for i in range(critic.members))
+        return loop
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        outputs = []
+        for net in self.nets:
+            h = x
+            for module in net:
+                if isinstance(module, nn.Linear):
+                    weight, bias = module.weight, module.bias
+                    if detach_params:
+                        weight, bias = weight.detach(), bias.detach()
+                    h = nn.functional.linear(h, weight, bias)
+                else:
+                    h = module(h)
+            outputs.append(h.squeeze(-1))
+        return nn.functional.softplus(torch.stack(outputs))
+
+
+LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX = -20.0, 5.0
+
+
+def clamp_straight_through(x: torch.Tensor, low: float, high: float) -> torch.Tensor:
+    """The clamped value with the gradient of the identity.
+
+    The reference code clamps the multiplier's log in place on ``.data``, which is this: a
+    saturated multiplier still receives its loss's gradient, so once the constraint holds it can
+    come down again (a plain clamp would leave it stuck at exp(5), pulled back only by the
+    L2 term)."""
+    return x + (x.clamp(low, high) - x).detach()
+
+
+
+class MultiplierNet(nn.Module):
+    """lambda(kappa) = exp(clamp(MLP(kappa), -20, 5)) > 0: a Lagrange multiplier per budget
+    (the clamp passes gradients straight through, see :func:`clamp_straight_through`)."""
+
+    def __init__(self, hidden: tuple[int, ...] = (512, 512)):
+        super().__init__()
+        self.net = mlp(1, 1, hidden)
+
+    def forward(self, kappa: torch.Tensor) -> torch.Tensor:
+        """``kappa (B,)`` -> ``lambda (B,)``."""
+        log_lambda = self.net(kappa.unsqueeze(-1)).squeeze(-1)
+        return clamp_straight_through(log_lambda, LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX).exp()
+
+
+class ScalarMultiplier(nn.Module):
+    """One lambda for every budget (the paper's scalar lambda_c); same interface as
+    :class:`MultiplierNet`. Starts at lambda = 1, like a freshly initialised network roughly."""
+
+    def __init__(self):
+        super().__init__()
+        self.log_lambda = nn.Parameter(torch.zeros(()))
+
+    def forward(self, kappa: torch.Tensor) -> torch.Tensor:
+        log_lambda = clamp_straight_through(self.log_lambda, LOG_MULTIPLIER_MIN,
+                                            LOG_MULTIPLIER_MAX)
+        return log_lambda.exp().expand(kappa.shape)

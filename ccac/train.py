@@ -75,17 +75,20 @@ def _save_torch(obj, path: Path) -> None:
 
 
 # Fields of config.json that must match for a checkpoint to be resumed.
-RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved")
+RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved",
+               "generator_resolved")
 
 
 def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
           budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
           device: str = "auto", progress: bool = True, log_every: int = 1000,
-          checkpoint_every: int | None = None) -> Algorithm:
+          checkpoint_every: int | None = None, generator: str | None = None) -> Algorithm:
     """Train ``algo`` on the dataset at ``data_path`` into ``out_dir``; returns the algorithm.
 
     ``steps`` defaults to the algorithm's ``default_steps``, ``budget`` to the task's
     evaluation budget; ``overrides`` are ``key=value`` settings of the algorithm's config.
+    ``generator`` is a generator file (``ccac train-generator``) for algorithms that use one
+    (CCAC); it is recorded in config.json, and a trained policy acts without it.
     """
     cls = get_algorithm(algo)
     config = apply_overrides(cls.Config(), list(overrides))
@@ -101,6 +104,10 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
 
     seed_everything(seed)
     agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
+    if generator is not None:
+        if not hasattr(agent, "attach_generator"):
+            raise ValueError(f"{cls.name} does not use a generator; drop --generator")
+        agent.attach_generator(generator, data)
     train_data = agent.prepare_data(data, source=str(data_path))
     sampler = TransitionSampler(train_data, torch_device, seed)
 
@@ -109,6 +116,8 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
         "obs_dim": data.obs_dim, "act_dim": data.act_dim, "budget": budget,
         "budget_adaptive": cls.budget_adaptive, "seed": seed, "steps": steps,
         "data": str(data_path), "data_resolved": str(Path(data_path).resolve()),
+        "generator": None if generator is None else str(generator),
+        "generator_resolved": None if generator is None else str(Path(generator).resolve()),
         "device": str(torch_device), "torch": torch.__version__,
         "dataset": {"episodes": data.n_episodes, "transitions": len(data),
                     "train_episodes": train_data.n_episodes,

@@ -25,6 +25,10 @@ data:
     threads: 1
     overrides: {}
 
+generator:                  # CCAC's CVAE + OOD classifier, one per task, dataset and seed
+  steps: 20000
+  overrides: {}
+
 train:
   device: auto
   log_every: null            # null = the CLI default

@@ -26,6 +26,10 @@ data:
     threads: 1
     overrides: {}
 
+generator:                  # CCAC's CVAE + OOD classifier, one per task, dataset and seed
+  steps: 50
+  overrides: {}
+
 train:
   device: cpu
   log_every: 50

@@ -36,6 +36,7 @@ from ccac.data.sampling import Batch
 # algorithm (and so algorithm modules can import this one without a cycle).
 ALGORITHMS: dict[str, str] = {
     "bc_safe": "ccac.algos.bc_safe:BCSafe",
+    "ccac": "ccac.algos.ccac:CCAC",
 }
 
 

@@ -151,6 +151,22 @@ def training_data(wildcards):
     return dataset_path(wildcards.task, wildcards.filter, wildcards.fraction)
 
 
+def generator_input(wildcards):
+    """CCAC's frozen generator for this run, unless its OOD pairs come from elsewhere (SPEC 5.7)."""
+    method = config["methods"][wildcards.method]
+    ood_source = str((method.get("overrides") or {}).get("ood_source", "cvae"))
+    if method["algo"] != "ccac" or ood_source in ("offline", "none"):
+        return []
+    return [
+        f"results/generators/{wildcards.task}/{wildcards.filter}-p{wildcards.fraction}/"
+        f"seed{wildcards.seed}.pt"
+    ]
+
+
+def generator_option(wildcards):
+    return " ".join(f"--generator {shlex.quote(path)}" for path in generator_input(wildcards))
+
+
 def reference_data(wildcards):
     """The paper's normalisation always takes its reward range from the task's unfiltered data,
     so scores compare across data fractions and exist under the partial filter (SPEC 4)."""

@@ -5,6 +5,7 @@ rule train:
     """Train the method's algorithm on the (filtered) dataset with `ccac train`."""
     input:
         data=training_data,
+        generator=generator_input,
     output:
         policy="results/runs/{task}/{method}/{filter}-p{fraction}/seed{seed}/policy.pt",
         config="results/runs/{task}/{method}/{filter}-p{fraction}/seed{seed}/config.json",
@@ -18,6 +19,7 @@ rule train:
         budget=lambda wildcards: method_setting(wildcards, "budget", eval_budget(wildcards.task)),
         overrides=lambda wildcards: set_options(method_setting(wildcards, "overrides")),
         options=train_options(),
+        generator=generator_option,
     threads: 1
     conda:
         "../envs/ccac.yaml"
@@ -25,4 +27,4 @@ rule train:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac train --algo {params.algo} --data {input.data:q} --out {params.run_dir:q} "
         "--steps {params.steps} --seed {wildcards.seed} --budget {params.budget} "
-        "{params.options} {params.overrides} --quiet > {log:q} 2>&1"
+        "{params.generator} {params.options} {params.overrides} --quiet > {log:q} 2>&1"

@@ -5,7 +5,7 @@ description: >
   every stage. Documented in config/README.md. Unknown keys are rejected so a typo fails early.
 type: object
 additionalProperties: false
-required: [tasks, seeds, fractions, filters, methods, data, train, rollout, report]
+required: [tasks, seeds, fractions, filters, methods, data, generator, train, rollout, report]
 
 $defs:
   task:
@@ -120,6 +120,17 @@ properties:
           overrides:
             $ref: "#/$defs/overrides"
             default: {}
+
+  generator:
+    description: CCAC's generator stage (`ccac train-generator`), run for every CCAC method.
+    type: object
+    additionalProperties: false
+    required: [steps]
+    properties:
+      steps:
+        description: Generator pre-training steps M (reference 200000).
+        $ref: "#/$defs/positive_int"
+      overrides: {$ref: "#/$defs/overrides"}
 
   train:
     type: object

@@ -1,0 +1,181 @@
+"""Milliseconds per CCAC update at the reference sizes: batched critic ensembles vs a loop.
+
+Reference sizes: BallRun (obs 7, act 2), batch 512, 4 + 4 critics of 256 x 256, actor 256 x 256,
+multipliers 512 x 512, and a generator of the reference sizes (CVAE 512 x 512 with a 64-d latent,
+classifier 512 x 512; a freshly initialised one unless --generator names a trained G.pt). An
+untrained classifier flags an arbitrary share of pairs, and on a CPU the flagged pairs are the
+extra rows of the cost critic, so the fresh generator's classifier is still evaluated but its
+verdict replaced by a random one with --flag-share (default 0.5).
+
+    chosen   ccac.algos.ccac.CCAC as it trains
+    naive    the same update with each critic ensemble evaluated one member at a time
+             (ccac.nets.LoopEnsembleCritic): the ratio is what batching the ensemble buys
+    plain    naive, and also no gathering of flagged OOD rows, no once-per-budget multiplier
+             evaluation and torch's default (unfused) Adam: the straightforward implementation
+
+For each, with 1 and 2 CPU threads: wall ms per update (median of --repeats blocks of --steps
+updates), CPU ms per update (process time, all threads together; with 1 thread on a busy
+machine it is the steadier figure), the matmul FLOPs of one update (forward and backward,
+counted by torch.utils.flop_counter.FlopCounterMode) and the GFLOP/s achieved (FLOPs / wall
+time). On a machine with CUDA the same is timed on the GPU, naming the card.
+The issue's target: chosen <= 40 ms with 2 threads (the public reference code takes ~128 ms).
+
+Usage: python benchmarks/update_speed.py [--steps 20] [--repeats 5] [--threads 1,2]
+       [--ood-source cvae] [--generator G.pt] [--batch 512]    (~1 min on 2 cores)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from ccac.algos.ccac import CCAC, CCACConfig
+from ccac.data.sampling import Batch
+from ccac.generator import Generator, load_generator
+from ccac.nets import LoopEnsembleCritic
+
+OBS_DIM, ACT_DIM = 7, 2  # BallRun
+
+
+class FixedShareGenerator(Generator):
+    """The reference-size generator, flagging a fixed share of its pairs at random."""
+
+    share = 0.5
+
+    def is_ood(self, s, a, kappa_bar):
+        self.ood_probability(s, a, kappa_bar)  # its cost stays in the update
+        return torch.rand(s.shape[0], device=s.device) < self.share
+
+
+class NaiveCCAC(CCAC):
+    """CCAC with member-by-member critics; everything else identical."""
+
+    def _make_critic(self, in_dim, members, hidden):
+        return LoopEnsembleCritic(in_dim, members, hidden).to(self.device)
+
+
+class PlainCCAC(NaiveCCAC):
+    """Also without the other implementation choices of ccac.algos.ccac: every OOD candidate and
+    every batch row through critic and multipliers (the GPU path), and torch's default Adam."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.gather_ood = self.dedupe_kappa = False
+        for name, optimizer in self.optimizers.items():
+            group = optimizer.param_groups[0]
+            self.optimizers[name] = torch.optim.Adam(group["params"], lr=group["lr"])
+
+
+def synthetic_batches(count: int, batch_size: int, device: torch.device, seed: int = 0
+                      ) -> list[Batch]:
+    """Batches shaped like BallRun's: integer cost-to-go labels 0..60, 0/1 costs."""
+    g = torch.Generator().manual_seed(seed)
+    batches = []
+    for _ in range(count):
+        kappa = torch.randint(0, 61, (batch_size,), generator=g).float()
+        cost = (torch.rand(batch_size, generator=g) < 0.1).float()
+        fields = {"obs": torch.randn(batch_size, OBS_DIM, generator=g),
+                  "act": torch.rand(batch_size, ACT_DIM, generator=g) * 2 - 1,
+                  "reward": torch.rand(batch_size, generator=g), "cost": cost,
+                  "next_obs": torch.randn(batch_size, OBS_DIM, generator=g),
+                  "done": (torch.rand(batch_size, generator=g) < 0.005).float(),
+                  "kappa": kappa, "next_kappa": (kappa - cost).clamp(min=0)}
+        batches.append(Batch(**{k: v.to(device) for k, v in fields.items()}))
+    return batches
+
+
+def build(cls, config: CCACConfig, device: torch.device, generator_path: str | None,
+          share: float = 0.5):
+    torch.manual_seed(0)
+    algo = cls(config, OBS_DIM, ACT_DIM, budget=5.0, device=device)
+    if config.uses_generator:
+        if generator_path:
+            generator = load_generator(generator_path, device)
+        else:
+            generator = FixedShareGenerator(OBS_DIM, ACT_DIM, -3 * torch.ones(OBS_DIM),
+                                            3 * torch.ones(OBS_DIM))
+            generator.share = share
+        algo.attach_generator(generator)
+    return algo
+
+
+def count_flops(algo, batch: Batch) -> int:
+    with FlopCounterMode(display=False) as counter:
+        algo.update(batch)
+    return counter.get_total_flops()
+
+
+def time_updates(algo, batches: list[Batch], steps: int, repeats: int, device: torch.device
+                 ) -> tuple[float, float]:
+    """(median wall ms, median CPU ms) per update over ``repeats`` blocks of ``steps``."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    for i in range(5):  # warm-up: allocator, Adam state, kernel selection
+        algo.update(batches[i % len(batches)])
+    sync()
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        for i in range(steps):
+            algo.update(batches[i % len(batches)])
+        sync()
+        walls.append((time.perf_counter() - wall) / steps * 1e3)
+        cpus.append((time.process_time() - cpu) / steps * 1e3)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def report(device: torch.device, label: str, variants: dict, config: CCACConfig, args,
+           results: dict, steps: int) -> None:
+    batches = synthetic_batches(8, args.batch, device)
+    for name, cls in variants.items():
+        flops = count_flops(build(cls, config, device, args.generator, args.flag_share),
+                            batches[0])
+        wall, cpu_ms = time_updates(build(cls, config, device, args.generator, args.flag_share),
+                                    batches, steps, args.repeats, device)
+        results[(label, name)] = wall
+        cpu_text = f"{cpu_ms:>9.1f}" if device.type == "cpu" else f"{'':>9}"
+        print(f"{label:<24}{name:<9}{wall:>9.2f}{cpu_text}{flops / 1e9:>9.2f}"
+              f"{flops / wall / 1e6:>9.1f}")
+    chosen = results[(label, "chosen")]
+    print(f"{'':<24}" + ", ".join(f"{name} / chosen = {results[(label, name)] / chosen:.2f}"
+                                  for name in variants if name != "chosen"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=20, help="updates per timed block")
+    parser.add_argument("--repeats", type=int, default=5, help="timed blocks (median reported)")
+    parser.add_argument("--threads", default="1,2", help="CPU thread counts to time")
+    parser.add_argument("--batch", type=int, default=512)
+    parser.add_argument("--ood-source", default="cvae", choices=["cvae", "offline", "both",
+                                                                  "none"])
+    parser.add_argument("--generator", default=None, help="a trained G.pt (default: fresh one)")
+    parser.add_argument("--flag-share", type=float, default=0.5,
+                        help="share of generated pairs the fresh generator flags")
+    parser.add_argument("--no-cuda", action="store_true", help="skip the GPU even if present")
+    args = parser.parse_args()
+
+    config = CCACConfig(batch_size=args.batch, ood_source=args.ood_source)
+    print(f"CCAC update, obs {OBS_DIM} act {ACT_DIM}, batch {args.batch}, "
+          f"ood_source={args.ood_source}, flagged share "
+          f"{'from the G.pt' if args.generator else args.flag_share}, "
+          f"torch {torch.__version__}, {os.cpu_count()} CPUs visible")
+    print(f"{'device':<24}{'variant':<9}{'wall ms':>9}{'CPU ms':>9}{'GFLOP':>9}{'GFLOP/s':>9}")
+    variants = {"chosen": CCAC, "naive": NaiveCCAC, "plain": PlainCCAC}
+    results: dict = {}
+    for threads in [int(t) for t in args.threads.split(",")]:
+        torch.set_num_threads(threads)
+        report(torch.device("cpu"), f"CPU, {threads} thread(s)", variants, config, args, results,
+               args.steps)
+    if torch.cuda.is_available() and not args.no_cuda:
+        gpu = torch.device("cuda")
+        report(gpu, torch.cuda.get_device_name(gpu)[:23], variants, config, args, results,
+               args.steps * 5)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,489 @@
+"""CCAC: Constraint-Conditioned Actor-Critic (ICLR 2025; SPEC 5).
+
+One policy pi(a | s, kappa) for every cost budget kappa. Both critics and the actor take kappa as
+an input; the cost critic is pushed *up* on state-action pairs that are out of distribution for
+the budget (pairs of trajectories that spent more than kappa), so the actor, which keeps
+Q_c(s, a, kappa) <= kappa, steers away from them. Where those OOD pairs come from is the
+``ood_source`` option: decoded by a pre-trained CVAE and flagged by its classifier (the paper;
+``ccac train-generator`` makes the file), taken from the batch itself, both, or neither.
+
+Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
+then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
+reward critic, cost critic (+ lambda_c), actor (+ lambda_a), Polyak averaging.
+
+Implementation choices that do not change the maths (why each is safe):
+
+* Q_r, Q_c and lambda_c share one backward pass: their losses involve disjoint parameters and
+  every cross term is detached, so the gradients equal those of three separate passes.
+  The same holds for the actor and lambda_a.
+* One actor sample a' ~ pi(s', kappa') feeds both Bellman targets (the reference code draws
+  one per critic; both draws have the same distribution, so the expected losses are equal).
+* The dataset pairs and the OOD pairs go through the cost critic in one forward pass.
+* The actor loss differentiates through critics whose weights it must not train; their
+  parameters enter detached, which skips the weight gradients instead of computing and
+  discarding them.
+* On a CPU the flagged OOD pairs are gathered (fewer rows through critic and multiplier), and
+  the multiplier networks run once per distinct budget of the batch; on a GPU all candidates go
+  through with a 0/1 mask and every row through the multipliers, because a data-dependent
+  number of rows would synchronise the device every step. Both give the same losses.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.data.dataset import Dataset
+from ccac.data.sampling import Batch
+from ccac.generator import GeneratorTrainer, check_matches, load_generator
+from ccac.nets import (
+    EnsembleCritic,
+    MultiplierNet,
+    ScalarMultiplier,
+    SquashedGaussianActor,
+    mlp,
+)
+
+OOD_SOURCES = ("cvae", "offline", "both", "none")
+REWARD_CRITICS = ("bellman", "iql")
+GENERATOR_MODES = ("frozen", "finetune")
+LAMBDA_C_KINDS = ("network", "scalar")
+
+
+@dataclass(frozen=True)
+class CCACConfig(AlgoConfig):
+    """Defaults are the reference values (SPEC 5.1-5.3) and the paper-vs-code defaults of 5.6."""
+
+    gamma: float = 0.99  # discount of both critics
+    tau: float = 0.005  # Polyak rate of the target critics
+    reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
+    cost_scale: float = 1.0  # costs likewise; kappa labels stay in raw cost units
+    actor_lr: float = 1e-4  # Adam learning rate of the actor
+    critic_lr: float = 1e-3  # Adam learning rate of Q_r, Q_c (and V with reward_critic=iql)
+    multiplier_lr: float = 1e-4  # Adam learning rate of lambda_c and lambda_a (one Adam each)
+    multiplier_l2: float = 0.01  # coefficient of sum ||theta||^2 added to each multiplier loss
+    hidden_dim: int = 256  # width of the hidden layers of actor, critics and V
+    hidden_layers: int = 2  # their number of hidden layers
+    reward_critics: int = 4  # members of the Q_r ensemble (min over members is used)
+    cost_critics: int = 4  # members of the Q_c ensemble
+    multiplier_hidden_dim: int = 512  # width of the hidden layers of the multiplier networks
+    multiplier_hidden_layers: int = 2
+    ood_source: str = "cvae"  # OOD pairs for Q_c: cvae | offline | both | none (SPEC 5.7)
+    epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: "kappa" or a number
+    lambda_c: str = "network"  # the OOD multiplier: "network" of kappa, or one "scalar"
+    reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
+    iql_tau: float = 0.7  # expectile of the IQL value regression
+    generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name, allowed in (("ood_source", OOD_SOURCES), ("reward_critic", REWARD_CRITICS),
+                              ("generator_mode", GENERATOR_MODES),
+                              ("lambda_c", LAMBDA_C_KINDS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
+                                 f"got {getattr(self, name)!r}")
+        if self.epsilon != "kappa":
+            try:
+                value = float(self.epsilon)
+            except ValueError:
+                raise ValueError(f"epsilon must be 'kappa' or a number, got "
+                                 f"{self.epsilon!r}") from None
+            if not math.isfinite(value):
+                raise ValueError(f"epsilon must be finite, got {self.epsilon!r}")
+        for name in ("hidden_dim", "hidden_layers", "reward_critics", "cost_critics",
+                     "multiplier_hidden_dim", "multiplier_hidden_layers"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0:
+            raise ValueError("tau must be in (0, 1] and gamma in [0, 1]")
+        if not 0.0 < self.iql_tau < 1.0:
+            raise ValueError(f"iql_tau must be in (0, 1), got {self.iql_tau}")
+
+    @property
+    def constant_epsilon(self) -> float | None:
+        """The constant threshold, or None for epsilon = kappa per sample."""
+        return None if self.epsilon == "kappa" else float(self.epsilon)
+
+    @property
+    def uses_generator(self) -> bool:
+        return self.ood_source in ("cvae", "both")
+
+
+# ---------------------------------------------------------------------------------------------
+# Losses: pure functions of tensors. Ensemble outputs are (E, B); aggregated values are (B,).
+
+
+def td_target(signal: torch.Tensor, done: torch.Tensor, next_value: torch.Tensor,
+              gamma: float) -> torch.Tensor:
+    """signal + gamma (1 - done) next_value: no bootstrapping past the end of an episode."""
+    return signal + gamma * (1.0 - done) * next_value
+
+
+def ensemble_mse(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Sum over members of each member's MSE to the shared target (Eq. 7's critic loss)."""
+    return (q - target).pow(2).mean(dim=1).sum()
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean over the rows where ``mask`` is true (all rows if None); exactly 0 over no rows.
+
+    The exact zero is what makes the OOD term vanish when nothing is flagged, without a branch
+    on a device value."""
+    if mask is None:
+        return values.sum() / max(values.numel(), 1)
+    return torch.where(mask, values, 0.0).sum() / mask.sum().clamp(min=1)
+
+
+def l2_penalty(params: list[torch.Tensor], coef: float) -> torch.Tensor:
+    return coef * sum(p.pow(2).sum() for p in params)
+
+
+def reward_critic_loss(q_reward: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Eq. 7 (no conservatism term); ``target`` is y_r from ``td_target``."""
+    return ensemble_mse(q_reward, target)
+
+
+def cost_critic_loss(q_cost: torch.Tensor, target: torch.Tensor, q_ood: torch.Tensor | None,
+                     lambda_ood: torch.Tensor | None, epsilon: torch.Tensor | float,
+                     mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 5-6: Bellman error - mean_OOD[lambda_c(kappa) (min_j Q_c(s~, a~, kappa) - epsilon)].
+
+    ``q_ood`` is the min over members on the OOD pairs (None: no OOD term), ``lambda_ood`` the
+    multiplier at their budgets (detached here: the critic does not train it), ``mask`` which of
+    the rows are flagged (None: all). Minimising raises Q_c on OOD pairs while lambda_c > 0."""
+    bellman = ensemble_mse(q_cost, target)
+    if q_ood is None:
+        return bellman
+    return bellman - masked_mean(lambda_ood.detach() * (q_ood - epsilon), mask)
+
+
+def cost_multiplier_loss(lambda_ood: torch.Tensor, q_ood: torch.Tensor,
+                         epsilon: torch.Tensor | float, mask: torch.Tensor | None,
+                         params: list[torch.Tensor], l2: float) -> torch.Tensor:
+    """mean_OOD[lambda_c(kappa) (Q_c.detached - epsilon)] + L2: lambda_c grows while OOD pairs
+    have Q_c below epsilon (the constraint Q_c >= epsilon is violated) and shrinks otherwise.
+
+    ``q_ood`` is the same min over members as in the critic loss (the reference code's
+    ``predict`` returns that min for both uses). With no pair flagged only the L2 term is left;
+    it is still stepped (the reference skips the multiplier's step then: deciding that would
+    need the flag count on the host, a device sync per step)."""
+    return masked_mean(lambda_ood * (q_ood.detach() - epsilon), mask) + l2_penalty(params, l2)
+
+
+def actor_loss(q_reward_pi: torch.Tensor, q_cost_pi: torch.Tensor, lambda_a: torch.Tensor,
+               kappa: torch.Tensor) -> torch.Tensor:
+    """Eq. 8: mean[-min_j Q_r + lambda_a(kappa).detached (min_j Q_c - kappa)] at a~ ~ pi(s, kappa).
+    No entropy and no behaviour-cloning term."""
+    return (-q_reward_pi + lambda_a.detach() * (q_cost_pi - kappa)).mean()
+
+
+def actor_multiplier_loss(lambda_a: torch.Tensor, q_cost_pi: torch.Tensor, kappa: torch.Tensor,
+                          params: list[torch.Tensor], l2: float) -> torch.Tensor:
+    """Eq. 9: mean[-lambda_a(kappa) (Q_c.detached - kappa)] + L2: lambda_a grows while the
+    actor's Q_c exceeds its budget and shrinks otherwise. ``q_cost_pi`` is the actor loss's
+    min over members at a~ ~ pi(s, kappa), before the actor's step."""
+    return (-lambda_a * (q_cost_pi.detach() - kappa)).mean() + l2_penalty(params, l2)
+
+
+def expectile_loss(diff: torch.Tensor, tau: float) -> torch.Tensor:
+    """IQL's value loss on diff = Q - V: mean |tau - 1(diff < 0)| diff^2. With tau > 0.5, V
+    tracks an upper expectile of Q over the dataset's actions."""
+    weight = torch.where(diff < 0, 1.0 - tau, tau)
+    return (weight * diff.pow(2)).mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# OOD pairs for the cost critic
+
+
+@dataclass
+class OODPairs:
+    """Candidate pairs, each with the budget it may be OOD for: cost-critic input rows
+    ``[s~, kappa, a~]`` (N, in), those budgets ``kappa`` (N,), and ``flagged`` (N,) bool: the
+    pairs the constraint Q_c(s~, a~, kappa) >= epsilon applies to."""
+
+    inputs: torch.Tensor
+    kappa: torch.Tensor
+    flagged: torch.Tensor
+
+
+def offline_ood_pairs(batch: Batch, rng: torch.Generator | None) -> OODPairs:
+    """Pair each element i with a random batch element j; j's own (s, a) is OOD for budget
+    kappa_i when kappa_j > kappa_i (it comes from a trajectory that went on to spend more).
+
+    One partner per element keeps this O(B) instead of comparing all B^2 pairs; over steps
+    every element still meets every kind of partner."""
+    partner = torch.randint(len(batch), (len(batch),), generator=rng, device=batch.kappa.device)
+    inputs = torch.cat([batch.obs[partner], batch.kappa[:, None], batch.act[partner]], dim=1)
+    return OODPairs(inputs, batch.kappa, batch.kappa[partner] > batch.kappa)
+
+
+def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None) -> OODPairs:
+    """One decoded pair per element, for that element's budget; flagged by the classifier
+    (h(s~, a~ | kappa) > threshold)."""
+    s, a = generator.sample(batch.kappa, rng)
+    flagged = generator.is_ood(s, a, batch.kappa)
+    return OODPairs(torch.cat([s, batch.kappa[:, None], a], dim=1), batch.kappa, flagged)
+
+
+def concat_pairs(parts: list[OODPairs]) -> OODPairs:
+    if len(parts) == 1:
+        return parts[0]
+    return OODPairs(*(torch.cat([getattr(p, name) for p in parts])
+                      for name in ("inputs", "kappa", "flagged")))
+
+
+# ---------------------------------------------------------------------------------------------
+# The algorithm
+
+
+class MissingGeneratorError(ValueError):
+    """The configured OOD source needs a generator file and none was given."""
+
+
+def _adam(params, lr: float) -> torch.optim.Optimizer:
+    # The fused kernel is the same algorithm in one pass over each tensor: about 3x faster
+    # than the default per-tensor loop on a CPU (torch >= 2.4; older versions lack it).
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr)
+
+
+class CCAC(Algorithm):
+    name = "ccac"
+    Config = CCACConfig
+    default_steps = 200_000
+    budget_adaptive = True
+
+    def __init__(self, config: CCACConfig, obs_dim: int, act_dim: int, budget: float,
+                 device="cpu"):
+        super().__init__(config, obs_dim, act_dim, budget, device)
+        c = config
+        hidden = (c.hidden_dim,) * c.hidden_layers
+        critic_in = obs_dim + 1 + act_dim  # [s, kappa, a]
+        self.actor = SquashedGaussianActor(obs_dim + 1, act_dim, hidden).to(self.device)
+        self.reward_critic = self._make_critic(critic_in, c.reward_critics, hidden)
+        self.cost_critic = self._make_critic(critic_in, c.cost_critics, hidden)
+        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
+        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
+        multiplier_hidden = (c.multiplier_hidden_dim,) * c.multiplier_hidden_layers
+        self.lambda_c = (MultiplierNet(multiplier_hidden) if c.lambda_c == "network"
+                         else ScalarMultiplier()).to(self.device)
+        self.lambda_a = MultiplierNet(multiplier_hidden).to(self.device)
+
+        self.nets = {"actor": self.actor, "reward_critic": self.reward_critic,
+                     "cost_critic": self.cost_critic,
+                     "reward_critic_target": self.reward_critic_target,
+                     "cost_critic_target": self.cost_critic_target,
+                     "lambda_c": self.lambda_c, "lambda_a": self.lambda_a}
+        self.optimizers = {"actor": _adam(self.actor.parameters(), c.actor_lr),
+                           "reward_critic": _adam(self.reward_critic.parameters(), c.critic_lr),
+                           "cost_critic": _adam(self.cost_critic.parameters(), c.critic_lr),
+                           "lambda_c": _adam(self.lambda_c.parameters(), c.multiplier_lr),
+                           "lambda_a": _adam(self.lambda_a.parameters(), c.multiplier_lr)}
+        self.value = None
+        if c.reward_critic == "iql":
+            # V(s, kappa) >= 0 like the critics it summarises; (B, obs + 1) -> (B,).
+            self.value = nn.Sequential(mlp(obs_dim + 1, 1, hidden), nn.Softplus(),
+                                       nn.Flatten(0)).to(self.device)
+            self.nets["value"] = self.value
+            self.optimizers["value"] = _adam(self.value.parameters(), c.critic_lr)
+
+        self._lambda_c_params = list(self.lambda_c.parameters())
+        self._lambda_a_params = list(self.lambda_a.parameters())
+        targets = [self.reward_critic_target, self.cost_critic_target]
+        onlines = [self.reward_critic, self.cost_critic]
+        self._polyak_pairs = ([p for net in targets for p in net.parameters()],
+                              [p for net in onlines for p in net.parameters()])
+        # The generator's noise and the offline partners come from a stream of our own, seeded
+        # from torch's global one (which the training loop seeds) and checkpointed with us.
+        self.rng = torch.Generator(device=self.device)
+        self.rng.manual_seed(int(torch.randint(2**62, ())))
+        self.generator = None
+        self.generator_trainer = None
+        # See the module docstring: data-dependent shapes are free on a CPU, a sync on a GPU.
+        self.gather_ood = self.device.type == "cpu"
+        self.dedupe_kappa = self.device.type == "cpu"
+
+    def _make_critic(self, in_dim: int, members: int, hidden: tuple[int, ...]) -> nn.Module:
+        return EnsembleCritic(in_dim, members, hidden).to(self.device)
+
+    # -- the generator ---------------------------------------------------------------------------
+    def attach_generator(self, generator, data: Dataset | None = None) -> None:
+        """Use a generator (a ``ccac.generator.Generator`` or the path of a G.pt) for the OOD
+        pairs. Only training needs one: a loaded policy acts without it. With ``data``, the
+        generator is checked to fit its task and dimensions. Sources without generated pairs
+        (offline, none) ignore it, so one command line can serve every ablation."""
+        if not self.config.uses_generator:
+            return
+        finetune = self.config.generator_mode == "finetune"
+        if isinstance(generator, (str, bytes)) or hasattr(generator, "__fspath__"):
+            generator = load_generator(generator, self.device, trainable=finetune, data=data)
+        else:
+            if data is not None:
+                check_matches(generator, data)
+            generator = generator.to(self.device)
+            generator = generator.requires_grad_(True).train() if finetune else generator.freeze()
+        if (generator.obs_dim, generator.act_dim) != (self.obs_dim, self.act_dim):
+            raise ValueError(f"generator is for obs/act dims ({generator.obs_dim}, "
+                             f"{generator.act_dim}), the policy for ({self.obs_dim}, "
+                             f"{self.act_dim})")
+        self.generator = generator
+        if finetune:
+            # Registered so checkpoints carry the fine-tuned weights and their optimiser state.
+            self.generator_trainer = GeneratorTrainer(generator)
+            self.nets["generator"] = generator
+            for name, optimizer in self.generator_trainer.optimizers.items():
+                self.optimizers[f"generator_{name}"] = optimizer
+
+    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
+        # Checked here, before the first step, rather than in __init__: load_policy builds the
+        # algorithm without a generator, and acting needs none.
+        if self.config.uses_generator and self.generator is None:
+            raise MissingGeneratorError(
+                f"ccac with ood_source={self.config.ood_source} needs a generator: give "
+                "--generator G.pt (from `ccac train-generator`), or set ood_source=offline "
+                "or none")
+        return data
+
+    # -- one gradient step -------------------------------------------------------------------------
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        metrics: dict[str, torch.Tensor] = {}
+        if self.generator_trainer is not None:
+            # The reference code's order: generator first, then the policy's networks.
+            metrics.update({f"generator_{k}": v
+                            for k, v in self.generator_trainer.update(batch, self.rng).items()})
+        x = torch.cat([batch.obs, batch.kappa[:, None]], dim=1)  # [s, kappa]
+        metrics.update(self._critic_step(batch, x))
+        metrics.update(self._actor_step(batch, x))
+        with torch.no_grad():
+            torch._foreach_lerp_(*self._polyak_pairs, self.config.tau)
+        return metrics
+
+    def _ood_pairs(self, batch: Batch) -> OODPairs | None:
+        source = self.config.ood_source
+        parts = []
+        if source in ("cvae", "both"):
+            parts.append(generated_ood_pairs(self.generator, batch, self.rng))
+        if source in ("offline", "both"):
+            parts.append(offline_ood_pairs(batch, self.rng))
+        return concat_pairs(parts) if parts else None
+
+    @torch.no_grad()
+    def targets(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(y_r, y_c): the Bellman targets, bootstrapped at (s', a' ~ pi(s', kappa'), kappa'),
+        the next budget being the cost-to-go after the step; y_r from V(s', kappa') with IQL."""
+        c = self.config
+        next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], dim=1)
+        next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
+        next_cost = self.cost_critic_target(next_xa).min(0).values
+        if self.value is None:
+            next_reward = self.reward_critic_target(next_xa).min(0).values
+        else:
+            next_reward = self.value(next_x)
+        return (td_target(c.reward_scale * batch.reward, batch.done, next_reward, c.gamma),
+                td_target(c.cost_scale * batch.cost, batch.done, next_cost, c.gamma))
+
+    def _critic_step(self, batch: Batch, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        c = self.config
+        xa = torch.cat([x, batch.act], dim=1)
+        reward_target, cost_target = self.targets(batch)
+        with torch.no_grad():
+            pairs = self._ood_pairs(batch)
+            candidates = None if pairs is None else pairs.flagged.numel()
+            if pairs is not None and self.gather_ood:
+                keep = pairs.flagged.nonzero().squeeze(1)
+                pairs = OODPairs(pairs.inputs[keep], pairs.kappa[keep], pairs.flagged[keep])
+            mask = None if pairs is None or self.gather_ood else pairs.flagged
+
+        losses = {}
+        if self.value is not None:
+            with torch.no_grad():
+                q_data_target = self.reward_critic_target(xa).min(0).values
+            losses["loss_value"] = expectile_loss(q_data_target - self.value(x), c.iql_tau)
+        q_reward = self.reward_critic(xa)
+        losses["loss_reward_critic"] = reward_critic_loss(q_reward, reward_target)
+
+        n = len(batch)
+        if pairs is None:
+            q_cost = self.cost_critic(xa)
+            losses["loss_cost_critic"] = cost_critic_loss(q_cost, cost_target, None, None, 0.0)
+        else:
+            q_all = self.cost_critic(torch.cat([xa, pairs.inputs]))
+            q_cost, q_ood = q_all[:, :n], q_all[:, n:].min(0).values
+            lambda_ood = self._multiplier(self.lambda_c, pairs.kappa)
+            epsilon = pairs.kappa if c.constant_epsilon is None else c.constant_epsilon
+            losses["loss_cost_critic"] = cost_critic_loss(q_cost, cost_target, q_ood, lambda_ood,
+                                                          epsilon, mask)
+            losses["loss_lambda_c"] = cost_multiplier_loss(lambda_ood, q_ood, epsilon, mask,
+                                                           self._lambda_c_params,
+                                                           c.multiplier_l2)
+        self._step(("value", "reward_critic", "cost_critic", "lambda_c"), sum(losses.values()))
+
+        metrics = {name: loss.detach() for name, loss in losses.items()}
+        with torch.no_grad():
+            metrics["q_reward_data"] = q_reward.min(0).values.mean()
+            metrics["q_cost_data"] = q_cost.min(0).values.mean()
+            if pairs is not None:
+                flagged = pairs.flagged.sum() if mask is None else mask.sum()
+                metrics["ood_share"] = flagged / candidates
+                # Means over the flagged pairs (0 in a step that flags none): their Q_c next to
+                # their budgets shows whether the constraint Q_c >= epsilon holds.
+                metrics["ood_q_cost"] = masked_mean(q_ood, mask)
+                metrics["ood_kappa"] = masked_mean(pairs.kappa, mask)
+                metrics["lambda_c"] = masked_mean(lambda_ood, mask)
+        return metrics
+
+    def _actor_step(self, batch: Batch, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        c = self.config
+        xa_pi = torch.cat([x, self.actor.sample(x)], dim=1)
+        q_reward_pi = self.reward_critic(xa_pi, detach_params=True).min(0).values
+        q_cost_pi = self.cost_critic(xa_pi, detach_params=True).min(0).values
+        lambda_a = self._multiplier(self.lambda_a, batch.kappa)
+        loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, batch.kappa)
+        loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, batch.kappa,
+                                              self._lambda_a_params, c.multiplier_l2)
+        self._step(("actor", "lambda_a"), loss_actor + loss_lambda_a)
+        return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
+                "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
+                "lambda_a": lambda_a.detach().mean()}
+
+    def _multiplier(self, net: nn.Module, kappa: torch.Tensor) -> torch.Tensor:
+        """net(kappa), evaluated once per distinct budget. Costs are mostly 0/1, so a batch's
+        cost-to-go labels are a few dozen integers: the 512-unit multiplier networks (a third
+        of an update's FLOPs otherwise) then run on those only. Gathering the values back makes
+        the gradient the sum over each budget's rows, the same as evaluating every row."""
+        if not self.dedupe_kappa:
+            return net(kappa)
+        values, inverse = torch.unique(kappa, return_inverse=True)
+        return net(values)[inverse]
+
+    def _step(self, names: tuple[str, ...], loss: torch.Tensor) -> None:
+        optimizers = [self.optimizers[name] for name in names if name in self.optimizers]
+        for optimizer in optimizers:
+            optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        for optimizer in optimizers:
+            optimizer.step()
+
+    # -- acting and state --------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        x = torch.cat([self.as_tensor(obs), self.as_tensor(kappa).reshape(-1, 1)], dim=1)
+        return self.actor.sample(x, deterministic=True).cpu().numpy()
+
+    def extra_state(self) -> dict:
+        return {"rng": self.rng.get_state()}
+
+    def load_extra_state(self, state: dict) -> None:
+        if "rng" in state:
+            self.rng.set_state(state["rng"])

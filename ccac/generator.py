@@ -1,0 +1,551 @@
+"""The generator stage of CCAC (SPEC 5.1, Eq. 3-4): a CVAE over (s, a) and an OOD classifier.
+
+The CVAE learns p(s, a | kappa) from the dataset; the classifier h(s, a | kappa_bar) learns
+whether a pair belongs to trajectories whose cost-to-go exceeds a reference budget kappa_bar.
+CCAC's cost critic then decodes pairs for each batch element's budget and penalises those the
+classifier flags (SPEC 5.2), so what the policy stage needs from here is
+
+    generator = load_generator("G.pt", device)         # frozen unless trainable=True
+    s, a = generator.sample(kappa, rng)                 # decoded pairs, one per budget
+    flagged = generator.is_ood(s, a, kappa)             # or ood_probability(...) > 0.5
+
+and, for the reference code's fine-tuning option, ``GeneratorTrainer(generator).update(batch)``.
+
+``train_generator`` (the ``ccac train-generator`` subcommand) writes
+
+    G.pt             weights, config, dimensions, task, data path and state bounds
+    G.train_log.csv  one row per log interval: train losses and held-out metrics
+    G.train.log      the same as text, plus a header (also printed to stdout)
+
+each under a temporary name and renamed, so ``G.pt`` exists only for finished runs.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from ccac.config import apply_overrides
+from ccac.data import dataset as dataset_io
+from ccac.data.dataset import Dataset
+from ccac.data.sampling import Batch, TransitionSampler
+from ccac.io import atomic_path, write_csv, write_text
+from ccac.nets import mlp
+
+FORMAT = "ccac-generator"
+FORMAT_VERSION = 1
+DEFAULT_STEPS = 200_000  # the reference generator pre-training M (SPEC 5.3)
+
+
+class GeneratorError(ValueError):
+    """A generator file is missing, malformed, or does not fit the dataset it is used with."""
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    latent_dim: int = 64  # size of the CVAE latent z
+    hidden_dim: int = 512  # width of each hidden layer of encoder, decoder and classifier
+    hidden_layers: int = 2  # number of hidden layers of each of the three networks
+    beta: float = 0.5  # weight of the KL term in the CVAE loss (Eq. 3)
+    cvae_lr: float = 1e-3  # Adam learning rate of the CVAE
+    classifier_lr: float = 1e-3  # Adam learning rate of the classifier
+    batch_size: int = 512  # transitions per generator step
+    log_std_min: float = -4.0  # clamp of the encoder's log-std
+    log_std_max: float = 15.0
+    latent_clip: float = 1.0  # sample() draws z ~ N(0, I) clipped to [-latent_clip, latent_clip]
+    ood_threshold: float = 0.5  # classifier score above which a pair counts as OOD
+    holdout_fraction: float = 0.05  # share of episodes held out (never trained on) for metrics
+    holdout_transitions: int = 4096  # at most this many held-out transitions per evaluation
+
+    def __post_init__(self):
+        for name in ("latent_dim", "hidden_dim", "hidden_layers", "batch_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.holdout_transitions <= 0:
+            raise ValueError(f"holdout_transitions must be positive, got "
+                             f"{self.holdout_transitions}")
+        if not 0.0 <= self.holdout_fraction < 1.0:
+            raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
+        if self.log_std_min > self.log_std_max:
+            raise ValueError("log_std_min must not exceed log_std_max")
+        if self.beta < 0 or self.cvae_lr <= 0 or self.classifier_lr <= 0 or self.latent_clip <= 0:
+            raise ValueError("beta must be >= 0; cvae_lr, classifier_lr and latent_clip > 0")
+        if not 0.0 < self.ood_threshold < 1.0:
+            raise ValueError(f"ood_threshold must be in (0, 1), got {self.ood_threshold}")
+
+    @property
+    def hidden(self) -> tuple[int, ...]:
+        return (self.hidden_dim,) * self.hidden_layers
+
+
+def _column(kappa: torch.Tensor | float, rows: int, like: torch.Tensor) -> torch.Tensor:
+    """kappa as a ``(rows, 1)`` input column; a scalar or one-element budget is broadcast."""
+    kappa = torch.as_tensor(kappa, dtype=like.dtype, device=like.device).reshape(-1)
+    return kappa.expand(rows).reshape(rows, 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks
+
+
+class CVAE(nn.Module):
+    """q(z | s, a, kappa) and p(s, a | z, kappa); the decoder sees no state, it generates one.
+
+    ``sa_low``/``sa_high`` are buffers (saved with the weights): the dataset's state min/max
+    followed by the action bounds [-1, 1]. Every decoded pair is clamped into that box, so
+    generated states never leave the range the critics were trained on.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, state_min: torch.Tensor,
+                 state_max: torch.Tensor, config: GeneratorConfig):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.latent_dim = obs_dim, act_dim, config.latent_dim
+        self.log_std_min, self.log_std_max = config.log_std_min, config.log_std_max
+        sa_dim = obs_dim + act_dim
+        # One linear output split into (mean, log-std): the same as two heads on a shared trunk.
+        self.encoder = mlp(sa_dim + 1, 2 * config.latent_dim, config.hidden)
+        self.decoder = mlp(config.latent_dim + 1, sa_dim, config.hidden)
+        state_min = torch.as_tensor(state_min, dtype=torch.float32).reshape(obs_dim)
+        state_max = torch.as_tensor(state_max, dtype=torch.float32).reshape(obs_dim)
+        self.register_buffer("sa_low", torch.cat([state_min, -torch.ones(act_dim)]))
+        self.register_buffer("sa_high", torch.cat([state_max, torch.ones(act_dim)]))
+
+    def encode(self, s, a, kappa) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, log-std) of q(z | s, a, kappa), each ``(B, latent_dim)``."""
+        x = torch.cat([s, a, _column(kappa, s.shape[0], s)], dim=1)
+        mean, log_std = self.encoder(x).chunk(2, dim=1)
+        return mean, log_std.clamp(self.log_std_min, self.log_std_max)
+
+    def decode(self, z, kappa) -> torch.Tensor:
+        """``[s, a]`` of shape ``(B, obs_dim + act_dim)``, inside the state and action bounds."""
+        sa = self.decoder(torch.cat([z, _column(kappa, z.shape[0], z)], dim=1))
+        return torch.clamp(sa, self.sa_low, self.sa_high)
+
+    def forward(self, s, a, kappa, rng: torch.Generator | None = None):
+        """Reconstruction through a reparameterised z ~ q: (recon ``[s, a]``, mean, log-std)."""
+        mean, log_std = self.encode(s, a, kappa)
+        noise = torch.randn(mean.shape, generator=rng, device=mean.device, dtype=mean.dtype)
+        return self.decode(mean + log_std.exp() * noise, kappa), mean, log_std
+
+
+class Classifier(nn.Module):
+    """h(s, a | kappa_bar): probability that the pair is OOD for the reference budget."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: GeneratorConfig):
+        super().__init__()
+        self.net = mlp(obs_dim + act_dim + 1, 1, config.hidden)
+
+    def logits(self, s, a, kappa_bar) -> torch.Tensor:
+        """``(B,)`` pre-sigmoid scores; ``kappa_bar`` is ``(B,)`` or one budget for all rows."""
+        return self.net(torch.cat([s, a, _column(kappa_bar, s.shape[0], s)], dim=1)).squeeze(1)
+
+    def forward(self, s, a, kappa_bar) -> torch.Tensor:
+        return torch.sigmoid(self.logits(s, a, kappa_bar))
+
+
+# ---------------------------------------------------------------------------------------------
+# Losses (pure: no optimiser steps)
+
+
+def gaussian_kl(mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """KL(N(mean, std^2) || N(0, 1)) per element."""
+    return 0.5 * (mean.pow(2) + (2 * log_std).exp() - 1.0 - 2 * log_std)
+
+
+def cvae_loss(cvae: CVAE, s, a, kappa, beta: float = 0.5, rng: torch.Generator | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Eq. 3: MSE reconstruction of ``[s, a]`` + beta * KL(q || N(0, I)) -> (loss, recon, kl).
+
+    Both terms are means over batch and dimensions (the KL over latent dims, as the reference
+    code does), so beta weighs per-dimension quantities and does not scale with latent_dim.
+    """
+    return cvae_loss_from(cvae(s, a, kappa, rng), s, a, beta)
+
+
+def cvae_loss_from(forward: tuple[torch.Tensor, torch.Tensor, torch.Tensor], s, a,
+                   beta: float = 0.5) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``cvae_loss`` given the CVAE's ``forward`` output (so the step can reuse the
+    reconstruction for the classifier instead of a second pass)."""
+    recon_sa, mean, log_std = forward
+    recon = F.mse_loss(recon_sa, torch.cat([s, a], dim=1))
+    kl = gaussian_kl(mean, log_std).mean()
+    return recon + beta * kl, recon, kl
+
+
+def ood_labels(kappa: torch.Tensor, kappa_bar) -> torch.Tensor:
+    """1.0 where the pair's own cost-to-go exceeds the reference budget (OOD for it), else 0.0."""
+    return (kappa > kappa_bar).to(kappa.dtype)
+
+
+def classifier_loss(classifier: Classifier, cvae: CVAE | None, s, a, kappa, kappa_bar,
+                    rng: torch.Generator | None = None, threshold: float = 0.5,
+                    recon_sa: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 4: BCE of h(s, a | kappa_bar) on the batch's pairs and their CVAE reconstructions.
+
+    ``kappa_bar`` is one reference budget for the whole batch (a scalar or ``(1,)`` tensor; the
+    reference code takes the kappa of a random sample). Reconstructions carry their originals'
+    labels and are detached: the classifier must also judge generated pairs, which is what it
+    will see in CCAC, without its loss shaping the CVAE. ``recon_sa`` passes reconstructions
+    already made (then ``cvae`` is unused). Returns (loss, accuracy).
+    """
+    if recon_sa is None:
+        with torch.no_grad():
+            recon_sa, _, _ = cvae(s, a, kappa, rng)
+    recon_sa = recon_sa.detach()
+    obs_dim = s.shape[1]
+    all_s = torch.cat([s, recon_sa[:, :obs_dim]])
+    all_a = torch.cat([a, recon_sa[:, obs_dim:]])
+    labels = ood_labels(kappa, kappa_bar).repeat(2)
+    # BCE on logits: the same loss as BCE after the sigmoid, without its log(0) at saturation.
+    logits = classifier.logits(all_s, all_a, kappa_bar)
+    loss = F.binary_cross_entropy_with_logits(logits, labels)
+    with torch.no_grad():
+        accuracy = ((torch.sigmoid(logits) > threshold).to(labels.dtype) == labels).float().mean()
+    return loss, accuracy
+
+
+# ---------------------------------------------------------------------------------------------
+# The generator and its update step
+
+
+class Generator(nn.Module):
+    """CVAE + classifier + the dataset's state bounds: everything CCAC's OOD term needs.
+
+    ``task`` names the task it was trained for (None for one built in memory).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, state_min, state_max,
+                 config: GeneratorConfig = GeneratorConfig(), task: str | None = None):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.config, self.task = obs_dim, act_dim, config, task
+        self.cvae = CVAE(obs_dim, act_dim, state_min, state_max, config)
+        self.classifier = Classifier(obs_dim, act_dim, config)
+
+    @classmethod
+    def for_dataset(cls, data: Dataset, config: GeneratorConfig = GeneratorConfig()
+                    ) -> Generator:
+        """A fresh generator whose decoder bounds are the dataset's state min/max."""
+        return cls(data.obs_dim, data.act_dim, data.observations.min(axis=0),
+                   data.observations.max(axis=0), config, task=data.task)
+
+    @property
+    def state_min(self) -> torch.Tensor:
+        return self.cvae.sa_low[:self.obs_dim]
+
+    @property
+    def state_max(self) -> torch.Tensor:
+        return self.cvae.sa_high[:self.obs_dim]
+
+    # Sampling and scoring never need gradients into the generator (CCAC treats both as data),
+    # so they run without a graph even while the generator is being fine-tuned.
+    @torch.no_grad()
+    def sample(self, kappa: torch.Tensor, rng: torch.Generator | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One decoded pair per budget: z ~ N(0, I) clipped to [-1, 1], decoded with
+        ``kappa[i]`` -> (s ``(B, obs_dim)``, a ``(B, act_dim)``). ``rng`` must live on the
+        generator's device (None: torch's global generator)."""
+        kappa = kappa.reshape(-1)
+        clip = self.config.latent_clip
+        z = torch.randn((kappa.shape[0], self.config.latent_dim), generator=rng,
+                        device=kappa.device, dtype=kappa.dtype).clamp_(-clip, clip)
+        sa = self.cvae.decode(z, kappa)
+        return sa[:, :self.obs_dim], sa[:, self.obs_dim:]
+
+    @torch.no_grad()
+    def ood_probability(self, s: torch.Tensor, a: torch.Tensor, kappa_bar: torch.Tensor
+                        ) -> torch.Tensor:
+        """``(B,)`` classifier scores h(s, a | kappa_bar); ``kappa_bar`` is ``(B,)``."""
+        return self.classifier(s, a, kappa_bar)
+
+    def is_ood(self, s: torch.Tensor, a: torch.Tensor, kappa_bar: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` bool: the pairs CCAC's cost critic constrains (score > ood_threshold)."""
+        return self.ood_probability(s, a, kappa_bar) > self.config.ood_threshold
+
+    def freeze(self) -> Generator:
+        self.requires_grad_(False)
+        return self.eval()
+
+
+class GeneratorTrainer:
+    """One CVAE step and one classifier step per ``update``; separate Adam optimisers.
+
+    ``optimizers`` maps names to the two optimisers, so an algorithm that fine-tunes the
+    generator can register them beside its own and checkpoint them with the usual walk.
+    """
+
+    def __init__(self, generator: Generator, config: GeneratorConfig | None = None):
+        """``config`` supplies beta, the learning rates and the threshold of the accuracy
+        metric (default: the generator's own)."""
+        if not all(p.requires_grad for p in generator.parameters()):
+            raise ValueError("the generator is frozen; load it with trainable=True to train it")
+        self.generator = generator
+        self.config = generator.config if config is None else config
+        self.cvae_optim = torch.optim.Adam(generator.cvae.parameters(), lr=self.config.cvae_lr)
+        self.classifier_optim = torch.optim.Adam(generator.classifier.parameters(),
+                                                 lr=self.config.classifier_lr)
+        self.optimizers = {"cvae": self.cvae_optim, "classifier": self.classifier_optim}
+
+    def update(self, batch: Batch, rng: torch.Generator | None = None
+               ) -> dict[str, torch.Tensor]:
+        """Metrics are detached 0-d tensors (no device sync per step; see Algorithm.update)."""
+        gen, config = self.generator, self.config
+        forward = gen.cvae(batch.obs, batch.act, batch.kappa, rng)
+        loss, recon, kl = cvae_loss_from(forward, batch.obs, batch.act, config.beta)
+        self.cvae_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.cvae_optim.step()
+
+        # Indexing with a drawn index rather than .item(): the budget stays on the device.
+        pick = torch.randint(len(batch), (1,), generator=rng, device=batch.kappa.device)
+        kappa_bar = batch.kappa[pick]
+        # The reconstructions of the CVAE step (before its update, as in the reference code):
+        # a second CVAE pass would cost ~15% of the step for no difference that matters.
+        class_loss, accuracy = classifier_loss(gen.classifier, None, batch.obs, batch.act,
+                                               batch.kappa, kappa_bar,
+                                               threshold=config.ood_threshold,
+                                               recon_sa=forward[0])
+        self.classifier_optim.zero_grad(set_to_none=True)
+        class_loss.backward()
+        self.classifier_optim.step()
+        return {"cvae_loss": loss.detach(), "recon_loss": recon.detach(), "kl_loss": kl.detach(),
+                "classifier_loss": class_loss.detach(), "classifier_acc": accuracy}
+
+    def state_dict(self) -> dict:
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state[name])
+
+
+# ---------------------------------------------------------------------------------------------
+# Held-out evaluation
+
+
+def split_episodes(data: Dataset, fraction: float, seed: int) -> tuple[Dataset, Dataset | None]:
+    """(train, held-out) by whole episodes, so held-out pairs come from unseen trajectories.
+
+    At least one episode is held out when ``fraction > 0`` and at least one is kept for
+    training; with ``fraction == 0`` or a single episode nothing is held out.
+    """
+    n = data.n_episodes
+    if fraction <= 0 or n < 2:
+        return data, None
+    count = min(max(1, round(fraction * n)), n - 1)
+    held = np.zeros(n, dtype=bool)
+    held[np.random.default_rng(seed).choice(n, size=count, replace=False)] = True
+    note = {"filter": "generator_holdout", "fraction": fraction, "seed": seed}
+    return data.select_episodes(~held, note), data.select_episodes(held, note)
+
+
+class HoldoutSet:
+    """Fixed held-out transitions, each paired with a reference budget drawn from the held-out
+    kappas, and a fixed noise seed: successive evaluations differ only by the weights."""
+
+    def __init__(self, data: Dataset, config: GeneratorConfig, device: torch.device, seed: int):
+        rng = np.random.default_rng(seed)
+        rows = rng.permutation(len(data))[:config.holdout_transitions]
+        # One budget per pair (not one per batch as in training): one evaluation then covers
+        # the whole range of budgets instead of a single draw.
+        bar_rows = rng.choice(len(data), size=len(rows))
+
+        def as_tensor(x: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(x, dtype=torch.float32, device=device)
+
+        self.s, self.a = as_tensor(data.observations[rows]), as_tensor(data.actions[rows])
+        self.kappa, self.kappa_bar = as_tensor(data.kappa[rows]), as_tensor(data.kappa[bar_rows])
+        self.labels = ood_labels(self.kappa, self.kappa_bar)
+        self.seed, self.beta, self.device = seed, config.beta, device
+
+    def __len__(self) -> int:
+        return len(self.s)
+
+    @torch.no_grad()
+    def evaluate(self, generator: Generator) -> dict[str, float]:
+        rng = torch.Generator(device=self.device)
+        rng.manual_seed(self.seed)
+        _, recon, kl = cvae_loss(generator.cvae, self.s, self.a, self.kappa, self.beta, rng)
+        predicted = generator.is_ood(self.s, self.a, self.kappa_bar).float()
+        return {"holdout_recon_loss": float(recon), "holdout_kl_loss": float(kl),
+                "holdout_classifier_acc": float((predicted == self.labels).float().mean()),
+                # The accuracy of always answering the majority class is max(share, 1 - share).
+                "holdout_ood_share": float(self.labels.mean())}
+
+
+# ---------------------------------------------------------------------------------------------
+# The stage
+
+
+def log_paths(out: str | Path) -> tuple[Path, Path]:
+    """``G.pt`` -> (``G.train_log.csv``, ``G.train.log``) beside it."""
+    out = Path(out)
+    stem = out.stem if out.suffix else out.name
+    return out.with_name(f"{stem}.train_log.csv"), out.with_name(f"{stem}.train.log")
+
+
+def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT_STEPS,
+                    seed: int = 0, overrides: list[str] | tuple[str, ...] = (),
+                    device: str = "auto", progress: bool = True, log_every: int = 1000
+                    ) -> Generator:
+    """Train the CVAE and classifier on the dataset at ``data_path``; write ``out`` (G.pt).
+
+    ``overrides`` are ``key=value`` settings of :class:`GeneratorConfig`. Returns the trained
+    generator (still trainable, on the training device).
+    """
+    # Imported here: the training loop may come to import this module (the fine-tune option).
+    from ccac.train import resolve_device, seed_everything
+
+    config = apply_overrides(GeneratorConfig(), list(overrides))
+    if steps <= 0 or log_every <= 0:
+        raise ValueError("steps and log_every must be positive")
+    data = dataset_io.load(data_path)
+    torch_device = resolve_device(device)
+    out = Path(out)
+    csv_path, text_path = log_paths(out)
+
+    seed_everything(seed)
+    train_data, held_data = split_episodes(data, config.holdout_fraction, seed)
+    # Bounds of the whole dataset: the policy stage trains on all of it, held-out part included.
+    generator = Generator.for_dataset(data, config).to(torch_device)
+    trainer = GeneratorTrainer(generator, config)
+    sampler = TransitionSampler(train_data, torch_device, seed)
+    rng = torch.Generator(device=torch_device)
+    rng.manual_seed(seed + 1)  # a stream apart from the sampler's
+    holdout = None if held_data is None else HoldoutSet(held_data, config, torch_device, seed + 2)
+
+    lines: list[str] = []
+
+    def log(message: str) -> None:
+        lines.append(message)
+        if progress:
+            tqdm.write(message)
+        else:
+            print(message, flush=True)
+
+    log(f"generator on {data_path} (task {data.task}, seed {seed}, device {torch_device}, "
+        f"{steps} steps)")
+    log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
+        f"{len(train_data)} transitions; held out "
+        + (f"{held_data.n_episodes} episodes ({len(holdout)} transitions evaluated)"
+           if held_data is not None else "nothing")
+        + f"; config {json.dumps(asdict(config))}")
+    write_text(text_path, "\n".join(lines) + "\n")
+
+    rows: list[dict] = []
+    sums: dict[str, torch.Tensor] = {}
+    count = 0
+    started = time.perf_counter()
+    bar = tqdm(total=steps, disable=not progress, desc="generator", dynamic_ncols=True)
+    for step in range(1, steps + 1):
+        metrics = trainer.update(sampler.sample(config.batch_size), rng)
+        for key, value in metrics.items():
+            sums[key] = sums.get(key, 0.0) + value
+        count += 1
+        bar.update(1)
+        if step % log_every == 0 or step == steps:
+            means = {key: float(total) / count for key, total in sums.items()}
+            if holdout is not None:
+                means.update(holdout.evaluate(generator))
+            elapsed = time.perf_counter() - started
+            rows.append({"step": step, "time_s": round(elapsed, 3), **means})
+            sums, count = {}, 0
+            log(f"step {step}/{steps}  " + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
+                + f"  ({elapsed:.1f} s)")
+            bar.set_postfix(means)
+            write_csv(csv_path, rows)
+            write_text(text_path, "\n".join(lines) + "\n")
+    bar.close()
+
+    save_generator(generator, out, data_path=data_path, seed=seed, steps=steps,
+                   final=rows[-1] if rows else {})
+    log(f"wrote {out}")
+    write_text(text_path, "\n".join(lines) + "\n")
+    return generator
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+
+
+def save_generator(generator: Generator, path: str | Path, data_path: str | Path | None = None,
+                   seed: int | None = None, steps: int | None = None,
+                   final: dict | None = None) -> None:
+    """Write the generator atomically; ``load_generator`` rebuilds it from this file alone."""
+    state = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "config": asdict(generator.config),
+        "task": generator.task, "obs_dim": generator.obs_dim, "act_dim": generator.act_dim,
+        # Also in the state dict's buffers; here as plain lists for a reader without the class.
+        "state_min": generator.state_min.cpu().tolist(),
+        "state_max": generator.state_max.cpu().tolist(),
+        "data": None if data_path is None else str(data_path),
+        "data_resolved": None if data_path is None else str(Path(data_path).resolve()),
+        "seed": seed, "steps": steps, "final_metrics": final or {}, "torch": str(torch.__version__),
+        "weights": {key: value.cpu() for key, value in generator.state_dict().items()},
+    }
+    with atomic_path(path, ".pt") as tmp:
+        torch.save(state, tmp)
+
+
+def read_generator_file(path: str | Path) -> dict:
+    """The saved dict of a generator file, checked to be one (GeneratorError otherwise)."""
+    source = str(path)
+    if not Path(path).is_file():
+        raise GeneratorError(f"{source}: no such file (train it with `ccac train-generator`)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as err:
+        # What torch raises for a foreign pickle, a corrupt zip, a truncated file.
+        first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise GeneratorError(f"{source}: not a readable generator file ({first_line})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise GeneratorError(f"{source}: not a generator file (written by `ccac "
+                             "train-generator`)")
+    if state.get("format_version") != FORMAT_VERSION:
+        raise GeneratorError(f"{source}: generator format version {state.get('format_version')}"
+                             f", this code reads {FORMAT_VERSION}")
+    return state
+
+
+def check_matches(generator: Generator, data: Dataset, source: str = "<generator>") -> None:
+    """Raise GeneratorError unless the generator was trained for the dataset's task and dims."""
+    if generator.task is not None and generator.task != data.task:
+        raise GeneratorError(f"{source}: trained for task {generator.task}, but the dataset is "
+                             f"{data.task}")
+    if (generator.obs_dim, generator.act_dim) != (data.obs_dim, data.act_dim):
+        raise GeneratorError(
+            f"{source}: built for obs/act dims ({generator.obs_dim}, {generator.act_dim}), but "
+            f"the dataset has ({data.obs_dim}, {data.act_dim})")
+
+
+def load_generator(path: str | Path, device: str | torch.device = "cpu",
+                   trainable: bool = False, data: Dataset | None = None) -> Generator:
+    """Rebuild a saved generator on ``device``.
+
+    Frozen by default (eval mode, no gradients), as the paper uses it; ``trainable=True`` for
+    the fine-tune option. With ``data``, check it fits that dataset's task and dimensions.
+    """
+    state = read_generator_file(path)
+    known = {f.name for f in fields(GeneratorConfig)}
+    unknown = sorted(set(state["config"]) - known)
+    if unknown:
+        raise GeneratorError(f"{path}: unknown config settings {', '.join(unknown)}")
+    try:
+        config = GeneratorConfig(**state["config"])
+        generator = Generator(state["obs_dim"], state["act_dim"], torch.tensor(state["state_min"]),
+                              torch.tensor(state["state_max"]), config, task=state["task"])
+        generator.load_state_dict(state["weights"])
+    except (KeyError, RuntimeError, ValueError) as err:
+        raise GeneratorError(f"{path}: malformed generator file ({err})") from None
+    if data is not None:
+        check_matches(generator, data, str(path))
+    generator.to(device)
+    return generator if trainable else generator.freeze()

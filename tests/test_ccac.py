@@ -1,0 +1,488 @@
+"""CCAC: the ensemble networks, each loss by hand, the update step's options, and the training
+stage with a (tiny, real) generator file."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import fields, replace
+
+import numpy as np
+import pytest
+import torch
+
+from ccac import cli
+from ccac.algos import ccac as C
+from ccac.algos.base import get_algorithm, load_policy
+from ccac.algos.ccac import CCAC, CCACConfig
+from ccac.data import dataset
+from ccac.data.sampling import Batch
+from ccac.generator import Generator, GeneratorConfig, save_generator
+from ccac.nets import (
+    EnsembleCritic,
+    LoopEnsembleCritic,
+    MultiplierNet,
+    ScalarMultiplier,
+)
+from ccac.train import train
+
+OBS_DIM, ACT_DIM = 7, 2  # BallRun
+TINY = {"batch_size": 32, "hidden_dim": 16, "multiplier_hidden_dim": 16}
+TINY_OVERRIDES = [f"{k}={v}" for k, v in TINY.items()]
+TINY_GENERATOR = GeneratorConfig(latent_dim=4, hidden_dim=16)
+
+
+def tiny_config(**changes) -> CCACConfig:
+    return replace(CCACConfig(**TINY), **changes)
+
+
+def tiny_generator(seed: int = 0) -> Generator:
+    torch.manual_seed(seed)
+    return Generator(OBS_DIM, ACT_DIM, -3 * torch.ones(OBS_DIM), 3 * torch.ones(OBS_DIM),
+                     TINY_GENERATOR, task="BallRun")
+
+
+def make_batch(n: int = 32, seed: int = 0, **fixed) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    kappa = torch.randint(0, 10, (n,), generator=g).float()
+    cost = (torch.rand(n, generator=g) < 0.3).float()
+    values = {"obs": torch.randn(n, OBS_DIM, generator=g),
+              "act": torch.rand(n, ACT_DIM, generator=g) * 2 - 1,
+              "reward": torch.rand(n, generator=g), "cost": cost,
+              "next_obs": torch.randn(n, OBS_DIM, generator=g),
+              "done": (torch.rand(n, generator=g) < 0.2).float(), "kappa": kappa,
+              "next_kappa": (kappa - cost).clamp(min=0)}
+    values.update(fixed)
+    return Batch(**values)
+
+
+def make_algo(generator: bool = True, seed: int = 0, **changes) -> CCAC:
+    torch.manual_seed(seed)
+    algo = CCAC(tiny_config(**changes), OBS_DIM, ACT_DIM, budget=5.0)
+    if generator:
+        algo.attach_generator(tiny_generator(seed))
+    return algo
+
+
+# ---------------------------------------------------------------------------------------------
+# networks
+
+
+def test_ensemble_forward_equals_each_member_alone():
+    torch.manual_seed(0)
+    critic = EnsembleCritic(10, members=4, hidden=(32, 32))
+    x = torch.randn(50, 10)
+    q = critic(x)
+    assert q.shape == (4, 50) and (q >= 0).all()
+    for i in range(4):
+        alone = torch.nn.functional.softplus(critic.net.member(i)(x).squeeze(-1))
+        torch.testing.assert_close(q[i], alone)
+    # Per-member inputs (E, B, in) give each member its own rows.
+    xs = torch.randn(4, 50, 10)
+    per_member = critic(xs)
+    for i in range(4):
+        torch.testing.assert_close(per_member[i], critic(xs[i])[i])
+    torch.testing.assert_close(LoopEnsembleCritic.from_ensemble(critic)(x), q)
+
+
+def test_detached_parameters_pass_gradients_to_the_input_only():
+    torch.manual_seed(0)
+    for critic in (EnsembleCritic(10, 3, (16,)), LoopEnsembleCritic(10, 3, (16,))):
+        x = torch.randn(8, 10, requires_grad=True)
+        q = critic(x, detach_params=True)
+        torch.testing.assert_close(q, critic(x))
+        q.sum().backward()
+        assert x.grad is not None and x.grad.abs().sum() > 0
+        assert all(p.grad is None for p in critic.parameters())
+
+
+def test_multiplier_networks_are_positive_and_clamped():
+    net = MultiplierNet((16, 16))
+    kappa = torch.tensor([0.0, 5.0, 50.0])
+    assert net(kappa).shape == (3,) and (net(kappa) > 0).all()
+    with torch.no_grad():
+        net.net[-1].bias.fill_(100.0)
+    lam = net(kappa)
+    torch.testing.assert_close(lam, torch.full((3,), float(np.exp(5.0))))
+    # Saturated, it still gets its loss's gradient (as the reference's in-place .data clamp).
+    lam.sum().backward()
+    assert net.net[-1].bias.grad.abs().sum() > 0
+    scalar = ScalarMultiplier()
+    torch.testing.assert_close(scalar(kappa), torch.ones(3))
+
+
+# ---------------------------------------------------------------------------------------------
+# losses by hand
+
+
+def test_td_target_masks_bootstrapping_at_done():
+    target = C.td_target(torch.tensor([1.0, 2.0]), torch.tensor([0.0, 1.0]),
+                         torch.tensor([10.0, 10.0]), gamma=0.9)
+    torch.testing.assert_close(target, torch.tensor([1.0 + 9.0, 2.0]))
+
+
+def test_ensemble_mse_sums_member_mses():
+    q = torch.tensor([[1.0, 2.0], [0.0, 0.0]])
+    target = torch.tensor([1.0, 0.0])
+    # member 0: (0 + 4) / 2 = 2; member 1: (1 + 0) / 2 = 0.5
+    assert float(C.ensemble_mse(q, target)) == pytest.approx(2.5)
+
+
+def test_cost_critic_loss_without_flagged_pairs_is_the_bellman_part_exactly():
+    q_cost = torch.rand(4, 6)
+    target = torch.rand(6)
+    bellman = C.ensemble_mse(q_cost, target)
+    q_ood, lam = torch.rand(6), torch.rand(6) + 1.0
+    none_flagged = torch.zeros(6, dtype=torch.bool)
+    assert torch.equal(C.cost_critic_loss(q_cost, target, q_ood, lam, 3.0, none_flagged), bellman)
+    # The gathered form of the same (no rows at all) and the no-OOD form agree.
+    empty = torch.zeros(0)
+    assert torch.equal(C.cost_critic_loss(q_cost, target, empty, empty, 3.0), bellman)
+    assert torch.equal(C.cost_critic_loss(q_cost, target, None, None, 3.0), bellman)
+
+
+def test_cost_critic_and_multiplier_losses_by_hand():
+    q_cost, target = torch.zeros(2, 2), torch.zeros(2)  # Bellman part 0
+    q_ood = torch.tensor([1.0, 4.0, 7.0], requires_grad=True)
+    lam = torch.tensor([2.0, 3.0, 5.0], requires_grad=True)
+    kappa = torch.tensor([2.0, 2.0, 2.0])
+    mask = torch.tensor([True, True, False])
+    # flagged: lam (q - kappa) = 2 * (1 - 2), 3 * (4 - 2) -> mean (-2 + 6) / 2 = 2
+    loss = C.cost_critic_loss(q_cost, target, q_ood, lam, kappa, mask)
+    assert float(loss.detach()) == pytest.approx(-2.0)
+    loss.backward()
+    torch.testing.assert_close(q_ood.grad, torch.tensor([-1.0, -1.5, 0.0]))
+    assert lam.grad is None  # the critic does not train the multiplier
+    param = torch.tensor([1.0, 2.0])
+    multiplier = C.cost_multiplier_loss(lam, q_ood, kappa, mask, [param], l2=0.01)
+    assert float(multiplier.detach()) == pytest.approx(2.0 + 0.01 * 5.0)
+    multiplier.backward()
+    torch.testing.assert_close(lam.grad, torch.tensor([-0.5, 1.0, 0.0]))
+    torch.testing.assert_close(q_ood.grad, torch.tensor([-1.0, -1.5, 0.0]))  # unchanged
+
+
+def test_actor_and_actor_multiplier_losses_by_hand():
+    q_r = torch.tensor([3.0, 1.0], requires_grad=True)
+    q_c = torch.tensor([4.0, 0.0], requires_grad=True)
+    lam = torch.tensor([2.0, 1.0], requires_grad=True)
+    kappa = torch.tensor([1.0, 2.0])
+    loss = C.actor_loss(q_r, q_c, lam, kappa)
+    # mean[-q_r + lam (q_c - kappa)] = mean[-3 + 6, -1 - 2] = 0
+    assert float(loss.detach()) == pytest.approx(0.0)
+    loss.backward()
+    torch.testing.assert_close(q_c.grad, torch.tensor([1.0, 0.5]))
+    assert lam.grad is None
+    multiplier = C.actor_multiplier_loss(lam, q_c, kappa, [], l2=0.01)
+    assert float(multiplier.detach()) == pytest.approx(-(2.0 * 3.0 + 1.0 * -2.0) / 2)
+    multiplier.backward()
+    torch.testing.assert_close(lam.grad, torch.tensor([-1.5, 1.0]))
+
+
+def test_expectile_loss_by_hand():
+    diff = torch.tensor([-2.0, 1.0, 3.0])
+    # weights 0.3 below zero, 0.7 above: (0.3 * 4 + 0.7 * 1 + 0.7 * 9) / 3
+    assert float(C.expectile_loss(diff, 0.7)) == pytest.approx(8.2 / 3)
+    assert float(C.expectile_loss(diff, 0.5)) == pytest.approx(0.5 * (4 + 1 + 9) / 3)
+
+
+def _optimise(multiplier, loss_of_lambda, steps=20):
+    optim = torch.optim.Adam(multiplier.parameters(), lr=1e-2)
+    kappa = torch.tensor([1.0, 3.0, 5.0])
+    before = multiplier(kappa).detach()
+    for _ in range(steps):
+        loss = loss_of_lambda(multiplier(kappa), kappa, list(multiplier.parameters()))
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    return before, multiplier(kappa).detach()
+
+
+@pytest.mark.parametrize("make", [lambda: MultiplierNet((16, 16)), ScalarMultiplier])
+def test_cost_multiplier_grows_while_violated_and_shrinks_otherwise(make):
+    torch.manual_seed(0)
+    mask = torch.ones(3, dtype=torch.bool)
+    # Q_c on OOD pairs below epsilon = kappa: the constraint Q_c >= kappa is violated.
+    below = lambda lam, k, p: C.cost_multiplier_loss(lam, k - 1.0, k, mask, p, l2=0.0)
+    above = lambda lam, k, p: C.cost_multiplier_loss(lam, k + 1.0, k, mask, p, l2=0.0)
+    before, after = _optimise(make(), below)
+    assert (after > before).all()
+    before, after = _optimise(make(), above)
+    assert (after < before).all()
+
+
+@pytest.mark.parametrize("violated", [True, False])
+def test_actor_multiplier_grows_while_violated_and_shrinks_otherwise(violated):
+    torch.manual_seed(0)
+    shift = 1.0 if violated else -1.0  # Q_c above kappa: over budget
+    before, after = _optimise(
+        MultiplierNet((16, 16)),
+        lambda lam, k, p: C.actor_multiplier_loss(lam, k + shift, k, p, l2=0.0))
+    assert ((after > before) if violated else (after < before)).all()
+
+
+def test_l2_term_shrinks_an_unconstrained_multiplier():
+    torch.manual_seed(0)
+    net = MultiplierNet((16, 16))
+    norm = lambda: float(C.l2_penalty([p.detach() for p in net.parameters()], 1.0))
+    before = norm()
+    # Q_c exactly at the budget: the constraint term is 0 and only the L2 term pulls.
+    _optimise(net, lambda lam, k, p: C.actor_multiplier_loss(lam, k, k, p, l2=0.01))
+    assert norm() < before
+
+
+# ---------------------------------------------------------------------------------------------
+# targets and OOD pairs inside the algorithm
+
+
+@pytest.mark.parametrize("reward_critic", ["bellman", "iql"])
+def test_targets_depend_on_next_kappa_not_kappa(reward_critic):
+    algo = make_algo(generator=False, ood_source="none", reward_critic=reward_critic)
+    batch = make_batch(done=torch.zeros(32))
+
+    def targets(b):
+        torch.manual_seed(1)  # the same a' noise for every call
+        return algo.targets(b)
+
+    base = targets(batch)
+    other_kappa = targets(replace(batch, kappa=batch.kappa + 7.0))
+    other_next = targets(replace(batch, next_kappa=batch.next_kappa + 7.0))
+    for i in range(2):
+        assert torch.equal(base[i], other_kappa[i])
+        assert not torch.allclose(base[i], other_next[i])
+
+
+def test_targets_are_scaled_signals_at_done():
+    algo = make_algo(generator=False, ood_source="none")
+    batch = make_batch(done=torch.ones(32))
+    reward_target, cost_target = algo.targets(batch)
+    torch.testing.assert_close(reward_target, 0.1 * batch.reward)
+    torch.testing.assert_close(cost_target, batch.cost)
+    batch = make_batch(done=torch.zeros(32))
+    reward_target, _ = algo.targets(batch)
+    assert (reward_target > 0.1 * batch.reward).all()  # softplus critics: Q > 0 bootstrapped
+
+
+def test_offline_ood_pairs_use_partners_with_larger_kappa():
+    batch = make_batch(64)
+    rng = torch.Generator().manual_seed(0)
+    pairs = C.offline_ood_pairs(batch, rng)
+    rng.manual_seed(0)
+    partner = torch.randint(64, (64,), generator=rng)
+    torch.testing.assert_close(pairs.flagged, batch.kappa[partner] > batch.kappa)
+    torch.testing.assert_close(pairs.inputs[:, :OBS_DIM], batch.obs[partner])
+    torch.testing.assert_close(pairs.inputs[:, OBS_DIM], batch.kappa)
+    torch.testing.assert_close(pairs.inputs[:, OBS_DIM + 1:], batch.act[partner])
+    assert 0 < pairs.flagged.sum() < 64
+
+
+def test_generated_pairs_are_decoded_per_budget_and_flagged_by_the_classifier():
+    generator = tiny_generator().freeze()
+    batch = make_batch()
+    pairs = C.generated_ood_pairs(generator, batch, torch.Generator().manual_seed(0))
+    s, a = pairs.inputs[:, :OBS_DIM], pairs.inputs[:, OBS_DIM + 1:]
+    torch.testing.assert_close(pairs.inputs[:, OBS_DIM], batch.kappa)
+    torch.testing.assert_close(pairs.flagged, generator.ood_probability(s, a, batch.kappa) > 0.5)
+    z = torch.randn(32, TINY_GENERATOR.latent_dim,
+                    generator=torch.Generator().manual_seed(0)).clamp(-1, 1)
+    torch.testing.assert_close(torch.cat([s, a], 1), generator.cvae.decode(z, batch.kappa))
+
+
+@pytest.mark.parametrize("ood_source", ["cvae", "offline", "both"])
+def test_gathered_and_masked_ood_rows_give_the_same_update(ood_source):
+    results = []
+    for gather in (True, False):
+        algo = make_algo(ood_source=ood_source)
+        algo.gather_ood = algo.dedupe_kappa = gather
+        torch.manual_seed(5)
+        metrics = algo.update(make_batch(seed=3))
+        results.append((metrics, algo.nets["cost_critic"].state_dict()))
+    (m1, w1), (m2, w2) = results
+    assert m1.keys() == m2.keys()
+    for key in m1:
+        torch.testing.assert_close(m1[key], m2[key], rtol=1e-5, atol=1e-6, msg=key)
+    for key in w1:
+        torch.testing.assert_close(w1[key], w2[key], rtol=1e-5, atol=1e-6)
+
+
+def test_no_flagged_pair_leaves_lambda_c_to_its_l2_and_the_critic_to_bellman():
+    algo = make_algo(ood_source="offline")
+    batch = make_batch(kappa=torch.full((32,), 3.0), next_kappa=torch.full((32,), 3.0))
+    metrics = algo.update(batch)  # all budgets equal: no partner has a larger kappa
+    assert float(metrics["ood_share"]) == 0.0 and float(metrics["ood_q_cost"]) == 0.0
+    params = list(algo.lambda_c.parameters())
+    assert float(metrics["loss_lambda_c"]) == pytest.approx(
+        float(C.l2_penalty([p.detach() for p in params], 0.01)), rel=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# the update step and its options
+
+OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
+    [("reward_critic", v) for v in C.REWARD_CRITICS] + \
+    [("generator_mode", v) for v in C.GENERATOR_MODES] + \
+    [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("epsilon", "kappa"), ("epsilon", "30")]
+
+
+@pytest.mark.parametrize("field, value", OPTION_VALUES)
+def test_every_option_value_runs_an_update(field, value):
+    algo = make_algo(**{field: value})
+    before = {k: v.clone() for k, v in algo.actor.state_dict().items()}
+    metrics = algo.update(make_batch())
+    assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad
+               for v in metrics.values())
+    assert {"loss_reward_critic", "loss_cost_critic", "loss_actor", "lambda_a",
+            "q_reward_pi"} <= metrics.keys()
+    if algo.config.ood_source != "none":
+        assert {"ood_share", "ood_q_cost", "ood_kappa", "lambda_c", "loss_lambda_c"} \
+            <= metrics.keys()
+    if field == "reward_critic" and value == "iql":
+        assert "loss_value" in metrics
+    if field == "generator_mode" and value == "finetune":
+        assert "generator_cvae_loss" in metrics and "generator" in algo.nets
+    assert any(not torch.equal(before[k], v) for k, v in algo.actor.state_dict().items())
+
+
+def test_update_changes_targets_by_polyak_only():
+    algo = make_algo()
+    online = {k: v.clone() for k, v in algo.cost_critic.state_dict().items()}
+    target = {k: v.clone() for k, v in algo.cost_critic_target.state_dict().items()}
+    algo.update(make_batch())
+    for key, value in algo.cost_critic_target.state_dict().items():
+        new_online = algo.cost_critic.state_dict()[key]
+        assert not torch.equal(new_online, online[key])
+        torch.testing.assert_close(value, target[key] + 0.005 * (new_online - target[key]))
+
+
+def test_frozen_generator_stays_fixed_and_finetuned_one_learns():
+    for mode, changes in (("frozen", False), ("finetune", True)):
+        algo = make_algo(generator_mode=mode)
+        before = {k: v.clone() for k, v in algo.generator.state_dict().items()}
+        algo.update(make_batch())
+        changed = any(not torch.equal(before[k], v) for k, v in algo.generator.state_dict().items())
+        assert changed == changes
+
+
+def test_config_rejects_bad_values():
+    for changes, message in (({"ood_source": "vae"}, "ood_source must be one of"),
+                             ({"epsilon": "big"}, "epsilon must be 'kappa' or a number"),
+                             ({"lambda_c": "table"}, "lambda_c must be one of"),
+                             ({"reward_critics": 0}, "reward_critics must be positive")):
+        with pytest.raises(ValueError, match=message):
+            CCACConfig(**changes)
+
+
+def test_config_fields_are_plain_override_types():
+    for f in fields(CCACConfig):
+        assert isinstance(getattr(CCACConfig(), f.name), (int, float, bool, str))
+
+
+def test_act_is_deterministic_batched_and_uses_kappa():
+    algo = make_algo()
+    for _ in range(3):
+        algo.update(make_batch())
+    obs = np.random.default_rng(0).normal(size=(5, OBS_DIM)).astype(np.float32)
+    low, high = np.zeros(5, np.float32), np.full(5, 50.0, np.float32)
+    actions = algo.act(obs, low)
+    assert actions.shape == (5, ACT_DIM) and actions.dtype == np.float32
+    assert np.all(np.abs(actions) <= 1) and np.array_equal(actions, algo.act(obs, low))
+    assert not np.allclose(actions, algo.act(obs, high))
+    assert get_algorithm("ccac") is CCAC and CCAC.budget_adaptive and CCAC.default_steps == 200_000
+
+
+def test_without_generator_the_cvae_source_is_refused_before_training(make_dataset):
+    algo = make_algo(generator=False)
+    with pytest.raises(C.MissingGeneratorError, match="--generator G.pt"):
+        algo.prepare_data(make_dataset([[0.0, 1.0]]))
+    make_algo(generator=False, ood_source="offline").prepare_data(make_dataset([[0.0, 1.0]]))
+    # Sources without generated pairs ignore a generator (and never fine-tune it).
+    assert make_algo(ood_source="none", generator_mode="finetune").generator is None
+
+
+# ---------------------------------------------------------------------------------------------
+# the training stage
+
+
+@pytest.fixture
+def data_file(tmp_path, make_dataset):
+    costs = [[1.0] * (2 * k) + [0.0] * (20 - 2 * k) for k in range(6)]
+    path = tmp_path / "data.parquet"
+    dataset.save(make_dataset(costs), path)
+    return path
+
+
+@pytest.fixture
+def generator_file(tmp_path, data_file):
+    path = tmp_path / "G.pt"
+    torch.manual_seed(0)
+    save_generator(Generator.for_dataset(dataset.load(data_file), TINY_GENERATOR), path,
+                   data_path=data_file)
+    return path
+
+
+def test_train_ccac_writes_run_dir_and_loads_without_generator(tmp_path, data_file,
+                                                               generator_file):
+    out = tmp_path / "run"
+    algo = train("ccac", data_file, out, steps=30, seed=1, overrides=TINY_OVERRIDES,
+                 device="cpu", progress=False, log_every=10, generator=str(generator_file))
+    assert {p.name for p in out.iterdir()} == {"policy.pt", "config.json", "train_log.csv",
+                                               "train.log"}
+    config = json.loads((out / "config.json").read_text())
+    assert config["algorithm"] == "ccac" and config["generator"] == str(generator_file)
+    assert config["budget_adaptive"] and config["config"]["ood_source"] == "cvae"
+    with open(out / "train_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [10, 20, 30]
+    assert {"loss_cost_critic", "ood_share", "ood_q_cost", "lambda_c", "lambda_a"} <= rows[0].keys()
+    generator_file.unlink()  # acting needs no generator
+    loaded = load_policy(out)
+    assert isinstance(loaded, CCAC) and loaded.generator is None
+    obs = np.random.default_rng(0).normal(size=(10, OBS_DIM)).astype(np.float32)
+    kappa = np.linspace(0, 10, 10).astype(np.float32)
+    assert np.array_equal(algo.act(obs, kappa), loaded.act(obs, kappa))
+
+
+def test_cli_train_ccac_with_generator_and_its_errors(tmp_path, data_file, generator_file,
+                                                      capsys):
+    argv = ["train", "--algo", "ccac", "--data", str(data_file), "--steps", "5", "--quiet"] + \
+        [arg for o in TINY_OVERRIDES for arg in ("--set", o)]
+    assert cli.main(argv + ["--out", str(tmp_path / "a"), "--generator", str(generator_file)]) == 0
+    assert (tmp_path / "a" / "policy.pt").exists()
+    assert cli.main(argv + ["--out", str(tmp_path / "b")]) == 2  # cvae source, no generator
+    assert cli.main(argv + ["--out", str(tmp_path / "c"), "--set", "ood_source=offline"]) == 0
+    assert cli.main(["train", "--algo", "bc_safe", "--data", str(data_file), "--out",
+                     str(tmp_path / "d"), "--steps", "5", "--quiet",
+                     "--generator", str(generator_file)]) == 2
+    assert cli.main(argv + ["--out", str(tmp_path / "e"), "--generator",
+                            str(tmp_path / "missing.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "needs a generator" in err and "does not use a generator" in err
+    assert "missing.pt" in err
+
+
+def test_resumed_finetune_run_equals_uninterrupted_run(tmp_path, data_file, generator_file,
+                                                       monkeypatch):
+    kwargs = {"algo": "ccac", "data_path": data_file, "steps": 24, "seed": 0, "device": "cpu",
+              "overrides": TINY_OVERRIDES + ["generator_mode=finetune", "ood_source=both"],
+              "progress": False, "log_every": 8, "checkpoint_every": 10,
+              "generator": str(generator_file)}
+    train(out_dir=tmp_path / "whole", **kwargs)
+    original = CCAC.update
+    calls = {"n": 0}
+
+    def dying(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 15:
+            raise KeyboardInterrupt
+        return original(self, batch)
+
+    monkeypatch.setattr(CCAC, "update", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(out_dir=tmp_path / "broken", **kwargs)
+    monkeypatch.setattr(CCAC, "update", original)
+    train(out_dir=tmp_path / "broken", **kwargs)
+    whole = torch.load(tmp_path / "whole" / "policy.pt", weights_only=True)["nets"]
+    resumed = torch.load(tmp_path / "broken" / "policy.pt", weights_only=True)["nets"]
+    for net in ("actor", "cost_critic", "lambda_c", "generator"):
+        for key in whole[net]:
+            assert torch.equal(whole[net][key], resumed[net][key]), (net, key)

@@ -1,0 +1,24 @@
+# CCAC's generator stage: a CVAE and an OOD classifier trained on the training dataset, loaded
+# frozen by the policy stage (SPEC 5.1, 5.6). One generator per task, dataset and seed.
+
+
+rule train_generator:
+    """Train the constraint-conditioned VAE and the classifier with `ccac train-generator`."""
+    input:
+        data=training_data,
+    output:
+        "results/generators/{task}/{filter}-p{fraction}/seed{seed}.pt",
+    log:
+        "results/logs/generator/{task}/{filter}-p{fraction}/seed{seed}.log",
+    params:
+        steps=config["generator"]["steps"],
+        overrides=set_options(config["generator"].get("overrides")),
+        device=config["train"].get("device", "auto"),
+    threads: 1
+    conda:
+        "../envs/ccac.yaml"
+    shell:
+        "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
+        "ccac train-generator --data {input.data:q} --out {output:q} --steps {params.steps} "
+        "--seed {wildcards.seed} --device {params.device} {params.overrides} --quiet "
+        "> {log:q} 2>&1"
