@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -110,7 +111,9 @@ def cmd_train(args) -> None:
     train(algo=args.algo, data_path=args.data, out_dir=args.out, steps=args.steps,
           seed=args.seed, budget=args.budget, overrides=args.set, device=args.device,
           progress=not args.quiet, log_every=args.log_every,
-          checkpoint_every=args.checkpoint_every, generator=args.generator)
+          checkpoint_every=args.checkpoint_every, generator=args.generator,
+          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+          eval_budgets=args.eval_budgets)
 
 
 def cmd_train_generator(args) -> None:
@@ -213,6 +216,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write a train_log.csv row (mean update metrics) every K steps")
     p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
                    help="save checkpoint.pt every K steps; rerunning the command resumes from it")
+    p.add_argument("--eval-every", type=_positive_int, default=None, metavar="K",
+                   help="roll the policy out every K steps into eval_log.csv (training curves "
+                   "only: the saved policy is always the final one)")
+    p.add_argument("--eval-episodes", type=_positive_int, default=5, metavar="N",
+                   help="episodes per budget of each periodic evaluation")
+    p.add_argument("--eval-budgets", type=_budgets, default=None, metavar="B,B,...",
+                   help="budgets of the periodic evaluation (default: the training budget)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_train)
 
@@ -274,6 +284,9 @@ def main(argv: list[str] | None = None) -> int:
     except (DatasetError, UnknownTaskError, CLIError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     return 0
 
 

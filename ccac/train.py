@@ -8,6 +8,7 @@ minibatches. The run directory gets
     train.log       the same as text, plus a header (also printed to stdout)
     policy.pt       the trained weights, written only when training finished
     checkpoint.pt   with ``checkpoint_every``: weights, optimiser and RNG states, step, log so far
+    eval_log.csv    with ``eval_every``: periodic rollouts per budget (training curves only)
 
 Every file is written under a temporary name and renamed, so a killed run never leaves a
 half-written file, and ``policy.pt`` exists only for finished runs. Rerunning a command with
@@ -74,6 +75,50 @@ def _save_torch(obj, path: Path) -> None:
         torch.save(obj, tmp)
 
 
+# Periodic evaluation episodes start from states no final rollout (seed 1000 + s) shares.
+EVAL_SEED_OFFSET = 1_000_000
+
+
+class PeriodicEvaluation:
+    """Rollouts during training, for training curves (Fig. 9) only: the saved model is always
+    the final one, never the one that did best here.
+
+    The envs re-seed numpy's and python's global generators, so their states are restored
+    afterwards: a run with evaluation draws the same batches as one without.
+    """
+
+    def __init__(self, task, budgets, episodes: int, seed: int):
+        self.task, self.budgets, self.episodes, self.seed = task, list(budgets), episodes, seed
+        self.pool = None
+
+    def __call__(self, agent, step: int) -> list[dict]:
+        from ccac import metrics
+        from ccac.envs import EnvPool
+        from ccac.rollout import run_episodes
+
+        saved = np.random.get_state(), random.getstate()
+        try:
+            if self.pool is None:
+                self.pool = EnvPool(self.task, self.episodes, self.seed)
+            table = run_episodes(agent, self.task, self.budgets, self.episodes, self.seed,
+                                 pool=self.pool)
+        finally:
+            np.random.set_state(saved[0])
+            random.setstate(saved[1])
+        rows = []
+        for budget, group in table.groupby("budget"):
+            reward, cost = group["reward_return"].to_numpy(), group["cost_return"].to_numpy()
+            reward_dsrl, cost_dsrl = metrics.dsrl_normalise(reward, cost, budget, self.task)
+            rows.append({"step": step, "budget": budget, "reward_return": reward.mean(),
+                         "cost_return": cost.mean(), "reward_norm_dsrl": reward_dsrl.mean(),
+                         "cost_norm_dsrl": cost_dsrl.mean()})
+        return rows
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+
+
 # Fields of config.json that must match for a checkpoint to be resumed.
 RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved",
                "generator_resolved")
@@ -82,13 +127,17 @@ RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved",
 def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
           budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
           device: str = "auto", progress: bool = True, log_every: int = 1000,
-          checkpoint_every: int | None = None, generator: str | None = None) -> Algorithm:
+          checkpoint_every: int | None = None, generator: str | None = None,
+          eval_every: int | None = None, eval_episodes: int = 5,
+          eval_budgets: list[float] | None = None) -> Algorithm:
     """Train ``algo`` on the dataset at ``data_path`` into ``out_dir``; returns the algorithm.
 
     ``steps`` defaults to the algorithm's ``default_steps``, ``budget`` to the task's
     evaluation budget; ``overrides`` are ``key=value`` settings of the algorithm's config.
     ``generator`` is a generator file (``ccac train-generator``) for algorithms that use one
     (CCAC); it is recorded in config.json, and a trained policy acts without it.
+    ``eval_every`` adds rollouts every K steps (``eval_episodes`` per budget of ``eval_budgets``,
+    default the training budget) to eval_log.csv, for training curves only.
     """
     cls = get_algorithm(algo)
     config = apply_overrides(cls.Config(), list(overrides))
@@ -96,8 +145,11 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     task = get_task(data.task)
     budget = task.eval_budget if budget is None else float(budget)
     steps = cls.default_steps if steps is None else int(steps)
-    if steps <= 0 or log_every <= 0 or (checkpoint_every is not None and checkpoint_every <= 0):
-        raise ValueError("steps, log_every and checkpoint_every must be positive")
+    for name, value in (("steps", steps), ("log_every", log_every),
+                        ("checkpoint_every", checkpoint_every), ("eval_every", eval_every),
+                        ("eval_episodes", eval_episodes)):
+        if value is not None and value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
     torch_device = resolve_device(device)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -124,7 +176,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
                     "train_transitions": len(train_data)},
     }
 
-    start_step, elapsed_before, rows, lines = 0, 0.0, [], []
+    start_step, elapsed_before, rows, lines, eval_rows = 0, 0.0, [], [], []
     # Metric sums since the last log row; checkpointed so a resumed row averages the same steps.
     sums: dict[str, float | torch.Tensor] = {}
     count = 0
@@ -147,6 +199,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
         start_step, elapsed_before = checkpoint["step"], checkpoint["elapsed_s"]
         rows, lines = checkpoint["log_rows"], checkpoint["log_lines"]
         sums, count = checkpoint["log_sums"], checkpoint["log_count"]
+        eval_rows = checkpoint.get("eval_rows", [])
 
     def log(message: str) -> None:
         # Also to stdout, so a quiet run's redirected output (e.g. a Snakemake log) has it.
@@ -171,8 +224,13 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
                      "algo": agent.state_dict(optimizers=True), "sampler": sampler.get_state(),
                      "rng": _rng_state(), "log_rows": rows, "log_lines": lines,
                      "log_sums": {key: float(value) for key, value in sums.items()},
-                     "log_count": count},
+                     "log_count": count, "eval_rows": eval_rows},
                     checkpoint_path)
+
+    evaluate = None
+    if eval_every:
+        evaluate = PeriodicEvaluation(task, eval_budgets or [budget], eval_episodes,
+                                      seed=EVAL_SEED_OFFSET + seed)
 
     started = time.perf_counter()
     bar = tqdm(total=steps, initial=start_step, disable=not progress, desc=cls.name,
@@ -193,9 +251,17 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
             bar.set_postfix(means)
             write_csv(out / "train_log.csv", rows)
             write_text(out / "train.log", "\n".join(lines) + "\n")
+        if evaluate is not None and (step % eval_every == 0 or step == steps):
+            eval_rows += evaluate(agent, step)
+            last = eval_rows[-1]
+            log(f"eval at step {step}: budget {last['budget']:g}  reward {last['reward_return']:.1f}"
+                f"  cost {last['cost_return']:.2f}")
+            write_csv(out / "eval_log.csv", eval_rows)
         if checkpoint_every and (step % checkpoint_every == 0 or step == steps):
             save_checkpoint(step, elapsed_before + time.perf_counter() - started)
     bar.close()
+    if evaluate is not None:
+        evaluate.close()
 
     _save_torch(agent.state_dict(optimizers=False), out / "policy.pt")
     log(f"wrote {out / 'policy.pt'}")

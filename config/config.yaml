@@ -7,6 +7,10 @@ fractions: [1.0]
 filters: [full]
 
 methods:
+  ccac:
+    algo: ccac
+    steps: 20000              # the paper: 200000 (about 3.5 h per run on this CPU)
+    overrides: {}
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -26,16 +30,18 @@ data:
     overrides: {}
 
 generator:                  # CCAC's CVAE + OOD classifier, one per task, dataset and seed
-  steps: 20000
+  steps: 10000              # the paper: 200000 (about 2 h per generator on this CPU)
   overrides: {}
 
 train:
   device: auto
   log_every: null            # null = the CLI default
   checkpoint_every: null     # null = no checkpoints
+  eval_every: null           # null = no periodic evaluation (training curves only)
+  eval_episodes: null
 
 rollout:
-  budgets: [5]
+  budgets: [3, 5, 7, 9]
   episodes: 20
   seed_offset: 1000
 

@@ -8,6 +8,11 @@ fractions: [1.0]
 filters: [full, partial]
 
 methods:
+  ccac:
+    algo: ccac
+    steps: 50
+    overrides:
+      batch_size: 64
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -28,12 +33,15 @@ data:
 
 generator:                  # CCAC's CVAE + OOD classifier, one per task, dataset and seed
   steps: 50
-  overrides: {}
+  overrides:
+    batch_size: 64
 
 train:
   device: cpu
   log_every: 50
   checkpoint_every: null     # null = no checkpoints
+  eval_every: null           # null = no periodic evaluation (training curves only)
+  eval_episodes: null
 
 rollout:
   budgets: [5]

@@ -7,6 +7,7 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -252,3 +253,20 @@ def test_checkpoint_of_another_run_is_not_resumed(tmp_path, data_file):
     train(overrides=["batch_size=32"], **kwargs)
     with pytest.raises(ValueError, match="different run.*config"):
         train(overrides=["batch_size=16"], **kwargs)
+
+
+def test_periodic_evaluation_logs_curves_without_changing_training(tmp_path, data_file):
+    plain, evaluated = tmp_path / "plain", tmp_path / "evaluated"
+    common = dict(algo="bc_safe", data_path=str(data_file), steps=30, seed=4, log_every=10,
+                  device="cpu", progress=False, overrides=["batch_size=16"])
+    train(out_dir=str(plain), **common)
+    train(out_dir=str(evaluated), eval_every=15, eval_episodes=2, eval_budgets=[3.0, 5.0],
+          **common)
+    log = pd.read_csv(evaluated / "eval_log.csv")
+    assert log["step"].tolist() == [15, 15, 30, 30]
+    assert log["budget"].tolist() == [3.0, 5.0, 3.0, 5.0]
+    assert np.isfinite(log[["reward_return", "cost_return", "reward_norm_dsrl"]].to_numpy()).all()
+    # The envs re-seed the global generators; training must not notice.
+    for name, weights in _weights(plain).items():
+        torch.testing.assert_close(weights, _weights(evaluated)[name], rtol=0, atol=0)
+    assert not (plain / "eval_log.csv").exists()

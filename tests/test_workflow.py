@@ -86,9 +86,11 @@ def test_dry_run_of_the_default_grid(tmp_path):
     config = yaml.safe_load(DEFAULT_CONFIG.read_text())
     n_tasks, n_seeds = len(config["tasks"]), len(config["seeds"])
     n_runs = n_tasks * n_seeds * len(config["methods"])
+    n_generators = n_tasks * n_seeds  # one per CCAC run
     assert job_counts(output) == {
-        "dataset_raw": n_tasks, "dataset_info": n_tasks, "train": n_runs, "rollout": n_runs,
-        "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 2 * n_tasks + 2 * n_runs + 3,
+        "dataset_raw": n_tasks, "dataset_info": n_tasks, "train_generator": n_generators,
+        "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1, "all": 1,
+        "total": 2 * n_tasks + n_generators + 2 * n_runs + 3,
     }
     for task in config["tasks"]:
         steps = config["data"]["collect"]["steps"][task]
@@ -107,8 +109,8 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     assert job_counts(output) == {
-        "dataset_raw": 1, "dataset_filter": 1, "dataset_info": 2, "train": 1, "rollout": 1,
-        "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 9,
+        "dataset_raw": 1, "dataset_filter": 1, "dataset_info": 2, "train_generator": 2,
+        "train": 3, "rollout": 3, "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 15,
     }
     assert ("ccac dataset filter results/data/BallRun/full.parquet "
             "results/data/BallRun/partial-p1.0.parquet --drop-safe-below 1") in output
@@ -116,6 +118,11 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
             "--reference-data results/data/BallRun/full.parquet") in output
     # The smoke config restricts BC-safe to the full data: no run on the partial data.
     assert "results/runs/BallRun/bc_safe/partial-p1.0" not in output
+    # CCAC trains on both, each with the generator of its own dataset and seed.
+    for dataset in ("full", "partial"):
+        generator = f"results/generators/BallRun/{dataset}-p1.0/seed0.pt"
+        assert f"--generator {generator}" in output
+        assert f"--out {generator}" in output
 
 
 def test_grid_with_fractions_and_an_ablation_entry(tmp_path):
@@ -134,6 +141,20 @@ def test_grid_with_fractions_and_an_ablation_entry(tmp_path):
     assert "--drop-safe-below 1 --fraction 0.5" in output
     assert "--set hidden_dim=512" in output
     assert "results/runs/BallRun/bc_safe_wide/full-p0.5/seed1/policy.pt" in output
+
+
+def test_ccac_ablation_without_ood_pairs_needs_no_generator(tmp_path):
+    config = write_config(
+        tmp_path / "grid.yaml", filters=["full"],
+        methods={"ccac": {"algo": "ccac", "steps": 10},
+                 "ccac_no_ood": {"algo": "ccac", "steps": 10,
+                                 "overrides": {"ood_source": "none"}}})
+    result = dry_run(tmp_path, config)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert job_counts(output)["train_generator"] == 1  # only for the method that decodes pairs
+    assert "--generator results/generators/BallRun/full-p1.0/seed0.pt" in output
+    assert "--set ood_source=none" in output
 
 
 # ---------------------------------------------------------------------------------------------
@@ -205,12 +226,15 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
     for path in ["tables/table1.csv", "tables/table1.md", "figures/fig7-dataset-scatter.png",
                  "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",
                  "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet",
-                 "runs/BallRun/bc_safe/full-p1.0/seed0/train_log.csv"]:
+                 "runs/BallRun/bc_safe/full-p1.0/seed0/train_log.csv",
+                 "generators/BallRun/partial-p1.0/seed0.pt",
+                 "rollouts/BallRun/ccac/partial-p1.0/seed0.parquet",
+                 "runs/BallRun/ccac/full-p1.0/seed0/train_log.csv"]:
         assert (results / path).is_file(), path
-    table = pd.read_csv(results / "tables/table1.csv")
-    first = table.iloc[0]
-    assert (first["task"], first["method"], first["n_seeds"]) == ("BallRun", "bc_safe", 1)
-    assert first["n_episodes"] == 2
+    table = pd.read_csv(results / "tables/table1.csv").set_index(["task", "method"])
+    for method in ("bc_safe", "ccac"):
+        row = table.loc[("BallRun", method)]
+        assert (row["n_seeds"], row["n_episodes"]) == (1, 2)
     assert "the paper's" in (results / "tables/table1.md").read_text()
     assert list((results / "logs").rglob("*.log"))
     assert not list(results.rglob("*.tmp*"))

@@ -125,7 +125,8 @@ def train_options():
     """Optional `ccac train` flags from the config's train section (omitted when unset)."""
     train = config.get("train", {})
     options = [f"--device {train.get('device', 'auto')}"]
-    for key, flag in (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every")):
+    for key, flag in (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every"),
+                      ("eval_every", "--eval-every"), ("eval_episodes", "--eval-episodes")):
         if train.get(key) is not None:
             options.append(f"{flag} {int(train[key])}")
     return " ".join(options)

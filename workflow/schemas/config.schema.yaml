@@ -153,6 +153,18 @@ properties:
         type: [integer, "null"]
         minimum: 1
         default: null
+      eval_every:
+        description: >
+          Steps between periodic evaluations into eval_log.csv (`ccac train --eval-every`;
+          null = none). Training curves only: the saved policy is always the final one.
+        type: [integer, "null"]
+        minimum: 1
+        default: null
+      eval_episodes:
+        description: Episodes per budget of each periodic evaluation (null = the CLI's 5).
+        type: [integer, "null"]
+        minimum: 1
+        default: null
 
   rollout:
     type: object
