@@ -235,6 +235,9 @@ class ScalarMultiplier(nn.Module):
         self.log_lambda = nn.Parameter(torch.zeros(()))
 
     def forward(self, kappa: torch.Tensor) -> torch.Tensor:
-        log_lambda = clamp_straight_through(self.log_lambda, LOG_MULTIPLIER_MIN,
-                                            LOG_MULTIPLIER_MAX)
-        return log_lambda.exp().expand(kappa.shape)
+        # Project the parameter itself (the analogue of the reference's in-place clamp of a
+        # network output): a straight-through clamp of a parameter would let it wind up far
+        # past the bound while the constraint is violated, and keep lambda saturated as long.
+        with torch.no_grad():
+            self.log_lambda.clamp_(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX)
+        return self.log_lambda.exp().expand(kappa.shape)

@@ -210,6 +210,31 @@ def test_cost_multiplier_grows_while_violated_and_shrinks_otherwise(make):
     assert (after < before).all()
 
 
+def test_scalar_multiplier_does_not_wind_up_past_its_bound():
+    scalar = ScalarMultiplier()
+    optim = torch.optim.Adam(scalar.parameters(), lr=0.5)
+    kappa = torch.zeros(4)
+    for _ in range(100):  # violated for long: lambda is pushed up far past exp(5)
+        loss = -scalar(kappa).sum()
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    assert float(scalar(kappa)[0]) == pytest.approx(float(np.exp(5.0)))
+    assert float(scalar.log_lambda) <= 5.0
+    for _ in range(15):  # once it holds, lambda comes down as soon as Adam's momentum turns
+        # (a wound-up parameter would need about 100 steps to get back under the bound)
+        loss = scalar(kappa).sum()
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    assert float(scalar(kappa)[0]) < float(np.exp(5.0)) * 0.9
+
+
+def test_cost_scale_other_than_one_is_rejected():
+    with pytest.raises(ValueError, match="cost_scale must be 1"):
+        C.CCACConfig(cost_scale=0.5)
+
+
 @pytest.mark.parametrize("violated", [True, False])
 def test_actor_multiplier_grows_while_violated_and_shrinks_otherwise(violated):
     torch.manual_seed(0)

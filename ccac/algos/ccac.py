@@ -103,6 +103,11 @@ class CCACConfig(AlgoConfig):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0:
             raise ValueError("tau must be in (0, 1] and gamma in [0, 1]")
+        if self.cost_scale != 1.0:
+            # Q_c would be in scaled units while kappa, epsilon and the multipliers' inputs stay
+            # in raw cost units: every constraint would compare different quantities.
+            raise ValueError(f"cost_scale must be 1 (kappa is in raw cost units), got "
+                             f"{self.cost_scale}")
         if not 0.0 < self.iql_tau < 1.0:
             raise ValueError(f"iql_tau must be in (0, 1), got {self.iql_tau}")
 
