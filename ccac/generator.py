@@ -402,7 +402,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     generator (still trainable, on the training device).
     """
     # Imported here: the training loop may come to import this module (the fine-tune option).
-    from ccac.train import resolve_device, seed_everything
+    from ccac.train import flush_denormals, resolve_device, seed_everything
 
     config = apply_overrides(GeneratorConfig(), list(overrides))
     if steps <= 0 or log_every <= 0:
@@ -412,6 +412,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     out = Path(out)
     csv_path, text_path = log_paths(out)
 
+    flush_denormals()
     seed_everything(seed)
     train_data, held_data = split_episodes(data, config.holdout_fraction, seed)
     # Bounds of the whole dataset: the policy stage trains on all of it, held-out part included.

@@ -48,6 +48,13 @@ def resolve_device(device: str) -> torch.device:
     return resolved
 
 
+def flush_denormals() -> None:
+    """Treat denormal floats as zero on the CPU. A multiplier at its lower clamp backpropagates
+    gradients around 1e-39, and matmuls over denormals run ~100x slower (557 ms instead of
+    3 ms for 512 x 512 here): a CCAC run slowed from 90 to 180 ms per step."""
+    torch.set_flush_denormal(True)
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -154,6 +161,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
+    flush_denormals()
     seed_everything(seed)
     agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
     if generator is not None:
