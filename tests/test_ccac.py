@@ -219,15 +219,15 @@ def test_scalar_multiplier_does_not_wind_up_past_its_bound():
         optim.zero_grad()
         loss.backward()
         optim.step()
-    assert float(scalar(kappa)[0]) == pytest.approx(float(np.exp(5.0)))
-    assert float(scalar.log_lambda) <= 5.0
+    assert float(scalar(kappa)[0].detach()) == pytest.approx(float(np.exp(5.0)))
+    assert float(scalar.log_lambda.detach()) <= 5.0
     for _ in range(15):  # once it holds, lambda comes down as soon as Adam's momentum turns
         # (a wound-up parameter would need about 100 steps to get back under the bound)
         loss = scalar(kappa).sum()
         optim.zero_grad()
         loss.backward()
         optim.step()
-    assert float(scalar(kappa)[0]) < float(np.exp(5.0)) * 0.9
+    assert float(scalar(kappa)[0].detach()) < float(np.exp(5.0)) * 0.9
 
 
 def test_cost_scale_other_than_one_is_rejected():
