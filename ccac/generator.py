@@ -402,7 +402,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     generator (still trainable, on the training device).
     """
     # Imported here: the training loop may come to import this module (the fine-tune option).
-    from ccac.train import flush_denormals, resolve_device, seed_everything
+    from ccac.train import flush_denormals, line_logger, resolve_device, seed_everything
 
     config = apply_overrides(GeneratorConfig(), list(overrides))
     if steps <= 0 or log_every <= 0:
@@ -424,13 +424,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     holdout = None if held_data is None else HoldoutSet(held_data, config, torch_device, seed + 2)
 
     lines: list[str] = []
-
-    def log(message: str) -> None:
-        lines.append(message)
-        if progress:
-            tqdm.write(message)
-        else:
-            print(message, flush=True)
+    log = line_logger(lines, progress)
 
     log(f"generator on {data_path} (task {data.task}, seed {seed}, device {torch_device}, "
         f"{steps} steps)")

@@ -48,6 +48,21 @@ def resolve_device(device: str) -> torch.device:
     return resolved
 
 
+def line_logger(lines: list[str], progress: bool):
+    """A ``log(message)`` that keeps every line (for the run's text log) and prints it: through
+    tqdm beside a progress bar, else plainly, so a quiet run's redirected output (e.g. a
+    Snakemake log) has it too."""
+
+    def log(message: str) -> None:
+        lines.append(message)
+        if progress:
+            tqdm.write(message)
+        else:
+            print(message, flush=True)
+
+    return log
+
+
 def flush_denormals() -> None:
     """Treat denormal floats as zero on the CPU. A multiplier at its lower clamp backpropagates
     gradients around 1e-39, and matmuls over denormals run ~100x slower (557 ms instead of
@@ -209,13 +224,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
         sums, count = checkpoint["log_sums"], checkpoint["log_count"]
         eval_rows = checkpoint.get("eval_rows", [])
 
-    def log(message: str) -> None:
-        # Also to stdout, so a quiet run's redirected output (e.g. a Snakemake log) has it.
-        lines.append(message)
-        if progress:
-            tqdm.write(message)
-        else:
-            print(message, flush=True)
+    log = line_logger(lines, progress)
 
     if start_step == 0:
         log(f"{cls.name} on {data_path} (task {task.name}, budget {budget:g}, seed {seed}, "
