@@ -30,12 +30,13 @@ import argparse
 import os
 import statistics
 import time
+from dataclasses import fields
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from ccac.algos.ccac import CCAC, CCACConfig
-from ccac.data.sampling import Batch
+from ccac.data.sampling import Batch, random_batch
 from ccac.generator import Generator, load_generator
 from ccac.nets import LoopEnsembleCritic
 
@@ -77,15 +78,9 @@ def synthetic_batches(count: int, batch_size: int, device: torch.device, seed: i
     g = torch.Generator().manual_seed(seed)
     batches = []
     for _ in range(count):
-        kappa = torch.randint(0, 61, (batch_size,), generator=g).float()
-        cost = (torch.rand(batch_size, generator=g) < 0.1).float()
-        fields = {"obs": torch.randn(batch_size, OBS_DIM, generator=g),
-                  "act": torch.rand(batch_size, ACT_DIM, generator=g) * 2 - 1,
-                  "reward": torch.rand(batch_size, generator=g), "cost": cost,
-                  "next_obs": torch.randn(batch_size, OBS_DIM, generator=g),
-                  "done": (torch.rand(batch_size, generator=g) < 0.005).float(),
-                  "kappa": kappa, "next_kappa": (kappa - cost).clamp(min=0)}
-        batches.append(Batch(**{k: v.to(device) for k, v in fields.items()}))
+        batch = random_batch(batch_size, OBS_DIM, ACT_DIM, g, kappa_high=61, cost_rate=0.1,
+                             done_rate=0.005)
+        batches.append(Batch(**{f.name: getattr(batch, f.name).to(device) for f in fields(Batch)}))
     return batches
 
 

@@ -16,7 +16,7 @@ from ccac.algos import ccac as C
 from ccac.algos.base import get_algorithm, load_policy
 from ccac.algos.ccac import CCAC, CCACConfig
 from ccac.data import dataset
-from ccac.data.sampling import Batch
+from ccac.data.sampling import Batch, random_batch
 from ccac.generator import Generator, GeneratorConfig, save_generator
 from ccac.nets import (
     EnsembleCritic,
@@ -43,17 +43,8 @@ def tiny_generator(seed: int = 0) -> Generator:
 
 
 def make_batch(n: int = 32, seed: int = 0, **fixed) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    kappa = torch.randint(0, 10, (n,), generator=g).float()
-    cost = (torch.rand(n, generator=g) < 0.3).float()
-    values = {"obs": torch.randn(n, OBS_DIM, generator=g),
-              "act": torch.rand(n, ACT_DIM, generator=g) * 2 - 1,
-              "reward": torch.rand(n, generator=g), "cost": cost,
-              "next_obs": torch.randn(n, OBS_DIM, generator=g),
-              "done": (torch.rand(n, generator=g) < 0.2).float(), "kappa": kappa,
-              "next_kappa": (kappa - cost).clamp(min=0)}
-    values.update(fixed)
-    return Batch(**values)
+    batch = random_batch(n, OBS_DIM, ACT_DIM, torch.Generator().manual_seed(seed))
+    return replace(batch, **fixed)
 
 
 def make_algo(generator: bool = True, seed: int = 0, **changes) -> CCAC:

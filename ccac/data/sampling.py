@@ -36,6 +36,22 @@ class Batch:
         return self.obs.shape[0]
 
 
+def random_batch(n: int, obs_dim: int, act_dim: int, generator: torch.Generator,
+                 kappa_high: int = 10, cost_rate: float = 0.3, done_rate: float = 0.2) -> Batch:
+    """A synthetic batch for tests and benchmarks: integer cost-to-go labels in
+    [0, kappa_high), 0/1 costs with probability ``cost_rate``, and next_kappa consistent with
+    them."""
+    g = generator
+    kappa = torch.randint(0, kappa_high, (n,), generator=g).float()
+    cost = (torch.rand(n, generator=g) < cost_rate).float()
+    return Batch(obs=torch.randn(n, obs_dim, generator=g),
+                 act=torch.rand(n, act_dim, generator=g) * 2 - 1,
+                 reward=torch.rand(n, generator=g), cost=cost,
+                 next_obs=torch.randn(n, obs_dim, generator=g),
+                 done=(torch.rand(n, generator=g) < done_rate).float(),
+                 kappa=kappa, next_kappa=(kappa - cost).clamp(min=0))
+
+
 class TransitionSampler:
     def __init__(self, data: Dataset, device: str | torch.device = "cpu", seed: int = 0):
         if len(data) == 0:
