@@ -406,6 +406,28 @@ def test_act_is_deterministic_batched_and_uses_kappa():
     assert get_algorithm("ccac") is CCAC and CCAC.budget_adaptive and CCAC.default_steps == 200_000
 
 
+def test_networks_see_kappa_over_the_data_maximum_and_constraints_raw_kappa(make_dataset):
+    data = make_dataset([[1.0] * 8 + [0.0] * 2, [0.0] * 10])  # kappa labels 0..8
+    algo = make_algo()
+    algo.prepare_data(data)
+    assert algo.kappa_scale.scale.item() == pytest.approx(1 / 8)
+    raw = make_algo(kappa_input="raw")
+    raw.prepare_data(data)
+    assert raw.kappa_scale.scale.item() == 1.0
+    # The multiplier networks of the normalised algorithm see kappa / 8 ...
+    kappa = torch.tensor([0.0, 4.0, 8.0])
+    assert torch.equal(algo._multiplier(algo.lambda_a, kappa), algo.lambda_a(kappa / 8))
+    # ... and so do the critics on OOD pairs, while their constraint still uses raw kappa.
+    batch = make_batch(kappa=torch.full((32,), 8.0), next_kappa=torch.full((32,), 8.0))
+    pairs = algo._ood_pairs(batch)
+    assert torch.allclose(pairs.inputs[:, OBS_DIM], torch.ones(32))
+    assert torch.equal(pairs.kappa, batch.kappa)
+    # No budget ever gives a zero scale (an all-zero-cost dataset keeps kappa as it is).
+    flat = make_algo()
+    flat.prepare_data(make_dataset([[0.0] * 10]))
+    assert flat.kappa_scale.scale.item() == 1.0
+
+
 def test_without_generator_the_cvae_source_is_refused_before_training(make_dataset):
     algo = make_algo(generator=False)
     with pytest.raises(C.MissingGeneratorError, match="--generator G.pt"):

@@ -44,6 +44,7 @@ from ccac.data.sampling import Batch
 from ccac.generator import GeneratorTrainer, check_matches, load_generator
 from ccac.nets import (
     EnsembleCritic,
+    KappaScale,
     MultiplierNet,
     ScalarMultiplier,
     SquashedGaussianActor,
@@ -54,6 +55,7 @@ OOD_SOURCES = ("cvae", "offline", "both", "none")
 REWARD_CRITICS = ("bellman", "iql")
 GENERATOR_MODES = ("frozen", "finetune")
 LAMBDA_C_KINDS = ("network", "scalar")
+KAPPA_INPUTS = ("normalised", "raw")
 
 
 @dataclass(frozen=True)
@@ -80,12 +82,13 @@ class CCACConfig(AlgoConfig):
     reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
     iql_tau: float = 0.7  # expectile of the IQL value regression
     generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
+    kappa_input: str = "normalised"  # kappa fed to the networks: normalised (/ max data kappa) | raw
 
     def __post_init__(self):
         super().__post_init__()
         for name, allowed in (("ood_source", OOD_SOURCES), ("reward_critic", REWARD_CRITICS),
                               ("generator_mode", GENERATOR_MODES),
-                              ("lambda_c", LAMBDA_C_KINDS)):
+                              ("lambda_c", LAMBDA_C_KINDS), ("kappa_input", KAPPA_INPUTS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -219,23 +222,29 @@ class OODPairs:
     flagged: torch.Tensor
 
 
-def offline_ood_pairs(batch: Batch, rng: torch.Generator | None) -> OODPairs:
+def offline_ood_pairs(batch: Batch, rng: torch.Generator | None,
+                      kappa_feature: torch.Tensor | None = None) -> OODPairs:
     """Pair each element i with a random batch element j; j's own (s, a) is OOD for budget
     kappa_i when kappa_j > kappa_i (it comes from a trajectory that went on to spend more).
 
     One partner per element keeps this O(B) instead of comparing all B^2 pairs; over steps
-    every element still meets every kind of partner."""
+    every element still meets every kind of partner. ``kappa_feature`` is kappa as the
+    critic sees it (default: raw)."""
     partner = torch.randint(len(batch), (len(batch),), generator=rng, device=batch.kappa.device)
-    inputs = torch.cat([batch.obs[partner], batch.kappa[:, None], batch.act[partner]], dim=1)
+    feature = batch.kappa if kappa_feature is None else kappa_feature
+    inputs = torch.cat([batch.obs[partner], feature[:, None], batch.act[partner]], dim=1)
     return OODPairs(inputs, batch.kappa, batch.kappa[partner] > batch.kappa)
 
 
-def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None) -> OODPairs:
+def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None,
+                        kappa_feature: torch.Tensor | None = None) -> OODPairs:
     """One decoded pair per element, for that element's budget; flagged by the classifier
-    (h(s~, a~ | kappa) > threshold)."""
+    (h(s~, a~ | kappa) > threshold). The generator takes raw budgets; ``kappa_feature`` is
+    kappa as the critic sees it (default: raw)."""
     s, a = generator.sample(batch.kappa, rng)
     flagged = generator.is_ood(s, a, batch.kappa)
-    return OODPairs(torch.cat([s, batch.kappa[:, None], a], dim=1), batch.kappa, flagged)
+    feature = batch.kappa if kappa_feature is None else kappa_feature
+    return OODPairs(torch.cat([s, feature[:, None], a], dim=1), batch.kappa, flagged)
 
 
 def concat_pairs(parts: list[OODPairs]) -> OODPairs:
@@ -284,12 +293,14 @@ class CCAC(Algorithm):
         self.lambda_c = (MultiplierNet(multiplier_hidden) if c.lambda_c == "network"
                          else ScalarMultiplier()).to(self.device)
         self.lambda_a = MultiplierNet(multiplier_hidden).to(self.device)
+        self.kappa_scale = KappaScale().to(self.device)  # set from the data in prepare_data
 
         self.nets = {"actor": self.actor, "reward_critic": self.reward_critic,
                      "cost_critic": self.cost_critic,
                      "reward_critic_target": self.reward_critic_target,
                      "cost_critic_target": self.cost_critic_target,
-                     "lambda_c": self.lambda_c, "lambda_a": self.lambda_a}
+                     "lambda_c": self.lambda_c, "lambda_a": self.lambda_a,
+                     "kappa_scale": self.kappa_scale}
         self.optimizers = {"actor": _adam(self.actor.parameters(), c.actor_lr),
                            "reward_critic": _adam(self.reward_critic.parameters(), c.critic_lr),
                            "cost_critic": _adam(self.cost_critic.parameters(), c.critic_lr),
@@ -358,6 +369,8 @@ class CCAC(Algorithm):
                 f"ccac with ood_source={self.config.ood_source} needs a generator: give "
                 "--generator G.pt (from `ccac train-generator`), or set ood_source=offline "
                 "or none")
+        if self.config.kappa_input == "normalised":
+            self.kappa_scale.set_from_max(float(np.max(data.kappa, initial=0.0)))
         return data
 
     # -- one gradient step -------------------------------------------------------------------------
@@ -367,7 +380,7 @@ class CCAC(Algorithm):
             # The reference code's order: generator first, then the policy's networks.
             metrics.update({f"generator_{k}": v
                             for k, v in self.generator_trainer.update(batch, self.rng).items()})
-        x = torch.cat([batch.obs, batch.kappa[:, None]], dim=1)  # [s, kappa]
+        x = torch.cat([batch.obs, self.kappa_scale(batch.kappa)[:, None]], dim=1)  # [s, kappa]
         metrics.update(self._critic_step(batch, x))
         metrics.update(self._actor_step(batch, x))
         with torch.no_grad():
@@ -377,10 +390,11 @@ class CCAC(Algorithm):
     def _ood_pairs(self, batch: Batch) -> OODPairs | None:
         source = self.config.ood_source
         parts = []
+        feature = self.kappa_scale(batch.kappa)
         if source in ("cvae", "both"):
-            parts.append(generated_ood_pairs(self.generator, batch, self.rng))
+            parts.append(generated_ood_pairs(self.generator, batch, self.rng, feature))
         if source in ("offline", "both"):
-            parts.append(offline_ood_pairs(batch, self.rng))
+            parts.append(offline_ood_pairs(batch, self.rng, feature))
         return concat_pairs(parts) if parts else None
 
     @torch.no_grad()
@@ -388,7 +402,7 @@ class CCAC(Algorithm):
         """(y_r, y_c): the Bellman targets, bootstrapped at (s', a' ~ pi(s', kappa'), kappa'),
         the next budget being the cost-to-go after the step; y_r from V(s', kappa') with IQL."""
         c = self.config
-        next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], dim=1)
+        next_x = torch.cat([batch.next_obs, self.kappa_scale(batch.next_kappa)[:, None]], dim=1)
         next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
         next_cost = self.cost_critic_target(next_xa).min(0).values
         if self.value is None:
@@ -468,9 +482,9 @@ class CCAC(Algorithm):
         of an update's FLOPs otherwise) then run on those only. Gathering the values back makes
         the gradient the sum over each budget's rows, the same as evaluating every row."""
         if not self.dedupe_kappa:
-            return net(kappa)
+            return net(self.kappa_scale(kappa))
         values, inverse = torch.unique(kappa, return_inverse=True)
-        return net(values)[inverse]
+        return net(self.kappa_scale(values))[inverse]
 
     def _step(self, names: tuple[str, ...], loss: torch.Tensor) -> None:
         optimizers = [self.optimizers[name] for name in names if name in self.optimizers]
@@ -483,7 +497,8 @@ class CCAC(Algorithm):
     # -- acting and state --------------------------------------------------------------------------
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
-        x = torch.cat([self.as_tensor(obs), self.as_tensor(kappa).reshape(-1, 1)], dim=1)
+        kappa = self.kappa_scale(self.as_tensor(kappa).reshape(-1, 1))
+        x = torch.cat([self.as_tensor(obs), kappa], dim=1)
         return self.actor.sample(x, deterministic=True).cpu().numpy()
 
     def extra_state(self) -> dict:
