@@ -10,7 +10,13 @@ methods:
   ccac:
     algo: ccac
     steps: 20000              # the paper: 200000 (about 3.5 h per run on this CPU)
-    overrides: {}
+    # Two departures from the reference settings, which diverge on our data (the softplus cost
+    # critic collapses into its flat region within ~1000 steps): the networks see kappa / max
+    # kappa instead of raw kappa, and the critics learn at 1e-4 (the reference trainer's own
+    # default) instead of 1e-3. `overrides: {}` is the reference configuration.
+    overrides:
+      kappa_input: normalised
+      critic_lr: 1.0e-4
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

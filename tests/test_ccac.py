@@ -336,7 +336,8 @@ def test_no_flagged_pair_leaves_lambda_c_to_its_l2_and_the_critic_to_bellman():
 OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("reward_critic", v) for v in C.REWARD_CRITICS] + \
     [("generator_mode", v) for v in C.GENERATOR_MODES] + \
-    [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("epsilon", "kappa"), ("epsilon", "30")]
+    [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("kappa_input", v) for v in C.KAPPA_INPUTS] + \
+    [("epsilon", "kappa"), ("epsilon", "30")]
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)
@@ -408,10 +409,10 @@ def test_act_is_deterministic_batched_and_uses_kappa():
 
 def test_networks_see_kappa_over_the_data_maximum_and_constraints_raw_kappa(make_dataset):
     data = make_dataset([[1.0] * 8 + [0.0] * 2, [0.0] * 10])  # kappa labels 0..8
-    algo = make_algo()
+    algo = make_algo(kappa_input="normalised")
     algo.prepare_data(data)
     assert algo.kappa_scale.scale.item() == pytest.approx(1 / 8)
-    raw = make_algo(kappa_input="raw")
+    raw = make_algo()
     raw.prepare_data(data)
     assert raw.kappa_scale.scale.item() == 1.0
     # The multiplier networks of the normalised algorithm see kappa / 8 ...
@@ -423,7 +424,7 @@ def test_networks_see_kappa_over_the_data_maximum_and_constraints_raw_kappa(make
     assert torch.allclose(pairs.inputs[:, OBS_DIM], torch.ones(32))
     assert torch.equal(pairs.kappa, batch.kappa)
     # No budget ever gives a zero scale (an all-zero-cost dataset keeps kappa as it is).
-    flat = make_algo()
+    flat = make_algo(kappa_input="normalised")
     flat.prepare_data(make_dataset([[0.0] * 10]))
     assert flat.kappa_scale.scale.item() == 1.0
 

@@ -82,7 +82,7 @@ class CCACConfig(AlgoConfig):
     reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
     iql_tau: float = 0.7  # expectile of the IQL value regression
     generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
-    kappa_input: str = "normalised"  # kappa fed to the networks: normalised (/ max data kappa) | raw
+    kappa_input: str = "raw"  # kappa as network input: raw (reference) | normalised (/ max kappa)
 
     def __post_init__(self):
         super().__post_init__()
