@@ -151,15 +151,21 @@ class EnsembleMLP(nn.Module):
 
 
 class EnsembleCritic(nn.Module):
-    """Q^1..Q^E(x) >= 0 with x = [s, kappa, a]: an ensemble MLP with a softplus output, (E, B)."""
+    """Q^1..Q^E(x) of x = [s, (kappa,) a]: an ensemble MLP, ``(B, in) -> (E, B)``.
 
-    def __init__(self, in_dim: int, members: int = 4, hidden: tuple[int, ...] = (256, 256)):
+    ``positive``: a softplus output, Q >= 0 (CCAC's critics, SPEC 5.1); otherwise linear (the
+    baselines', whose rewards may be negative)."""
+
+    def __init__(self, in_dim: int, members: int = 4, hidden: tuple[int, ...] = (256, 256),
+                 positive: bool = True):
         super().__init__()
         self.members = members
+        self.positive = positive
         self.net = EnsembleMLP(members, in_dim, 1, hidden)
 
     def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
-        return nn.functional.softplus(self.net(x, detach_params).squeeze(-1))
+        q = self.net(x, detach_params).squeeze(-1)
+        return nn.functional.softplus(q) if self.positive else q
 
 
 class LoopEnsembleCritic(nn.Module):
@@ -263,3 +269,55 @@ class ScalarMultiplier(nn.Module):
         with torch.no_grad():
             self.log_lambda.clamp_(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX)
         return self.log_lambda.exp().expand(kappa.shape)
+
+
+# ------------------------------------------------------------------------------------------------
+# The behaviour model of BCQ-Lag, BEAR-Lag and CPQ
+
+
+class ActionVAE(nn.Module):
+    """A VAE of the dataset's actions given the state: q(z | s, a), p(a | s, z) with
+    a = tanh(decoder). ``decode(s)`` samples z from the prior clipped to [-0.5, 0.5] (BCQ's
+    choice: the decoder's well-covered centre, so samples stay near the data)."""
+
+    LOG_STD_MIN, LOG_STD_MAX = -4.0, 15.0
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (400, 400),
+                 latent_dim: int | None = None):
+        super().__init__()
+        self.latent_dim = latent_dim or 2 * act_dim
+        self.encoder = mlp(obs_dim + act_dim, 2 * self.latent_dim, hidden)
+        self.decoder = mlp(obs_dim + self.latent_dim, act_dim, hidden)
+
+    def encode(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.encoder(torch.cat([s, a], dim=-1)).chunk(2, dim=-1)
+        return mean, log_std.clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
+
+    def decode(self, s: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        if z is None:
+            z = torch.randn(*s.shape[:-1], self.latent_dim, device=s.device).clamp(-0.5, 0.5)
+        return torch.tanh(self.decoder(torch.cat([s, z], dim=-1)))
+
+    def kl(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """KL(q(z | s, a) || N(0, I)) per pair, averaged over latent dimensions: ``(B,)``."""
+        mean, log_std = self.encode(s, a)
+        return 0.5 * (mean.pow(2) + (2 * log_std).exp() - 1 - 2 * log_std).mean(-1)
+
+    def loss(self, s: torch.Tensor, a: torch.Tensor, beta: float = 0.5) -> torch.Tensor:
+        """MSE reconstruction + beta * KL (both means)."""
+        mean, log_std = self.encode(s, a)
+        recon = self.decode(s, mean + log_std.exp() * torch.randn_like(mean))
+        kl = 0.5 * (mean.pow(2) + (2 * log_std).exp() - 1 - 2 * log_std).mean()
+        return nn.functional.mse_loss(recon, a) + beta * kl
+
+
+class LogScalar(nn.Module):
+    """A learnable positive scalar exp(log_value): an entropy temperature or a penalty weight
+    tuned by dual ascent. A module so it is saved and loaded with the other weights."""
+
+    def __init__(self, log_init: float = 0.0):
+        super().__init__()
+        self.log_value = nn.Parameter(torch.tensor(float(log_init)))
+
+    def forward(self) -> torch.Tensor:
+        return self.log_value.exp()

@@ -36,7 +36,9 @@ from ccac.data.sampling import Batch
 # algorithm (and so algorithm modules can import this one without a cycle).
 ALGORITHMS: dict[str, str] = {
     "bc_safe": "ccac.algos.bc_safe:BCSafe",
+    "bcq_lag": "ccac.algos.bcq_lag:BCQLag",
     "ccac": "ccac.algos.ccac:CCAC",
+    "cql_saute": "ccac.algos.cql_saute:CQLSaute",
 }
 
 

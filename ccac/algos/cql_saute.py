@@ -1,0 +1,147 @@
+"""CQL-Sauté (SPEC 6): conservative Q-learning on the state augmented with the remaining budget.
+
+Sauté RL augments the state with the remaining budget and replaces the reward by a penalty once
+the budget is spent. With hindsight cost-to-go labels the remaining budget kappa of every dataset
+transition is what its trajectory really went on to spend, so it never runs out and the penalty
+never applies: the method is CQL (SAC with the CQL(H) regulariser) on [s, kappa], maximising
+reward only. It adapts to budgets like CCAC: kappa is fed at deployment and decremented online.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.data.dataset import Dataset
+from ccac.data.sampling import Batch
+from ccac.nets import EnsembleCritic, KappaScale, LogScalar, SquashedGaussianActor
+
+
+@dataclass(frozen=True)
+class CQLSauteConfig(AlgoConfig):
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # Polyak rate of the target critics
+    reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
+    actor_lr: float = 1e-4  # Adam learning rate of the actor
+    critic_lr: float = 3e-4  # Adam learning rate of the critic ensemble
+    alpha_lr: float = 1e-4  # Adam learning rate of the entropy temperature
+    hidden_dim: int = 256  # width of the hidden layers (two of them)
+    critics: int = 2  # members of the critic ensemble
+    cql_weight: float = 5.0  # weight of the conservative term
+    cql_samples: int = 10  # random and policy actions per state in the logsumexp
+    kappa_input: str = "raw"  # kappa as network input: raw | normalised (/ max data kappa)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.kappa_input not in ("raw", "normalised"):
+            raise ValueError(f"kappa_input must be raw or normalised, got {self.kappa_input!r}")
+        if self.cql_samples <= 0 or self.cql_weight < 0:
+            raise ValueError("cql_samples must be positive and cql_weight >= 0")
+
+
+def cql_penalty(q_data: torch.Tensor, q_random: torch.Tensor, q_policy: torch.Tensor,
+                log_prob_policy: torch.Tensor, act_dim: int) -> torch.Tensor:
+    """CQL(H): mean over members and states of logsumexp_a Q(s, a) - Q(s, a_data), the
+    logsumexp estimated by importance sampling from a uniform and the policy's proposals.
+
+    ``q_data`` (E, B); ``q_random``, ``q_policy`` (E, B, N); ``log_prob_policy`` (B, N)."""
+    log_uniform = -act_dim * math.log(2.0)  # density of U([-1, 1]^A)
+    stacked = torch.cat([q_random - log_uniform, q_policy - log_prob_policy], dim=2)
+    n = stacked.shape[2]
+    logsumexp = torch.logsumexp(stacked, dim=2) - math.log(n)
+    return (logsumexp - q_data).mean(1).sum()
+
+
+class CQLSaute(Algorithm):
+    name = "cql_saute"
+    Config = CQLSauteConfig
+    default_steps = 200_000
+    budget_adaptive = True
+
+    def __init__(self, config: CQLSauteConfig, obs_dim: int, act_dim: int, budget: float,
+                 device="cpu"):
+        super().__init__(config, obs_dim, act_dim, budget, device)
+        c = config
+        hidden = (c.hidden_dim, c.hidden_dim)
+        self.actor = SquashedGaussianActor(obs_dim + 1, act_dim, hidden).to(self.device)
+        self.critic = EnsembleCritic(obs_dim + 1 + act_dim, c.critics, hidden,
+                                     positive=False).to(self.device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.alpha = LogScalar().to(self.device)
+        self.kappa_scale = KappaScale().to(self.device)
+        self.target_entropy = -float(act_dim)
+        self.nets = {"actor": self.actor, "critic": self.critic,
+                     "critic_target": self.critic_target, "alpha": self.alpha,
+                     "kappa_scale": self.kappa_scale}
+        self.optimizers = {"actor": torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr),
+                           "critic": torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr),
+                           "alpha": torch.optim.Adam(self.alpha.parameters(), lr=c.alpha_lr)}
+
+    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
+        if self.config.kappa_input == "normalised":
+            self.kappa_scale.set_from_max(float(np.max(data.kappa, initial=0.0)))
+        return data
+
+    def _x(self, obs: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
+        return torch.cat([obs, self.kappa_scale(kappa)[:, None]], dim=1)
+
+    def _q_of_actions(self, critic, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q of N actions per state: x (B, in), actions (B, N, A) -> (E, B, N)."""
+        b, n, _ = actions.shape
+        xa = torch.cat([x.repeat_interleave(n, dim=0), actions.reshape(b * n, -1)], dim=1)
+        return critic(xa).view(-1, b, n)
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        c = self.config
+        alpha = self.alpha().detach()
+        x, next_x = self._x(batch.obs, batch.kappa), self._x(batch.next_obs, batch.next_kappa)
+
+        with torch.no_grad():
+            next_a, next_log_prob = self.actor(next_x)
+            next_q = self.critic_target(torch.cat([next_x, next_a], 1)).min(0).values
+            target = c.reward_scale * batch.reward + c.gamma * (1.0 - batch.done) * (
+                next_q - alpha * next_log_prob)
+        q_data = self.critic(torch.cat([x, batch.act], 1))
+        loss_bellman = (q_data - target).pow(2).mean(1).sum()
+
+        n = c.cql_samples
+        random_a = torch.rand(len(batch), n, self.act_dim, device=self.device) * 2 - 1
+        with torch.no_grad():
+            x_rep = x.repeat_interleave(n, dim=0)
+            policy_a, policy_log_prob = self.actor(x_rep)
+        q_random = self._q_of_actions(self.critic, x, random_a)
+        q_policy = self._q_of_actions(self.critic, x, policy_a.view(len(batch), n, -1))
+        loss_cql = cql_penalty(q_data, q_random, q_policy,
+                               policy_log_prob.view(len(batch), n), self.act_dim)
+        loss_critic = loss_bellman + c.cql_weight * loss_cql
+        self._step("critic", loss_critic)
+
+        a_pi, log_prob = self.actor(x)
+        q_pi = self.critic(torch.cat([x, a_pi], 1), detach_params=True).min(0).values
+        loss_actor = (alpha * log_prob - q_pi).mean()
+        self._step("actor", loss_actor)
+        loss_alpha = -(self.alpha.log_value * (log_prob.detach() + self.target_entropy)).mean()
+        self._step("alpha", loss_alpha)
+
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.critic_target.parameters()),
+                                 list(self.critic.parameters()), c.tau)
+        return {"loss_bellman": loss_bellman.detach(), "loss_cql": loss_cql.detach(),
+                "loss_actor": loss_actor.detach(), "q_data": q_data.detach().mean(),
+                "alpha": alpha}
+
+    def _step(self, name: str, loss: torch.Tensor) -> None:
+        optimizer = self.optimizers[name]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        x = self._x(self.as_tensor(obs), self.as_tensor(kappa).reshape(-1))
+        return self.actor.sample(x, deterministic=True).cpu().numpy()

@@ -1,0 +1,123 @@
+"""Every registered algorithm trains, saves, loads and acts; the baselines' shared pieces by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ccac.algos.base import ALGORITHMS, get_algorithm, load_policy
+from ccac.algos.bcq_lag import soft_clipped
+from ccac.algos.cql_saute import cql_penalty
+from ccac.algos.lagrangian import PIDLagrangian, q_threshold
+from ccac.data import dataset
+from ccac.rollout import run_episodes
+from ccac.train import train
+
+OBS_DIM, ACT_DIM = 7, 2  # BallRun
+
+# Small networks so each algorithm trains in a moment; CCAC takes its OOD pairs from the batch
+# so it needs no generator file here (tests/test_ccac.py covers the generator path).
+TINY = {
+    "bc_safe": ["hidden_dim=16"],
+    "bcq_lag": ["hidden_dim=16", "vae_hidden_dim=16"],
+    "ccac": ["hidden_dim=16", "multiplier_hidden_dim=16", "ood_source=offline"],
+    "cql_saute": ["hidden_dim=16", "cql_samples=2"],
+}
+
+
+class Recorder:
+    """A policy wrapper that keeps every batch of actions it hands to the environments."""
+
+    def __init__(self, policy):
+        self.policy, self.actions = policy, []
+
+    def act(self, obs, kappa):
+        actions = self.policy.act(obs, kappa)
+        self.actions.append(np.asarray(actions))
+        return actions
+
+
+@pytest.fixture
+def data_file(tmp_path, make_dataset):
+    """Six 20-step episodes with cost returns 0, 2, ..., 10 (budget 5 keeps three)."""
+    costs = [[1.0] * (2 * k) + [0.0] * (20 - 2 * k) for k in range(6)]
+    path = tmp_path / "data.parquet"
+    dataset.save(make_dataset(costs), path)
+    return path
+
+
+def test_every_algorithm_has_tiny_settings_here():
+    assert set(TINY) == set(ALGORITHMS)
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_algorithm_trains_saves_loads_and_rolls_out(name, tmp_path, data_file):
+    out = tmp_path / name
+    algo = train(name, data_file, out, steps=6, seed=0, overrides=["batch_size=32", *TINY[name]],
+                 device="cpu", progress=False, log_every=3)
+    rows = (out / "train_log.csv").read_text().splitlines()
+    assert len(rows) == 3 and all("nan" not in row.lower() for row in rows[1:])
+    loaded = load_policy(out)
+    assert type(loaded) is get_algorithm(name) and loaded.budget == algo.budget
+    obs = np.random.default_rng(0).normal(size=(8, OBS_DIM)).astype(np.float32)
+    kappa = np.linspace(0, 10, 8).astype(np.float32)
+    torch.manual_seed(0)  # BCQ-Lag draws its proposals from the VAE's prior
+    before = algo.act(obs, kappa)
+    torch.manual_seed(0)
+    assert np.array_equal(before, loaded.act(obs, kappa))
+
+    recorder = Recorder(loaded)
+    episodes = run_episodes(recorder, "BallRun", budgets=[5.0], episodes=2, seed=0)
+    assert len(episodes) == 2 and np.isfinite(episodes["reward_return"]).all()
+    actions = np.concatenate(recorder.actions)
+    assert actions.shape == (200, ACT_DIM)  # 2 episodes of BallRun's 100 steps
+    assert np.isfinite(actions).all() and np.abs(actions).max() <= 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# shared pieces of the Lagrangian baselines
+
+
+def test_q_threshold_by_hand():
+    # kappa (1 - gamma^T) / ((1 - gamma) T) with kappa 10, gamma 0.5, T 2: 10 * 0.75 / 1 = 7.5
+    assert q_threshold(10.0, 0.5, 2) == pytest.approx(7.5)
+    # gamma -> 1 spends kappa / T per step, undiscounted: the threshold is kappa itself
+    assert q_threshold(10.0, 1.0, 100) == 10.0
+    assert q_threshold(5.0, 0.99, 100) == pytest.approx(5.0 * (1 - 0.99**100) / (0.01 * 100))
+    with pytest.raises(ValueError, match="horizon"):
+        q_threshold(5.0, 0.99, 0)
+
+
+def test_pid_lagrangian_by_hand():
+    pid = PIDLagrangian(kp=1.0, ki=0.1, kd=10.0)
+    # violation 2: I = 2, derivative max(0, 2 - 0) = 2 -> 1*2 + 0.1*2 + 10*2 = 22.2
+    assert pid.update(2.0) == pytest.approx(22.2)
+    # violation 1: I = 3, derivative max(0, 1 - 2) = 0 -> 1 + 0.3 = 1.3
+    assert pid.update(1.0) == pytest.approx(1.3)
+    # satisfied by 5: I = max(0, 3 - 5) = 0, P = -5 -> clipped to 0
+    assert pid.update(-5.0) == 0.0 and pid.integral == 0.0
+    restored = PIDLagrangian(kp=1.0, ki=0.1, kd=10.0)
+    restored.load(pid.state())
+    assert restored.update(0.5) == pid.update(0.5)
+
+
+def test_soft_clipping_weights_min_and_max():
+    q = torch.tensor([[1.0, 4.0], [3.0, 2.0]])  # 2 members, 2 rows
+    assert torch.allclose(soft_clipped(q, 0.75), torch.tensor([0.75 * 1 + 0.25 * 3,
+                                                               0.75 * 2 + 0.25 * 4]))
+    assert torch.allclose(soft_clipped(q, 0.75, pessimistic_high=True),
+                          torch.tensor([0.75 * 3 + 0.25 * 1, 0.75 * 4 + 0.25 * 2]))
+
+
+def test_cql_penalty_by_hand():
+    # One member, one state, one random and one policy action, act_dim 1 (uniform density 1/2).
+    q_data = torch.tensor([[1.0]])
+    q_random = torch.tensor([[[2.0]]])
+    q_policy = torch.tensor([[[3.0]]])
+    log_prob = torch.tensor([[math.log(0.5)]])
+    # logsumexp(2 + log 2, 3 - log 0.5) - log 2 - 1 = log(2 e^2 + 2 e^3) - log 2 - 1
+    expected = math.log(math.exp(2) + math.exp(3)) - 1.0
+    assert cql_penalty(q_data, q_random, q_policy, log_prob, 1).item() == pytest.approx(expected)
