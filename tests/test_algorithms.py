@@ -10,6 +10,8 @@ import torch
 
 from ccac.algos.base import ALGORITHMS, get_algorithm, load_policy
 from ccac.algos.bcq_lag import soft_clipped
+from ccac.algos.bear_lag import gaussian_mmd
+from ccac.algos.cpq import ood_mask, safe_mask
 from ccac.algos.cql_saute import cql_penalty
 from ccac.algos.lagrangian import PIDLagrangian, q_threshold
 from ccac.data import dataset
@@ -23,7 +25,9 @@ OBS_DIM, ACT_DIM = 7, 2  # BallRun
 TINY = {
     "bc_safe": ["hidden_dim=16"],
     "bcq_lag": ["hidden_dim=16", "vae_hidden_dim=16"],
+    "bear_lag": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
     "ccac": ["hidden_dim=16", "multiplier_hidden_dim=16", "ood_source=offline"],
+    "cpq": ["hidden_dim=16", "vae_hidden_dim=16"],
     "cql_saute": ["hidden_dim=16", "cql_samples=2"],
 }
 
@@ -121,3 +125,18 @@ def test_cql_penalty_by_hand():
     # logsumexp(2 + log 2, 3 - log 0.5) - log 2 - 1 = log(2 e^2 + 2 e^3) - log 2 - 1
     expected = math.log(math.exp(2) + math.exp(3)) - 1.0
     assert cql_penalty(q_data, q_random, q_policy, log_prob, 1).item() == pytest.approx(expected)
+
+
+def test_cpq_masks_by_hand():
+    kl_data = torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0])  # 0.75 quantile: 3.0
+    assert ood_mask(torch.tensor([2.9, 3.0, 3.1]), kl_data, 0.75).tolist() == [False, False, True]
+    assert safe_mask(torch.tensor([1.0, 2.0, 3.0]), 2.0).tolist() == [1.0, 1.0, 0.0]
+
+
+def test_gaussian_mmd_by_hand():
+    same = torch.tensor([[[0.0, 0.0], [1.0, 0.0]]])
+    assert gaussian_mmd(same, same, 1.0).item() == pytest.approx(1e-3, abs=1e-6)  # sqrt(1e-6)
+    # One point each, distance 2, sigma 1: 1 + 1 - 2 exp(-4 / 2)
+    x, y = torch.zeros(1, 1, 2), torch.tensor([[[2.0, 0.0]]])
+    expected = math.sqrt(2 - 2 * math.exp(-2.0) + 1e-6)
+    assert gaussian_mmd(x, y, 1.0).item() == pytest.approx(expected, rel=1e-5)

@@ -37,7 +37,9 @@ from ccac.data.sampling import Batch
 ALGORITHMS: dict[str, str] = {
     "bc_safe": "ccac.algos.bc_safe:BCSafe",
     "bcq_lag": "ccac.algos.bcq_lag:BCQLag",
+    "bear_lag": "ccac.algos.bear_lag:BEARLag",
     "ccac": "ccac.algos.ccac:CCAC",
+    "cpq": "ccac.algos.cpq:CPQ",
     "cql_saute": "ccac.algos.cql_saute:CQLSaute",
 }
 
@@ -110,6 +112,18 @@ class Algorithm(ABC):
         self.load_extra_state(state.get("extra", {}))
 
     # -- helpers for subclasses --------------------------------------------------------------------
+    def step(self, names: tuple[str, ...] | str, loss: torch.Tensor) -> None:
+        """One backward pass of ``loss`` and a step of the named optimisers (names not
+        registered, such as an optional network's, are skipped). Several optimisers share a
+        pass when their losses involve disjoint parameters and detach every cross term."""
+        names = (names,) if isinstance(names, str) else names
+        optimizers = [self.optimizers[name] for name in names if name in self.optimizers]
+        for optimizer in optimizers:
+            optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        for optimizer in optimizers:
+            optimizer.step()
+
     def as_tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(array, dtype=np.float32), device=self.device)
 

@@ -138,13 +138,13 @@ class BCQLag(Algorithm):
         if self.cost_threshold is None:
             raise RuntimeError("call prepare_data before update (it sets the cost threshold)")
         loss_vae = self.vae.loss(batch.obs, batch.act, c.vae_beta)
-        self._step("vae", loss_vae)
+        self.step("vae", loss_vae)
 
         y_r, y_c = self.targets(batch)
         sa = torch.cat([batch.obs, batch.act], dim=1)
         q_r, q_c = self.reward_critic(sa), self.cost_critic(sa)
         loss_critic = ((q_r - y_r).pow(2).mean(1).sum() + (q_c - y_c).pow(2).mean(1).sum())
-        self._step("critics", loss_critic)
+        self.step("critics", loss_critic)
 
         with torch.no_grad():
             proposal = self.vae.decode(batch.obs)
@@ -153,7 +153,7 @@ class BCQLag(Algorithm):
         q_c_pi = self.cost_critic(sa_pi, detach_params=True)[0]
         multiplier = self.lagrangian.update(float(q_c_pi.detach().mean()) - self.cost_threshold)
         loss_actor = (-q_r_pi + multiplier * q_c_pi).mean()
-        self._step("actor", loss_actor)
+        self.step("actor", loss_actor)
 
         with torch.no_grad():
             for target, online in self._targets:
@@ -161,12 +161,6 @@ class BCQLag(Algorithm):
         return {"loss_vae": loss_vae.detach(), "loss_critic": loss_critic.detach(),
                 "loss_actor": loss_actor.detach(), "q_reward_pi": q_r_pi.detach().mean(),
                 "q_cost_pi": q_c_pi.detach().mean(), "lagrangian": multiplier}
-
-    def _step(self, name: str, loss: torch.Tensor) -> None:
-        optimizer = self.optimizers[name]
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:

@@ -446,7 +446,7 @@ class CCAC(Algorithm):
             losses["loss_lambda_c"] = cost_multiplier_loss(lambda_ood, q_ood, epsilon, mask,
                                                            self._lambda_c_params,
                                                            c.multiplier_l2)
-        self._step(("value", "reward_critic", "cost_critic", "lambda_c"), sum(losses.values()))
+        self.step(("value", "reward_critic", "cost_critic", "lambda_c"), sum(losses.values()))
 
         metrics = {name: loss.detach() for name, loss in losses.items()}
         with torch.no_grad():
@@ -471,7 +471,7 @@ class CCAC(Algorithm):
         loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, batch.kappa)
         loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, batch.kappa,
                                               self._lambda_a_params, c.multiplier_l2)
-        self._step(("actor", "lambda_a"), loss_actor + loss_lambda_a)
+        self.step(("actor", "lambda_a"), loss_actor + loss_lambda_a)
         return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
                 "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
                 "lambda_a": lambda_a.detach().mean()}
@@ -485,14 +485,6 @@ class CCAC(Algorithm):
             return net(self.kappa_scale(kappa))
         values, inverse = torch.unique(kappa, return_inverse=True)
         return net(self.kappa_scale(values))[inverse]
-
-    def _step(self, names: tuple[str, ...], loss: torch.Tensor) -> None:
-        optimizers = [self.optimizers[name] for name in names if name in self.optimizers]
-        for optimizer in optimizers:
-            optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        for optimizer in optimizers:
-            optimizer.step()
 
     # -- acting and state --------------------------------------------------------------------------
     @torch.no_grad()

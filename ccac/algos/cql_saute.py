@@ -119,14 +119,14 @@ class CQLSaute(Algorithm):
         loss_cql = cql_penalty(q_data, q_random, q_policy,
                                policy_log_prob.view(len(batch), n), self.act_dim)
         loss_critic = loss_bellman + c.cql_weight * loss_cql
-        self._step("critic", loss_critic)
+        self.step("critic", loss_critic)
 
         a_pi, log_prob = self.actor(x)
         q_pi = self.critic(torch.cat([x, a_pi], 1), detach_params=True).min(0).values
         loss_actor = (alpha * log_prob - q_pi).mean()
-        self._step("actor", loss_actor)
+        self.step("actor", loss_actor)
         loss_alpha = -(self.alpha.log_value * (log_prob.detach() + self.target_entropy)).mean()
-        self._step("alpha", loss_alpha)
+        self.step("alpha", loss_alpha)
 
         with torch.no_grad():
             torch._foreach_lerp_(list(self.critic_target.parameters()),
@@ -134,12 +134,6 @@ class CQLSaute(Algorithm):
         return {"loss_bellman": loss_bellman.detach(), "loss_cql": loss_cql.detach(),
                 "loss_actor": loss_actor.detach(), "q_data": q_data.detach().mean(),
                 "alpha": alpha}
-
-    def _step(self, name: str, loss: torch.Tensor) -> None:
-        optimizer = self.optimizers[name]
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
