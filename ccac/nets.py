@@ -72,6 +72,15 @@ class SquashedGaussianActor(nn.Module):
         log_prob = log_prob - (2 * (math.log(2.0) - u - nn.functional.softplus(-2 * u))).sum(-1)
         return torch.tanh(u), log_prob
 
+    def log_prob(self, x: torch.Tensor, action: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+        """log pi(action | x) of given actions (weighted behaviour cloning); actions on the
+        box's edge are pulled in by ``eps`` so their pre-tanh value is finite."""
+        mean, log_std = self._mean_log_std(x)
+        action = action.clamp(-1.0 + eps, 1.0 - eps)
+        u = torch.atanh(action)
+        log_prob = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1)
+        return log_prob - torch.log1p(-action.pow(2)).sum(-1)
+
 
 # ------------------------------------------------------------------------------------------------
 # Batched ensembles and the multiplier network (CCAC, SPEC 5.1)

@@ -11,6 +11,7 @@ import torch
 from ccac.algos.base import ALGORITHMS, get_algorithm, load_policy
 from ccac.algos.bcq_lag import soft_clipped
 from ccac.algos.bear_lag import gaussian_mmd
+from ccac.algos.coptidice import nu_loss, soft_chi2, soft_chi2_ratio
 from ccac.algos.cpq import ood_mask, safe_mask
 from ccac.algos.cql_saute import cql_penalty
 from ccac.algos.lagrangian import PIDLagrangian, q_threshold
@@ -27,6 +28,7 @@ TINY = {
     "bcq_lag": ["hidden_dim=16", "vae_hidden_dim=16"],
     "bear_lag": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
     "ccac": ["hidden_dim=16", "multiplier_hidden_dim=16", "ood_source=offline"],
+    "coptidice": ["hidden_dim=16"],
     "cpq": ["hidden_dim=16", "vae_hidden_dim=16"],
     "cql_saute": ["hidden_dim=16", "cql_samples=2"],
 }
@@ -140,3 +142,18 @@ def test_gaussian_mmd_by_hand():
     x, y = torch.zeros(1, 1, 2), torch.tensor([[[2.0, 0.0]]])
     expected = math.sqrt(2 - 2 * math.exp(-2.0) + 1e-6)
     assert gaussian_mmd(x, y, 1.0).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_soft_chi2_and_its_ratio_by_hand():
+    x = torch.tensor([0.5, 1.0, 3.0])
+    expected = [0.5 * math.log(0.5) - 0.5 + 1, 0.0, 0.5 * 4.0]
+    assert torch.allclose(soft_chi2(x), torch.tensor(expected))
+    # (f')^-1: f'(0.5) = log 0.5 maps back to 0.5, f'(3) = 2 back to 3
+    y = torch.tensor([math.log(0.5), 0.0, 2.0])
+    assert torch.allclose(soft_chi2_ratio(y), torch.tensor([0.5, 1.0, 3.0]))
+
+
+def test_nu_loss_by_hand():
+    # gamma 0.5, alpha 1: 0.5 * mean(nu0) + mean(w e - f(w)); e = 2 -> w = 3, 3*2 - 2 = 4
+    nu0, e = torch.tensor([2.0]), torch.tensor([2.0])
+    assert nu_loss(nu0, e, alpha=1.0, gamma=0.5).item() == pytest.approx(0.5 * 2 + 4.0)

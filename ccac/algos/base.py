@@ -39,6 +39,7 @@ ALGORITHMS: dict[str, str] = {
     "bcq_lag": "ccac.algos.bcq_lag:BCQLag",
     "bear_lag": "ccac.algos.bear_lag:BEARLag",
     "ccac": "ccac.algos.ccac:CCAC",
+    "coptidice": "ccac.algos.coptidice:COptiDICE",
     "cpq": "ccac.algos.cpq:CPQ",
     "cql_saute": "ccac.algos.cql_saute:CQLSaute",
 }
