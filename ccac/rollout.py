@@ -26,8 +26,8 @@ from tqdm import tqdm
 from ccac import metrics
 from ccac.algos.base import load_policy, read_run_config
 from ccac.data import dataset
-from ccac.io import atomic_path
 from ccac.envs import EnvPool
+from ccac.io import atomic_path
 from ccac.tasks import Task, get_task
 
 
@@ -55,17 +55,26 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
     reward_return, cost_return = np.zeros(n), np.zeros(n)
     length = np.zeros(n, dtype=np.int64)
     running = np.ones(n, dtype=bool)
+    stateful = getattr(policy, "stateful", False)
+    if stateful:
+        policy.reset(n, budget)
     t = 0
     while running.any():
         if switch is not None and t == switch[0]:
             kappa = np.maximum(0.0, switch[1] - cost_return)
         live = np.flatnonzero(running)
-        actions = np.asarray(policy.act(obs[live], kappa[live].astype(np.float32)))
+        if stateful:
+            actions = policy.act(obs[live], kappa[live].astype(np.float32), env_ids=live)
+        else:
+            actions = policy.act(obs[live], kappa[live].astype(np.float32))
+        actions = np.asarray(actions)
         if actions.shape != (len(live), act_dim):
             raise ValueError(f"policy.act returned shape {actions.shape}, "
                              f"expected ({len(live)}, {act_dim})")
-        for action, i in zip(actions, live):
+        step_rewards, step_costs = np.zeros(len(live)), np.zeros(len(live))
+        for j, (action, i) in enumerate(zip(actions, live)):
             obs[i], reward, cost, terminated, truncated = pool.step_env(i, action)
+            step_rewards[j], step_costs[j] = reward, cost
             if step_rows is not None:
                 step_rows.append((budget, i, t, reward, cost, kappa[i]))
             reward_return[i] += reward
@@ -73,6 +82,8 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
             length[i] += 1
             kappa[i] = max(0.0, kappa[i] - cost)
             running[i] = not (terminated or truncated)
+        if stateful:
+            policy.observe(live, step_rewards, step_costs)
         t += 1
     return reward_return, cost_return, length
 

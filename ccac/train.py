@@ -30,7 +30,6 @@ from tqdm import tqdm
 from ccac.algos.base import Algorithm, get_algorithm
 from ccac.config import apply_overrides
 from ccac.data import dataset
-from ccac.data.sampling import TransitionSampler
 from ccac.io import atomic_path, write_csv, write_text
 from ccac.tasks import get_task
 
@@ -184,7 +183,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
             raise ValueError(f"{cls.name} does not use a generator; drop --generator")
         agent.attach_generator(generator, data)
     train_data = agent.prepare_data(data, source=str(data_path))
-    sampler = TransitionSampler(train_data, torch_device, seed)
+    sampler = agent.make_sampler(train_data, torch_device, seed)
 
     run = {
         "algorithm": cls.name, "config": asdict(config), "task": task.name,

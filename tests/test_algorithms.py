@@ -11,11 +11,13 @@ import torch
 from ccac.algos.base import ALGORITHMS, get_algorithm, load_policy
 from ccac.algos.bcq_lag import soft_clipped
 from ccac.algos.bear_lag import gaussian_mmd
+from ccac.algos.cdt import ReturnFrontier, pareto_frontier
 from ccac.algos.coptidice import nu_loss, soft_chi2, soft_chi2_ratio
 from ccac.algos.cpq import ood_mask, safe_mask
 from ccac.algos.cql_saute import cql_penalty
 from ccac.algos.lagrangian import PIDLagrangian, q_threshold
 from ccac.data import dataset
+from ccac.data.sampling import SequenceSampler
 from ccac.rollout import run_episodes
 from ccac.train import train
 
@@ -28,6 +30,7 @@ TINY = {
     "bcq_lag": ["hidden_dim=16", "vae_hidden_dim=16"],
     "bear_lag": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
     "ccac": ["hidden_dim=16", "multiplier_hidden_dim=16", "ood_source=offline"],
+    "cdt": ["embed_dim=16", "heads=2", "layers=1", "context=3", "warmup_steps=2"],
     "coptidice": ["hidden_dim=16"],
     "cpq": ["hidden_dim=16", "vae_hidden_dim=16"],
     "cql_saute": ["hidden_dim=16", "cql_samples=2"],
@@ -157,3 +160,66 @@ def test_nu_loss_by_hand():
     # gamma 0.5, alpha 1: 0.5 * mean(nu0) + mean(w e - f(w)); e = 2 -> w = 3, 3*2 - 2 = 4
     nu0, e = torch.tensor([2.0]), torch.tensor([2.0])
     assert nu_loss(nu0, e, alpha=1.0, gamma=0.5).item() == pytest.approx(0.5 * 2 + 4.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# CDT: windows with returns-to-go and costs-to-go, the Pareto frontier, the deployment target
+
+
+def test_sequence_windows_carry_returns_to_go_and_costs_to_go(make_dataset):
+    # Episode 0: rewards 1, 2, 3, costs 1, 0, 1; episode 1: rewards 10, 20, costs 0, 1.
+    data = make_dataset([[1.0, 0.0, 1.0], [0.0, 1.0]], rewards=[[1.0, 2.0, 3.0], [10.0, 20.0]])
+    sampler = SequenceSampler(data, context=3, seed=0, reward_scale=0.5)
+    expected = {  # (episode, first step) -> (reward-to-go, cost-to-go, mask), scaled by 0.5
+        (0, 0): ([3.0, 2.5, 1.5], [2.0, 1.0, 1.0], [1, 1, 1]),
+        (0, 1): ([2.5, 1.5, 0.0], [1.0, 1.0, 0.0], [1, 1, 0]),
+        (0, 2): ([1.5, 0.0, 0.0], [1.0, 0.0, 0.0], [1, 0, 0]),
+        (1, 0): ([15.0, 10.0, 0.0], [1.0, 1.0, 0.0], [1, 1, 0]),
+        (1, 1): ([10.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1, 0, 0]),
+    }
+    batch = sampler.sample(200)
+    seen = set()
+    for i in range(len(batch)):
+        key = (int(batch.episode[i]), int(batch.timestep[i, 0]))
+        seen.add(key)
+        reward_to_go, kappa, mask = expected[key]
+        assert batch.reward_to_go[i].tolist() == reward_to_go
+        assert batch.kappa[i].tolist() == kappa
+        assert batch.mask[i].tolist() == mask
+        valid = batch.mask[i].bool()
+        assert torch.equal(batch.timestep[i][valid], torch.arange(key[1], key[1] + int(valid.sum())))
+    assert seen == set(expected)
+
+
+def test_pareto_frontier_and_deployment_target_by_hand():
+    rewards, costs = np.array([1.0, 3.0, 2.0, 5.0]), np.array([0.0, 1.0, 1.0, 4.0])
+    assert pareto_frontier(rewards, costs).tolist() == [True, True, False, True]
+    frontier = ReturnFrontier()
+    frontier.fit(rewards, costs)
+    assert [frontier.target(b) for b in (0.0, 0.5, 1.0, 3.9, 10.0)] == [1.0, 1.0, 3.0, 3.0, 5.0]
+    assert frontier.target(-1.0) == 1.0  # below every cost: the cheapest episode's reward
+    loaded = ReturnFrontier()
+    loaded.load_state_dict(frontier.state_dict())
+    assert loaded.target(3.9) == 3.0
+
+
+def test_cdt_acts_on_the_last_context_steps_of_its_history(make_dataset):
+    algo = get_algorithm("cdt")(get_algorithm("cdt").Config(embed_dim=16, heads=2, layers=1,
+                                                            context=3), OBS_DIM, ACT_DIM, 5.0)
+    algo.prepare_data(make_dataset([[1.0, 0.0, 1.0], [0.0, 0.0]],
+                                   rewards=[[1.0, 2.0, 3.0], [4.0, 5.0]]))
+    algo.reset(1, budget=5.0)  # best reward within cost 5: 9 (the second episode), scaled 0.9
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(4, 1, OBS_DIM)).astype(np.float32)
+    kappas, actions = [5.0, 4.0, 4.0, 3.0], []
+    for t in range(4):
+        actions.append(algo.act(obs[t], np.array([kappas[t]], np.float32), env_ids=[0]))
+        algo.observe([0], [1.0], [1.0])
+    # Step 3 sees steps 1..3: reward targets 0.9 - 0.1 t, the kappas fed, earlier actions.
+    window = slice(1, 4)
+    with torch.no_grad():
+        pred, _ = algo.model(torch.as_tensor(obs[window, 0])[None],
+                             torch.as_tensor(np.concatenate(actions[1:]))[None],
+                             torch.tensor([[0.8, 0.7, 0.6]]), torch.tensor([kappas[1:]]),
+                             torch.arange(1, 4)[None])
+    assert np.allclose(actions[3][0], pred[0, 2].numpy(), atol=1e-6)

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from ccac.data.dataset import Dataset
-from ccac.data.sampling import Batch
+from ccac.data.sampling import Batch, TransitionSampler
 
 # name -> "module:Class". Resolved lazily so importing the registry does not import every
 # algorithm (and so algorithm modules can import this one without a cycle).
@@ -39,6 +39,7 @@ ALGORITHMS: dict[str, str] = {
     "bcq_lag": "ccac.algos.bcq_lag:BCQLag",
     "bear_lag": "ccac.algos.bear_lag:BEARLag",
     "ccac": "ccac.algos.ccac:CCAC",
+    "cdt": "ccac.algos.cdt:CDT",
     "coptidice": "ccac.algos.coptidice:COptiDICE",
     "cpq": "ccac.algos.cpq:CPQ",
     "cql_saute": "ccac.algos.cql_saute:CQLSaute",
@@ -61,6 +62,10 @@ class Algorithm(ABC):
     Config: ClassVar[type[AlgoConfig]]
     default_steps: ClassVar[int]
     budget_adaptive: ClassVar[bool] = False
+    # A stateful policy acts on its own history: the rollout calls reset(n, budget) before n
+    # episodes, act(obs, kappa, env_ids) with the envs' ids, and observe(env_ids, rewards,
+    # costs) after each step.
+    stateful: ClassVar[bool] = False
 
     def __init__(self, config: AlgoConfig, obs_dim: int, act_dim: int, budget: float,
                  device: str | torch.device = "cpu"):
@@ -76,6 +81,11 @@ class Algorithm(ABC):
     def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
         """The part of ``data`` to train on. ``source`` names the file in error messages."""
         return data
+
+    def make_sampler(self, data: Dataset, device: torch.device, seed: int):
+        """What ``update`` is fed: uniform transitions by default (sequence models override
+        this). Anything with ``sample(batch_size)``, ``get_state()`` and ``set_state()``."""
+        return TransitionSampler(data, device, seed)
 
     @abstractmethod
     def update(self, batch: Batch) -> dict[str, float | torch.Tensor]:

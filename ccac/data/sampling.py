@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 
 from ccac.data.dataset import Dataset
@@ -77,6 +78,89 @@ class TransitionSampler:
         return Batch(**{f.name: self.tensors[f.name][index] for f in fields(Batch)})
 
     # The generator's state is what makes a resumed run draw the same batches as an unbroken one.
+    def get_state(self) -> torch.Tensor:
+        return self.generator.get_state()
+
+    def set_state(self, state: torch.Tensor) -> None:
+        self.generator.set_state(state)
+
+
+@dataclass(frozen=True)
+class SequenceBatch:
+    """Windows of ``K`` consecutive steps of one episode each, ``(B, K, ...)``; a window that
+    would run past its episode's end is padded at the end, where ``mask`` is 0.
+
+    ``reward_to_go`` is the undiscounted reward still to come from each step (scaled by the
+    sampler's ``reward_scale``), ``kappa`` the cost still to come (the cost-to-go label);
+    ``timestep`` the step index within the episode; ``episode`` (B,) the window's episode."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    reward_to_go: torch.Tensor
+    kappa: torch.Tensor
+    cost: torch.Tensor
+    timestep: torch.Tensor
+    mask: torch.Tensor
+    episode: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+
+class SequenceSampler:
+    """Uniform windows of ``context`` steps for sequence models (CDT): each window starts at
+    a transition drawn uniformly from the dataset, so every step is a window start equally
+    often. Same seeding and state interface as :class:`TransitionSampler`."""
+
+    def __init__(self, data: Dataset, context: int, device: str | torch.device = "cpu",
+                 seed: int = 0, reward_scale: float = 1.0):
+        if len(data) == 0:
+            raise ValueError("cannot sample from an empty dataset")
+        if context <= 0:
+            raise ValueError(f"context must be positive, got {context}")
+        self.device = torch.device(device)
+        self.context = context
+        starts = data.episode_starts()
+        ends = np.r_[starts[1:], len(data)]
+        episode_of_row = np.repeat(np.arange(len(starts)), ends - starts)
+        # Reward-to-go within each episode: a reversed cumulative sum restarted per episode.
+        rewards = data.rewards.astype(np.float64)
+        suffix = np.cumsum(rewards[::-1])[::-1]
+        after_episode = np.r_[suffix, 0.0][ends[episode_of_row]]
+        reward_to_go = (suffix - after_episode) * reward_scale
+
+        def tensor(array, dtype=torch.float32):
+            return torch.as_tensor(np.asarray(array), dtype=dtype).to(self.device)
+
+        # One padding row at the end: windows index it past their episode's last step.
+        pad = len(data)
+        self.tensors = {
+            "obs": tensor(np.r_[data.observations, np.zeros((1, data.obs_dim))]),
+            "act": tensor(np.r_[data.actions, np.zeros((1, data.act_dim))]),
+            "reward_to_go": tensor(np.r_[reward_to_go, 0.0]),
+            "kappa": tensor(np.r_[data.kappa, 0.0]),
+            "cost": tensor(np.r_[data.costs, 0.0]),
+            "timestep": tensor(np.r_[data.step, 0], torch.long),
+        }
+        self.episode_end = tensor(ends[episode_of_row], torch.long)
+        self.episode_of_row = tensor(episode_of_row, torch.long)
+        self.pad = pad
+        self.size = len(data)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def sample(self, batch_size: int) -> SequenceBatch:
+        start = torch.randint(self.size, (batch_size,), generator=self.generator,
+                              device=self.device)
+        index = start[:, None] + torch.arange(self.context, device=self.device)
+        inside = index < self.episode_end[start][:, None]
+        index = torch.where(inside, index, self.pad)
+        fields_ = {name: values[index] for name, values in self.tensors.items()}
+        return SequenceBatch(**fields_, mask=inside.float(), episode=self.episode_of_row[start])
+
     def get_state(self) -> torch.Tensor:
         return self.generator.get_state()
 

@@ -1,0 +1,254 @@
+"""CDT (SPEC 6): the constrained decision transformer.
+
+A sequence model conditioned on the reward still to come and the cost still allowed: a causal
+transformer reads the last ``context`` steps as tokens (reward-to-go, cost-to-go, state, action)
+and predicts the action from each state token, plus (weight 0.02) whether the step is costly
+from each action token. Trained by supervised learning on windows of dataset episodes, with
+CDT's Pareto-frontier augmentation: windows of frontier episodes sometimes get a reward target
+no episode of that cost reached, so an unattainable target is met by the safest best behaviour
+rather than by overspending.
+
+Budget-adaptive: at deployment the cost-to-go token is the remaining budget the rollout feeds
+in, the reward target starts at the best reward return of the dataset's episodes within the
+budget and is decremented by the rewards received. The policy is stateful (it acts on its own
+history), which the rollout supports through ``reset`` / ``act(..., env_ids)`` / ``observe``.
+
+Simplification: the action head is deterministic (MSE), not CDT's Gaussian with an entropy
+regulariser.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.data.dataset import Dataset
+from ccac.data.sampling import SequenceBatch, SequenceSampler
+
+
+@dataclass(frozen=True)
+class CDTConfig(AlgoConfig):
+    batch_size: int = 2048  # windows per gradient step
+    embed_dim: int = 128  # token width
+    layers: int = 3  # transformer blocks
+    heads: int = 8  # attention heads per block
+    context: int = 10  # steps per window (4 tokens each)
+    dropout: float = 0.1  # dropout inside the transformer
+    lr: float = 1e-4  # AdamW learning rate
+    weight_decay: float = 1e-4  # AdamW weight decay
+    warmup_steps: int = 500  # linear learning-rate warm-up
+    grad_clip: float = 0.25  # gradient-norm clipping
+    cost_loss_weight: float = 0.02  # weight of the cost-prediction loss
+    reward_scale: float = 0.1  # reward-to-go tokens are scaled by this
+    augment_prob: float = 0.2  # share of frontier windows given an unattainable reward target
+    max_timestep: int = 1000  # size of the timestep embedding (longer episodes are clipped)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.embed_dim % self.heads:
+            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by heads {self.heads}")
+        if not 0.0 <= self.augment_prob <= 1.0:
+            raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
+        for name in ("context", "layers", "warmup_steps", "max_timestep"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+
+def pareto_frontier(reward_returns: np.ndarray, cost_returns: np.ndarray) -> np.ndarray:
+    """One bool per episode: no other episode has a cost return <= its own and a larger
+    reward return."""
+    order = np.lexsort((-reward_returns, cost_returns))  # by cost, then by reward descending
+    best = -np.inf
+    frontier = np.zeros(len(order), dtype=bool)
+    for i in order:
+        if reward_returns[i] > best:
+            frontier[i], best = True, reward_returns[i]
+    return frontier
+
+
+class ReturnFrontier(nn.Module):
+    """The best reward return of the dataset's episodes within each cost budget, kept as
+    buffers so a loaded policy picks its deployment reward target without the data."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("costs", torch.zeros(1))
+        self.register_buffer("best_rewards", torch.zeros(1))
+
+    def fit(self, reward_returns: np.ndarray, cost_returns: np.ndarray) -> None:
+        order = np.argsort(cost_returns, kind="stable")
+        self.costs = torch.as_tensor(cost_returns[order], dtype=torch.float32)
+        self.best_rewards = torch.as_tensor(np.maximum.accumulate(reward_returns[order]),
+                                            dtype=torch.float32)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # The buffers' length is the dataset's episode count: take the saved shapes.
+        for name in ("costs", "best_rewards"):
+            if prefix + name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def target(self, budget: float) -> float:
+        """The best reward return within ``budget``; below every cost, the cheapest episode's."""
+        index = int(torch.searchsorted(self.costs, torch.tensor(float(budget)), right=True)) - 1
+        return float(self.best_rewards[max(index, 0)])
+
+
+class CDTModel(nn.Module):
+    """(B, K) windows -> predicted actions (B, K, A) and cost logits (B, K)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, c: CDTConfig):
+        super().__init__()
+        e = c.embed_dim
+        self.max_timestep = c.max_timestep
+        self.timestep = nn.Embedding(c.max_timestep + 1, e)
+        self.embed_return = nn.Linear(1, e)
+        self.embed_cost = nn.Linear(1, e)
+        self.embed_state = nn.Linear(obs_dim, e)
+        self.embed_action = nn.Linear(act_dim, e)
+        self.norm = nn.LayerNorm(e)
+        block = nn.TransformerEncoderLayer(e, c.heads, 4 * e, c.dropout, activation="gelu",
+                                           batch_first=True, norm_first=True)
+        self.transformer = nn.TransformerEncoder(block, c.layers, enable_nested_tensor=False)
+        self.action_head = nn.Linear(e, act_dim)
+        self.cost_head = nn.Linear(e, 1)
+
+    def forward(self, obs, act, reward_to_go, cost_to_go, timestep):
+        b, k = obs.shape[:2]
+        t = self.timestep(timestep.clamp(0, self.max_timestep))
+        tokens = torch.stack([self.embed_return(reward_to_go[..., None]) + t,
+                              self.embed_cost(cost_to_go[..., None]) + t,
+                              self.embed_state(obs) + t, self.embed_action(act) + t], dim=2)
+        tokens = self.norm(tokens.reshape(b, 4 * k, -1))
+        # Causal: a token sees itself and earlier ones only. Windows are padded at the end, so
+        # no real token ever attends to padding.
+        causal = torch.triu(torch.ones(4 * k, 4 * k, dtype=torch.bool, device=obs.device), 1)
+        h = self.transformer(tokens, mask=causal).reshape(b, k, 4, -1)
+        return torch.tanh(self.action_head(h[:, :, 2])), self.cost_head(h[:, :, 3]).squeeze(-1)
+
+
+def cdt_loss(pred_actions, cost_logits, batch: SequenceBatch, cost_weight: float):
+    """Masked action MSE + cost_weight * masked BCE of "this step is costly"."""
+    mask = batch.mask
+    valid = mask.sum().clamp(min=1)
+    action_loss = ((pred_actions - batch.act).pow(2).mean(-1) * mask).sum() / valid
+    costly = (batch.cost > 0).float()
+    bce = nn.functional.binary_cross_entropy_with_logits(cost_logits, costly, reduction="none")
+    cost_loss = (bce * mask).sum() / valid
+    return action_loss + cost_weight * cost_loss, action_loss, cost_loss
+
+
+class CDT(Algorithm):
+    name = "cdt"
+    Config = CDTConfig
+    default_steps = 100_000
+    budget_adaptive = True
+    stateful = True
+
+    def __init__(self, config: CDTConfig, obs_dim: int, act_dim: int, budget: float,
+                 device="cpu"):
+        super().__init__(config, obs_dim, act_dim, budget, device)
+        c = config
+        self.model = CDTModel(obs_dim, act_dim, c).to(self.device)
+        self.frontier = ReturnFrontier().to(self.device)
+        self.nets = {"model": self.model, "frontier": self.frontier}
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=c.lr,
+                                           weight_decay=c.weight_decay)
+        self.optimizers = {"model": self.optimizer}
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda step: min(1.0, (step + 1) / c.warmup_steps))
+        self._augment_gap: torch.Tensor | None = None  # per episode, set in prepare_data
+        self._history = None
+
+    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
+        rewards, costs = data.episode_returns()
+        self.frontier.fit(rewards, costs)
+        self.frontier.to(self.device)
+        # How far a frontier episode's reward target may be raised: up to the best return of
+        # the data; 0 for the other episodes (never augmented).
+        gap = np.where(pareto_frontier(rewards, costs), rewards.max() - rewards, 0.0)
+        self._augment_gap = torch.as_tensor(gap * self.config.reward_scale, dtype=torch.float32,
+                                            device=self.device)
+        return data
+
+    def make_sampler(self, data: Dataset, device: torch.device, seed: int):
+        return SequenceSampler(data, self.config.context, device, seed,
+                               reward_scale=self.config.reward_scale)
+
+    def update(self, batch: SequenceBatch) -> dict[str, torch.Tensor]:
+        c = self.config
+        if self._augment_gap is None:
+            raise RuntimeError("call prepare_data before update (it fits the return frontier)")
+        self.model.train()
+        gap = self._augment_gap[batch.episode]
+        chosen = torch.rand(len(batch), device=self.device) < c.augment_prob
+        raise_by = torch.where(chosen, torch.rand(len(batch), device=self.device) * gap, 0.0)
+        reward_to_go = batch.reward_to_go + raise_by[:, None] * batch.mask
+        pred, cost_logits = self.model(batch.obs, batch.act, reward_to_go, batch.kappa,
+                                       batch.timestep)
+        loss, action_loss, cost_loss = cdt_loss(pred, cost_logits, batch, c.cost_loss_weight)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        return {"loss": loss.detach(), "action_loss": action_loss.detach(),
+                "cost_loss": cost_loss.detach(), "augmented": chosen.float().mean()}
+
+    # -- acting on a history -----------------------------------------------------------------------
+    def reset(self, n: int, budget: float) -> None:
+        steps = self.config.max_timestep + 1
+        self._history = {
+            "obs": np.zeros((n, steps, self.obs_dim), np.float32),
+            "act": np.zeros((n, steps, self.act_dim), np.float32),
+            "reward_to_go": np.zeros((n, steps), np.float32),
+            "kappa": np.zeros((n, steps), np.float32),
+            "length": np.zeros(n, np.int64),
+            "target": np.full(n, self.frontier.target(budget) * self.config.reward_scale,
+                              np.float32),
+        }
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, kappa: np.ndarray, env_ids=None) -> np.ndarray:
+        if env_ids is None:  # a single step without history (e.g. a plain call)
+            self.reset(len(obs), self.budget)
+            env_ids = np.arange(len(obs))
+        h, k = self._history, self.config.context
+        env_ids = np.asarray(env_ids)
+        t = np.minimum(h["length"][env_ids], self.config.max_timestep)
+        h["obs"][env_ids, t] = obs
+        h["reward_to_go"][env_ids, t] = h["target"][env_ids]
+        h["kappa"][env_ids, t] = kappa
+        # The window: the last k steps up to now, left-aligned and padded at the end as in
+        # training; the action comes from the state token of the newest step.
+        start = np.maximum(t + 1 - k, 0)
+        index = np.minimum(start[:, None] + np.arange(k), self.config.max_timestep)
+        rows = env_ids[:, None]
+
+        def window(name):
+            return torch.as_tensor(h[name][rows, index], device=self.device)
+
+        timestep = torch.as_tensor(index, device=self.device)
+        self.model.eval()
+        pred, _ = self.model(window("obs"), window("act"), window("reward_to_go"),
+                             window("kappa"), timestep)
+        newest = torch.as_tensor(t - start, device=self.device)
+        actions = pred[torch.arange(len(env_ids), device=self.device), newest].cpu().numpy()
+        h["act"][env_ids, t] = actions
+        return actions
+
+    def observe(self, env_ids, rewards, costs) -> None:
+        h = self._history
+        h["target"][env_ids] -= np.asarray(rewards, np.float32) * self.config.reward_scale
+        h["length"][env_ids] += 1
+
+    def extra_state(self) -> dict:
+        return {"scheduler": self.scheduler.state_dict()}
+
+    def load_extra_state(self, state: dict) -> None:
+        if "scheduler" in state:
+            self.scheduler.load_state_dict(state["scheduler"])
