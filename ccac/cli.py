@@ -116,6 +116,23 @@ def cmd_train(args) -> None:
           eval_budgets=args.eval_budgets)
 
 
+def cmd_settings(args) -> None:
+    from ccac.algos.base import ALGORITHMS, get_algorithm
+    from ccac.config import describe
+
+    if args.name == "generator":
+        from ccac.generator import GeneratorConfig as config_class
+    elif args.name == "collect":
+        from ccac.data.collect import CollectConfig as config_class
+    elif args.name in ALGORITHMS:
+        config_class = get_algorithm(args.name).Config
+    else:
+        raise CLIError(f"unknown name {args.name!r}; known: {', '.join(ALGORITHMS)}, "
+                       "generator, collect")
+    print(f"{args.name} settings (--set KEY=VALUE, or a method's `overrides`), with defaults:")
+    print(describe(config_class))
+
+
 def cmd_train_generator(args) -> None:
     from ccac.generator import DEFAULT_STEPS, train_generator
 
@@ -211,7 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "unless --set ood_source=offline or none)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override an algorithm setting")
+                   help="override an algorithm setting (`ccac settings ALGO` lists them)")
     p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
                    help="write a train_log.csv row (mean update metrics) every K steps")
     p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
@@ -225,6 +242,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="budgets of the periodic evaluation (default: the training budget)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_train)
+
+    p = sub.add_parser("settings", help="list the settings of an algorithm (or of the "
+                       "generator or the collection) with their defaults and meanings")
+    p.add_argument("name", help="an algorithm (ccac, bc_safe, cql_saute, bcq_lag, bear_lag, "
+                   "cpq, coptidice, cdt), generator or collect")
+    p.set_defaults(handler=cmd_settings)
 
     p = sub.add_parser("train-generator", help="train CCAC's generator (CVAE + OOD classifier) "
                        "on a dataset")

@@ -34,3 +34,26 @@ def apply_overrides(config, overrides: list[str]):
             raise ValueError(f"setting {key!r}: cannot read {text!r} as {type(default).__name__}") from None
         updates[key] = value
     return type(config)(**{**asdict(config), **updates})
+
+
+def describe(config_class) -> str:
+    """One line per setting of a dataclass config: name, default and the comment written
+    beside the field in its source (where each setting is documented, once). Inherited fields
+    come first, as in the dataclass."""
+    import inspect
+    import re
+
+    comments: dict[str, str] = {}
+    for klass in reversed(config_class.__mro__):
+        try:
+            source = inspect.getsource(klass)
+        except (OSError, TypeError):
+            continue
+        for match in re.finditer(r"^\s+(\w+): [^=\n]+=[^#\n]*#\s*(.+)$", source, re.MULTILINE):
+            comments[match.group(1)] = match.group(2).strip()
+    defaults = config_class()
+    rows = [(f.name, repr(getattr(defaults, f.name)), comments.get(f.name, ""))
+            for f in fields(config_class)]
+    width = max(len(name) + len(default) for name, default, _ in rows) + 3
+    return "\n".join((f"  {name} = {default}".ljust(width + 2) + f"  {comment}").rstrip()
+                     for name, default, comment in rows)

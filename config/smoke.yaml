@@ -18,6 +18,13 @@ methods:
     filters: [full]           # the partial filter leaves no trajectory within its budget
     steps: 200
     overrides: {}
+  # The other baselines, a few steps each: enough to run every algorithm through the DAG.
+  cql_saute: {algo: cql_saute, filters: [full], steps: 20, overrides: {batch_size: 64}}
+  bcq_lag: {algo: bcq_lag, filters: [full], steps: 20, overrides: {batch_size: 64}}
+  bear_lag: {algo: bear_lag, filters: [full], steps: 20, overrides: {batch_size: 64}}
+  cpq: {algo: cpq, filters: [full], steps: 20, overrides: {batch_size: 64}}
+  coptidice: {algo: coptidice, filters: [full], steps: 20, overrides: {batch_size: 64}}
+  cdt: {algo: cdt, filters: [full], steps: 20, overrides: {batch_size: 64}}
 
 data:
   seed: 0

@@ -223,3 +223,16 @@ def test_cdt_acts_on_the_last_context_steps_of_its_history(make_dataset):
                              torch.tensor([[0.8, 0.7, 0.6]]), torch.tensor([kappas[1:]]),
                              torch.arange(1, 4)[None])
     assert np.allclose(actions[3][0], pred[0, 2].numpy(), atol=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_every_setting_is_documented_beside_its_field(name, capsys):
+    from ccac import cli
+    from ccac.config import describe
+
+    lines = describe(get_algorithm(name).Config).splitlines()
+    undocumented = [line.split("=")[0].strip() for line in lines
+                    if len(line.split("=", 1)[1].split()) < 2]
+    assert not undocumented, f"{name}: no comment beside {undocumented}"
+    assert cli.main(["settings", name]) == 0
+    assert "batch_size = " in capsys.readouterr().out

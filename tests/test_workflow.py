@@ -110,8 +110,13 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     assert result.returncode == 0, output
     assert job_counts(output) == {
         "dataset_raw": 1, "dataset_filter": 1, "dataset_info": 2, "train_generator": 2,
-        "train": 3, "rollout": 3, "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 15,
+        "train": 9, "rollout": 9, "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 27,
     }
+    # Every baseline runs through the DAG once, on the full data.
+    for method in ("cql_saute", "bcq_lag", "bear_lag", "cpq", "coptidice", "cdt"):
+        assert f"ccac train --algo {method} " in output
+        assert f"results/rollouts/BallRun/{method}/full-p1.0/seed0.parquet" in output
+        assert f"results/runs/BallRun/{method}/partial-p1.0" not in output
     assert ("ccac dataset filter results/data/BallRun/full.parquet "
             "results/data/BallRun/partial-p1.0.parquet --drop-safe-below 1") in output
     assert ("--out results/rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet "
@@ -232,7 +237,7 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                  "runs/BallRun/ccac/full-p1.0/seed0/train_log.csv"]:
         assert (results / path).is_file(), path
     table = pd.read_csv(results / "tables/table1.csv").set_index(["task", "method"])
-    for method in ("bc_safe", "ccac"):
+    for method in yaml.safe_load(SMOKE_CONFIG.read_text())["methods"]:
         row = table.loc[("BallRun", method)]
         assert (row["n_seeds"], row["n_episodes"]) == (1, 2)
     assert "the paper's" in (results / "tables/table1.md").read_text()

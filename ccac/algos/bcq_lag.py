@@ -39,9 +39,9 @@ class BCQLagConfig(AlgoConfig):
     clip_lambda: float = 0.75  # soft clipping: lambda min + (1 - lambda) max over the pair
     samples: int = 10  # proposals per next state in the Bellman targets
     critics: int = 2  # members of each critic ensemble
-    kp: float = 0.1  # PID Lagrangian gains
-    ki: float = 0.003
-    kd: float = 0.001
+    kp: float = 0.1  # proportional gain of the PID Lagrangian
+    ki: float = 0.003  # its integral gain
+    kd: float = 0.001  # its derivative gain
 
     def __post_init__(self):
         super().__post_init__()

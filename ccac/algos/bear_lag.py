@@ -43,9 +43,9 @@ class BEARLagConfig(AlgoConfig):
     samples: int = 10  # actions per state for the MMD and the Bellman targets
     clip_lambda: float = 0.75  # soft clipping: lambda min + (1 - lambda) max over the pair
     critics: int = 2  # members of each critic ensemble
-    kp: float = 0.1  # PID Lagrangian gains
-    ki: float = 0.003
-    kd: float = 0.001
+    kp: float = 0.1  # proportional gain of the PID Lagrangian
+    ki: float = 0.003  # its integral gain
+    kd: float = 0.001  # its derivative gain
 
 
 def gaussian_mmd(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -75,7 +75,7 @@ class CCACConfig(AlgoConfig):
     reward_critics: int = 4  # members of the Q_r ensemble (min over members is used)
     cost_critics: int = 4  # members of the Q_c ensemble
     multiplier_hidden_dim: int = 512  # width of the hidden layers of the multiplier networks
-    multiplier_hidden_layers: int = 2
+    multiplier_hidden_layers: int = 2  # their number of hidden layers
     ood_source: str = "cvae"  # OOD pairs for Q_c: cvae | offline | both | none (SPEC 5.7)
     epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: "kappa" or a number
     lambda_c: str = "network"  # the OOD multiplier: "network" of kappa, or one "scalar"
