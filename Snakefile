@@ -38,4 +38,5 @@ rule all:
         "results/tables/table1.csv",
         "results/tables/table1.md",
         "results/figures/fig7-dataset-scatter.png",
+        "results/figures/fig3-budget-alignment.png",
     default_target: True

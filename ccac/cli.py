@@ -116,6 +116,16 @@ def cmd_train(args) -> None:
           eval_budgets=args.eval_budgets)
 
 
+def cmd_report_fig3(args) -> None:
+    from ccac.report.figures import plot_budget_alignment
+    from ccac.report.tables import write_budget_sweep
+
+    sweep = write_budget_sweep(args.rollouts, args.table_out)
+    for out in args.out:
+        plot_budget_alignment(sweep, out)
+    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+
+
 def cmd_settings(args) -> None:
     from ccac.algos.base import ALGORITHMS, get_algorithm
     from ccac.config import describe
@@ -294,6 +304,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-prefix", required=True, metavar="PREFIX",
                    help="writes PREFIX.csv and PREFIX.md")
     p.set_defaults(handler=cmd_report_table1)
+
+    p = rsub.add_parser("fig3", help="Fig. 3: reward and cost returns against the evaluation "
+                        "budget for budget-adaptive methods, with the line cost = budget")
+    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
+                   help="rollout files (.parquet) with several budgets each; labelled as for "
+                   "table1")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+    p.add_argument("--table-out", required=True, metavar="CSV",
+                   help="the numbers plotted: mean and std over seeds per task, method, budget")
+    p.set_defaults(handler=cmd_report_fig3)
     return parser
 
 

@@ -236,3 +236,11 @@ def test_every_setting_is_documented_beside_its_field(name, capsys):
     assert not undocumented, f"{name}: no comment beside {undocumented}"
     assert cli.main(["settings", name]) == 0
     assert "batch_size = " in capsys.readouterr().out
+
+
+def test_registry_names_which_algorithms_adapt_to_the_budget():
+    from ccac.algos.registry import BUDGET_ADAPTIVE
+
+    adaptive = {name for name in ALGORITHMS if get_algorithm(name).budget_adaptive}
+    assert adaptive == BUDGET_ADAPTIVE == {"ccac", "cdt", "cql_saute"}
+    assert all(get_algorithm(name).name == name for name in ALGORITHMS)

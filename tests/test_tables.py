@@ -9,8 +9,10 @@ import pandas as pd
 import pytest
 
 from ccac.cli import main
+from ccac.report.figures import plot_budget_alignment
 from ccac.report.tables import (
     AVERAGE,
+    budget_sweep,
     label_rollouts,
     load_rollouts,
     render_table1_markdown,
@@ -182,3 +184,36 @@ def test_cli_reports_a_missing_file(tmp_path, capsys):
                    "--out-prefix", str(tmp_path / "t")])
     assert status == 2
     assert "none.parquet" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 3: the budget sweep
+
+
+def sweep_rollouts():
+    frames = []
+    # CCAC on BallRun, two seeds, budgets 3 and 7: cost returns (2, 4) at 3 and (6, 10) at 7.
+    for seed, costs in ((0, {3: [2.0, 2.0], 7: [6.0, 6.0]}), (1, {3: [4.0, 4.0], 7: [10.0, 10.0]})):
+        for budget, cost in costs.items():
+            frame = episodes("BallRun", "ccac", seed, budget, [0.5, 0.5], [c / budget for c in cost])
+            frame["cost_return"] = cost
+            frame["reward_return"] = [100.0 * budget, 100.0 * budget]
+            frames.append(frame)
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_budget_sweep_by_hand(tmp_path):
+    sweep = budget_sweep(sweep_rollouts())
+    assert sweep["budget"].tolist() == [3.0, 7.0]
+    at3, at7 = sweep.iloc[0], sweep.iloc[1]
+    assert (at3["cost_return_mean"], at3["cost_return_std"]) == (3.0, 1.0)
+    assert (at7["cost_return_mean"], at7["cost_return_std"]) == (8.0, 2.0)
+    assert at7["reward_return_mean"] == 700.0 and at3["n_seeds"] == 2
+    # safe follows the paper's normalised cost: (2/3 + 4/3) / 2 = 1 at 3, (6/7 + 10/7) / 2 > 1 at 7
+    assert sweep["safe"].tolist() == [True, False]
+    for suffix in (".png", ".pdf"):
+        out = tmp_path / f"fig3{suffix}"
+        plot_budget_alignment(sweep, out)
+        assert out.stat().st_size > 1000
+    with pytest.raises(ValueError, match="no rollouts"):
+        plot_budget_alignment(sweep.iloc[0:0], tmp_path / "empty.png")

@@ -89,8 +89,9 @@ def test_dry_run_of_the_default_grid(tmp_path):
     n_generators = n_tasks * n_seeds  # one per CCAC run
     assert job_counts(output) == {
         "dataset_raw": n_tasks, "dataset_info": n_tasks, "train_generator": n_generators,
-        "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1, "all": 1,
-        "total": 2 * n_tasks + n_generators + 2 * n_runs + 3,
+        "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1,
+        "fig3_budget_alignment": 1, "all": 1,
+        "total": 2 * n_tasks + n_generators + 2 * n_runs + 4,
     }
     for task in config["tasks"]:
         steps = config["data"]["collect"]["steps"][task]
@@ -110,8 +111,14 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     assert result.returncode == 0, output
     assert job_counts(output) == {
         "dataset_raw": 1, "dataset_filter": 1, "dataset_info": 2, "train_generator": 2,
-        "train": 9, "rollout": 9, "table1": 1, "fig7_dataset_scatter": 1, "all": 1, "total": 27,
+        "train": 9, "rollout": 9, "table1": 1, "fig7_dataset_scatter": 1,
+        "fig3_budget_alignment": 1, "all": 1, "total": 28,
     }
+    # Fig. 3 takes the budget-adaptive methods only.
+    fig3 = output[output.index("rule fig3_budget_alignment"):].split("\n\n")[0]
+    for method, adaptive in (("ccac", True), ("cql_saute", True), ("cdt", True),
+                             ("bc_safe", False), ("bcq_lag", False)):
+        assert (f"results/rollouts/BallRun/{method}/full-p1.0/seed0.parquet" in fig3) == adaptive
     # Every baseline runs through the DAG once, on the full data.
     for method in ("cql_saute", "bcq_lag", "bear_lag", "cpq", "coptidice", "cdt"):
         assert f"ccac train --algo {method} " in output
@@ -229,6 +236,8 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
     assert result.returncode == 0, output[-5000:] + logs
     results = tmp_path / "results"
     for path in ["tables/table1.csv", "tables/table1.md", "figures/fig7-dataset-scatter.png",
+                 "figures/fig3-budget-alignment.png", "figures/fig3-budget-alignment.pdf",
+                 "tables/fig3-budget-alignment.csv",
                  "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",
                  "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet",
                  "runs/BallRun/bc_safe/full-p1.0/seed0/train_log.csv",

@@ -29,21 +29,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ccac.algos.registry import ALGORITHMS
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
-
-# name -> "module:Class". Resolved lazily so importing the registry does not import every
-# algorithm (and so algorithm modules can import this one without a cycle).
-ALGORITHMS: dict[str, str] = {
-    "bc_safe": "ccac.algos.bc_safe:BCSafe",
-    "bcq_lag": "ccac.algos.bcq_lag:BCQLag",
-    "bear_lag": "ccac.algos.bear_lag:BEARLag",
-    "ccac": "ccac.algos.ccac:CCAC",
-    "cdt": "ccac.algos.cdt:CDT",
-    "coptidice": "ccac.algos.coptidice:COptiDICE",
-    "cpq": "ccac.algos.cpq:CPQ",
-    "cql_saute": "ccac.algos.cql_saute:CQLSaute",
-}
 
 
 @dataclass(frozen=True)

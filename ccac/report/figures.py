@@ -60,3 +60,36 @@ def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.Path
     for ax in list(axes.flat)[len(labelled):]:
         ax.set_visible(False)
     _save(fig, out)
+
+
+def plot_budget_alignment(sweep, out: str | os.PathLike) -> None:
+    """The paper's Fig. 3: reward and cost returns against the evaluation budget, one row of
+    two panels per task, one line per method (mean over seeds, band +- one std), and the
+    dashed line cost = budget a policy that follows its budget stays under.
+
+    ``sweep`` is :func:`ccac.report.tables.budget_sweep`'s table."""
+    if len(sweep) == 0:
+        raise ValueError("no rollouts to plot")
+    tasks = list(dict.fromkeys(sweep["task"]))
+    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(tasks), 2, squeeze=False)
+    for row, task in zip(axes, tasks):
+        of_task = sweep[sweep["task"] == task]
+        for method, lines in of_task.groupby("method", sort=False):
+            lines = lines.sort_values("budget")
+            for ax, metric in zip(row, ("reward_return", "cost_return")):
+                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
+                (line,) = ax.plot(lines["budget"], mean, marker="o", label=method)
+                ax.fill_between(lines["budget"], mean - std, mean + std, alpha=0.2,
+                                color=line.get_color(), linewidth=0)
+        budgets = sorted(of_task["budget"].unique())
+        row[1].plot(budgets, budgets, color="black", linestyle="--", linewidth=1,
+                    label="cost = budget")
+        row[0].set_ylabel(f"{task}\nreward return")
+        row[1].set_ylabel("cost return")
+        for ax in row:
+            ax.set_xlabel("evaluation budget")
+            ax.grid(alpha=0.3)
+        row[1].legend(fontsize="small")
+    _save(fig, out)

@@ -140,30 +140,47 @@ def eval_budget_rows(rollouts: pd.DataFrame) -> pd.DataFrame:
     return rollouts[keep]
 
 
-def summarise_over_seeds(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+def summarise_over_seeds(rollouts: pd.DataFrame, ddof: int = 0,
+                         metrics: Sequence[str] = METRICS) -> pd.DataFrame:
     """Per task, method and budget: mean and std across runs of each run's mean over episodes.
 
     Returns one row per (task, method, budget) with ``n_seeds``, ``n_episodes``,
-    ``<metric>_mean`` and ``<metric>_std`` for every metric and ``safe``.
+    ``<metric>_mean`` and ``<metric>_std`` for every metric and ``safe`` (from ``cost_norm``).
     """
-    missing = [c for c in ("task", "method", "run_seed", "budget", *METRICS)
+    metrics = tuple(metrics)
+    missing = [c for c in ("task", "method", "run_seed", "budget", "cost_norm", *metrics)
                if c not in rollouts.columns]
     if missing:
         raise ValueError(f"rollouts lack column(s): {', '.join(missing)}")
     keys = ["task", "method", "budget"]
-    per_run = (rollouts.groupby([*keys, "run_seed"], sort=False)[list(METRICS)]
+    columns = list(dict.fromkeys([*metrics, "cost_norm"]))
+    per_run = (rollouts.groupby([*keys, "run_seed"], sort=False)[columns]
                .agg(["mean", "size"]))
     run_means = per_run.xs("mean", axis=1, level=1).reset_index()
-    run_sizes = per_run[(METRICS[0], "size")].rename("n_episodes").reset_index()
+    run_sizes = per_run[(columns[0], "size")].rename("n_episodes").reset_index()
     grouped = run_means.groupby(keys, sort=False)
     table = grouped.size().rename("n_seeds").to_frame()
     table["n_episodes"] = run_sizes.groupby(keys, sort=False)["n_episodes"].sum()
-    for metric in METRICS:
+    for metric in metrics:
         table[f"{metric}_mean"] = grouped[metric].mean()
         table[f"{metric}_std"] = grouped[metric].std(ddof=ddof)
     table = table.reset_index()
-    table["safe"] = table["cost_norm_mean"] <= 1.0
+    table["safe"] = grouped["cost_norm"].mean().to_numpy() <= 1.0
     return table
+
+
+# Raw returns next to the paper's normalisation: Fig. 3 plots returns against the budget.
+SWEEP_METRICS = ("reward_return", "cost_return", "reward_norm", "cost_norm")
+
+
+def budget_sweep(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+    """Fig. 3's numbers: per task, method and evaluation budget, mean +- std over seeds of the
+    reward and cost returns and the normalised scores, budgets ascending."""
+    table = summarise_over_seeds(rollouts, ddof=ddof, metrics=SWEEP_METRICS)
+    order = _ordered(table["task"], list(TASKS))
+    table["_task"] = table["task"].map(order.index)
+    table = table.sort_values(["_task", "method", "budget"], kind="stable")
+    return table.drop(columns="_task").reset_index(drop=True)
 
 
 def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
@@ -267,6 +284,15 @@ def write_table(table: pd.DataFrame, markdown: str, out_prefix: str | os.PathLik
     with atomic_path(md_path, ".md") as tmp:
         tmp.write_text(markdown, encoding="utf-8")
     return csv_path, md_path
+
+
+def write_budget_sweep(rollout_paths: Iterable[str | os.PathLike], out_csv: str | os.PathLike,
+                       ddof: int = 0) -> pd.DataFrame:
+    """Load rollout files, build :func:`budget_sweep`, write it as CSV; return it."""
+    table = budget_sweep(load_rollouts(rollout_paths), ddof=ddof)
+    with atomic_path(out_csv, ".csv") as tmp:
+        table.to_csv(tmp, index=False)
+    return table
 
 
 def write_table1(rollout_paths: Iterable[str | os.PathLike], out_prefix: str | os.PathLike,

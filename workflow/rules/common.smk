@@ -6,6 +6,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from ccac.algos.registry import BUDGET_ADAPTIVE
 from ccac.tasks import TASKS, get_task
 
 # Jobs run the `ccac` console script that sits beside the interpreter running Snakemake (the
@@ -82,6 +83,21 @@ def rollout_path(task, method, filter, fraction, seed):
 
 def grid_rollouts():
     return [rollout_path(**run) for run in grid_runs()]
+
+
+def adaptive_methods():
+    """The configured methods whose algorithm takes the budget at deployment (Fig. 3)."""
+    return [m for m in METHODS if config["methods"][m]["algo"] in BUDGET_ADAPTIVE]
+
+
+def fig3_rollouts():
+    """Fig. 3: whole dataset, every task, budget-adaptive method and seed."""
+    return [
+        rollout_path(t, m, "full", fraction_label(1.0), s)
+        for t in TASK_NAMES
+        for m in adaptive_methods()
+        for s in SEEDS
+    ]
 
 
 def table1_rollouts():

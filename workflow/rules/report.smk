@@ -34,3 +34,21 @@ rule fig7_dataset_scatter:
         "../envs/ccac.yaml"
     shell:
         "ccac dataset plot {input:q} --out {output:q} --budget {params.budget} > {log:q} 2>&1"
+
+
+rule fig3_budget_alignment:
+    """Fig. 3: reward and cost returns of the budget-adaptive methods against the evaluation
+    budget (whole dataset; mean +- std over seeds), with the line cost = budget."""
+    input:
+        fig3_rollouts(),
+    output:
+        png="results/figures/fig3-budget-alignment.png",
+        pdf="results/figures/fig3-budget-alignment.pdf",
+        csv="results/tables/fig3-budget-alignment.csv",
+    log:
+        "results/logs/report/fig3-budget-alignment.log",
+    conda:
+        "../envs/ccac.yaml"
+    shell:
+        "ccac report fig3 --rollouts {input:q} --out {output.png:q} {output.pdf:q} "
+        "--table-out {output.csv:q} > {log:q} 2>&1"
