@@ -105,6 +105,23 @@ def test_dry_run_of_the_default_grid(tmp_path):
     assert output.count("--reference-data results/data/") == n_runs
 
 
+def test_dry_run_lists_the_papers_full_grid(tmp_path):
+    paper = REPO / "config" / "paper.yaml"
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n",
+                       "all", "--configfile", str(paper), cwd=tmp_path)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    config = yaml.safe_load(paper.read_text())
+    assert len(config["tasks"]) == 8 and len(config["fractions"]) == 4
+    tasks, seeds, fractions = 8, 3, 4
+    # BC-safe runs on the whole-data filter only; the other 7 methods on both filters.
+    runs_per_task_seed = (len(config["methods"]) - 1) * 2 * fractions + fractions
+    counts = job_counts(output)
+    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 1440
+    assert counts["train_generator"] == tasks * seeds * 2 * fractions  # CCAC: one per dataset
+    assert counts["dataset_raw"] == tasks
+
+
 def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     result = dry_run(tmp_path, SMOKE_CONFIG)
     output = result.stdout + result.stderr

@@ -1,0 +1,64 @@
+# The paper's full grid (SPEC 7): the eight Bullet-Safety-Gym tasks x 3 seeds x 4 data fractions
+# x {whole data, partial data} x every method, at the reference step counts. Far beyond a
+# laptop: about 3-4 h per CCAC run on a 2-core CPU, so run it on a cluster or a GPU box.
+#   snakemake -n all --configfile config/paper.yaml          # list the jobs
+# Self-contained: every key is set here. A --configfile is merged over config/config.yaml, so
+# a mapping given here (e.g. a method's overrides) adds to the default's keys; every method's
+# overrides are therefore spelled out.
+# Not expressible per task yet: the reference trains CCAC for 100k steps on CarRun and 300k on
+# DroneCircle, with batch 1024 on CarRun; this grid uses 200k and 512 everywhere.
+
+tasks: [BallRun, CarRun, DroneRun, AntRun, BallCircle, CarCircle, DroneCircle, AntCircle]
+seeds: [0, 1, 2]
+fractions: [1.0, 0.75, 0.5, 0.25]
+filters: [full, partial]
+
+methods:
+  ccac:
+    algo: ccac
+    steps: 200000
+    overrides:                # as in the default grid (config/config.yaml explains why)
+      kappa_input: normalised
+      critic_lr: 1.0e-4
+  bc_safe:
+    algo: bc_safe
+    filters: [full]           # the partial filter leaves no trajectory within its budget
+    steps: 100000
+    overrides: {}
+  cql_saute: {algo: cql_saute, steps: 200000, overrides: {}}
+  bcq_lag: {algo: bcq_lag, steps: 100000, overrides: {}}
+  bear_lag: {algo: bear_lag, steps: 300000, overrides: {}}
+  cpq: {algo: cpq, steps: 100000, overrides: {}}
+  coptidice: {algo: coptidice, steps: 100000, overrides: {}}
+  cdt: {algo: cdt, steps: 100000, overrides: {}}
+
+data:
+  seed: 0
+  filter_seed: 0
+  partial_threshold: {}       # the task table's: 10 for Run and Circle tasks
+  collect:
+    default_steps: 2000000
+    steps:
+      BallRun: 1000000
+      BallCircle: 600000
+    threads: 1
+    overrides: {}
+
+generator:
+  steps: 200000               # the reference M
+  overrides: {}
+
+train:
+  device: auto                # CUDA when present
+  log_every: null
+  checkpoint_every: 10000     # long runs: resume after a preempted job
+  eval_every: null
+  eval_episodes: null
+
+rollout:
+  budgets: [3, 4, 5, 6, 7, 8, 9]
+  episodes: 20
+  seed_offset: 1000
+
+report:
+  scatter_budget: 5
