@@ -337,6 +337,7 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("reward_critic", v) for v in C.REWARD_CRITICS] + \
     [("generator_mode", v) for v in C.GENERATOR_MODES] + \
     [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("kappa_input", v) for v in C.KAPPA_INPUTS] + \
+    [("cost_aggregate", v) for v in C.COST_AGGREGATES] + \
     [("epsilon", "kappa"), ("epsilon", "30")]
 
 
@@ -525,3 +526,19 @@ def test_resumed_finetune_run_equals_uninterrupted_run(tmp_path, data_file, gene
     for net in ("actor", "cost_critic", "lambda_c", "generator"):
         for key in whole[net]:
             assert torch.equal(whole[net][key], resumed[net][key]), (net, key)
+
+
+@pytest.mark.parametrize("aggregate", C.COST_AGGREGATES)
+def test_cost_targets_and_actor_take_the_configured_member_aggregate(aggregate):
+    algo = make_algo(cost_aggregate=aggregate)
+    q = torch.tensor([[1.0, 5.0], [3.0, 2.0], [2.0, 4.0], [0.5, 6.0]])  # 4 members, 2 rows
+    expected = q.min(0).values if aggregate == "min" else q.max(0).values
+    assert torch.equal(algo._aggregate_cost(q), expected)
+    batch = make_batch(done=torch.zeros(32))
+    with torch.no_grad():
+        next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], 1)
+        torch.manual_seed(7)
+        members = algo.cost_critic_target(torch.cat([next_x, algo.actor.sample(next_x)], 1))
+        torch.manual_seed(7)
+        _, cost_target = algo.targets(batch)
+    assert torch.allclose(cost_target, batch.cost + 0.99 * algo._aggregate_cost(members))

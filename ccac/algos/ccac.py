@@ -56,6 +56,7 @@ REWARD_CRITICS = ("bellman", "iql")
 GENERATOR_MODES = ("frozen", "finetune")
 LAMBDA_C_KINDS = ("network", "scalar")
 KAPPA_INPUTS = ("normalised", "raw")
+COST_AGGREGATES = ("min", "max")
 
 
 @dataclass(frozen=True)
@@ -83,12 +84,14 @@ class CCACConfig(AlgoConfig):
     iql_tau: float = 0.7  # expectile of the IQL value regression
     generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
     kappa_input: str = "raw"  # kappa as network input: raw (reference) | normalised (/ max kappa)
+    cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference) | max
 
     def __post_init__(self):
         super().__post_init__()
         for name, allowed in (("ood_source", OOD_SOURCES), ("reward_critic", REWARD_CRITICS),
                               ("generator_mode", GENERATOR_MODES),
-                              ("lambda_c", LAMBDA_C_KINDS), ("kappa_input", KAPPA_INPUTS)):
+                              ("lambda_c", LAMBDA_C_KINDS), ("kappa_input", KAPPA_INPUTS),
+                              ("cost_aggregate", COST_AGGREGATES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -404,7 +407,7 @@ class CCAC(Algorithm):
         c = self.config
         next_x = torch.cat([batch.next_obs, self.kappa_scale(batch.next_kappa)[:, None]], dim=1)
         next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
-        next_cost = self.cost_critic_target(next_xa).min(0).values
+        next_cost = self._aggregate_cost(self.cost_critic_target(next_xa))
         if self.value is None:
             next_reward = self.reward_critic_target(next_xa).min(0).values
         else:
@@ -466,7 +469,7 @@ class CCAC(Algorithm):
         c = self.config
         xa_pi = torch.cat([x, self.actor.sample(x)], dim=1)
         q_reward_pi = self.reward_critic(xa_pi, detach_params=True).min(0).values
-        q_cost_pi = self.cost_critic(xa_pi, detach_params=True).min(0).values
+        q_cost_pi = self._aggregate_cost(self.cost_critic(xa_pi, detach_params=True))
         lambda_a = self._multiplier(self.lambda_a, batch.kappa)
         loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, batch.kappa)
         loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, batch.kappa,
@@ -475,6 +478,15 @@ class CCAC(Algorithm):
         return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
                 "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
                 "lambda_a": lambda_a.detach().mean()}
+
+    def _aggregate_cost(self, q_cost: torch.Tensor) -> torch.Tensor:
+        """Q_c over the ensemble (E, B) -> (B,) for the Bellman target and the actor. The
+        reference takes the min, which is optimistic for a cost: an action one member
+        underrates looks cheap. ``max`` is the pessimistic choice. The OOD term always takes
+        the min: pushing the lowest member up is what raises every member over time."""
+        if self.config.cost_aggregate == "max":
+            return q_cost.max(0).values
+        return q_cost.min(0).values
 
     def _multiplier(self, net: nn.Module, kappa: torch.Tensor) -> torch.Tensor:
         """net(kappa), evaluated once per distinct budget. Costs are mostly 0/1, so a batch's
