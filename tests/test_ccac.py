@@ -338,6 +338,7 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("generator_mode", v) for v in C.GENERATOR_MODES] + \
     [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("kappa_input", v) for v in C.KAPPA_INPUTS] + \
     [("cost_aggregate", v) for v in C.COST_AGGREGATES] + \
+    [("critic_output", v) for v in C.CRITIC_OUTPUTS] + \
     [("epsilon", "kappa"), ("epsilon", "30")]
 
 

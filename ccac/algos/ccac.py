@@ -57,6 +57,7 @@ GENERATOR_MODES = ("frozen", "finetune")
 LAMBDA_C_KINDS = ("network", "scalar")
 KAPPA_INPUTS = ("normalised", "raw")
 COST_AGGREGATES = ("min", "max")
+CRITIC_OUTPUTS = ("softplus", "linear")
 
 
 @dataclass(frozen=True)
@@ -85,13 +86,15 @@ class CCACConfig(AlgoConfig):
     generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
     kappa_input: str = "raw"  # kappa as network input: raw (reference) | normalised (/ max kappa)
     cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference) | max
+    critic_output: str = "softplus"  # critics' output: softplus, Q >= 0 (reference) | linear
 
     def __post_init__(self):
         super().__post_init__()
         for name, allowed in (("ood_source", OOD_SOURCES), ("reward_critic", REWARD_CRITICS),
                               ("generator_mode", GENERATOR_MODES),
                               ("lambda_c", LAMBDA_C_KINDS), ("kappa_input", KAPPA_INPUTS),
-                              ("cost_aggregate", COST_AGGREGATES)):
+                              ("cost_aggregate", COST_AGGREGATES),
+                              ("critic_output", CRITIC_OUTPUTS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -334,7 +337,8 @@ class CCAC(Algorithm):
         self.dedupe_kappa = self.device.type == "cpu"
 
     def _make_critic(self, in_dim: int, members: int, hidden: tuple[int, ...]) -> nn.Module:
-        return EnsembleCritic(in_dim, members, hidden).to(self.device)
+        positive = self.config.critic_output == "softplus"
+        return EnsembleCritic(in_dim, members, hidden, positive=positive).to(self.device)
 
     # -- the generator ---------------------------------------------------------------------------
     def attach_generator(self, generator, data: Dataset | None = None) -> None:
