@@ -10,13 +10,15 @@ methods:
   ccac:
     algo: ccac
     steps: 20000              # the paper: 200000 (about 3.5 h per run on this CPU)
-    # Two departures from the reference settings, which diverge on our data (the softplus cost
-    # critic collapses into its flat region within ~1000 steps): the networks see kappa / max
-    # kappa instead of raw kappa, and the critics learn at 1e-4 (the reference trainer's own
-    # default) instead of 1e-3. `overrides: {}` is the reference configuration.
+    # Three departures from the reference settings, under which the cost critic collapses on
+    # our data (config/README.md, "CCAC on our data"): the networks see kappa / max kappa
+    # instead of raw kappa, the critics learn at 1e-4 (the reference trainer's own default)
+    # instead of 1e-3, and the cost critic's targets and the actor take the max over its
+    # members (pessimistic for a cost) instead of the min. `overrides: {}` is the reference.
     overrides:
       kappa_input: normalised
       critic_lr: 1.0e-4
+      cost_aggregate: max
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

@@ -20,6 +20,7 @@ methods:
     overrides:                # as in the default grid (config/config.yaml explains why)
       kappa_input: normalised
       critic_lr: 1.0e-4
+      cost_aggregate: max
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
