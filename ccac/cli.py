@@ -126,6 +126,17 @@ def cmd_report_fig3(args) -> None:
     print(f"wrote {args.table_out} and {', '.join(args.out)}")
 
 
+def cmd_diagnose(args) -> None:
+    from ccac.algos.base import load_policy
+    from ccac.data import dataset
+    from ccac.diagnostics import critic_report
+
+    report = critic_report(load_policy(args.policy), dataset.load(args.data), rows=args.rows)
+    width = max(map(len, report))
+    for key, value in report.items():
+        print(f"{key:<{width}}  {value:.4g}")
+
+
 def cmd_settings(args) -> None:
     from ccac.algos.base import ALGORITHMS, get_algorithm
     from ccac.config import describe
@@ -252,6 +263,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="budgets of the periodic evaluation (default: the training budget)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_train)
+
+    p = sub.add_parser("diagnose", help="health of a trained CCAC policy's critics and actor "
+                       "on its dataset (no rollouts): Q against the data's discounted returns, "
+                       "softplus saturation, saturated actions")
+    p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
+    p.add_argument("--data", required=True, help="its training dataset (.parquet)")
+    p.add_argument("--rows", type=_positive_int, default=4096, help="transitions to sample")
+    p.set_defaults(handler=cmd_diagnose)
 
     p = sub.add_parser("settings", help="list the settings of an algorithm (or of the "
                        "generator or the collection) with their defaults and meanings")

@@ -543,3 +543,35 @@ def test_cost_targets_and_actor_take_the_configured_member_aggregate(aggregate):
         torch.manual_seed(7)
         _, cost_target = algo.targets(batch)
     assert torch.allclose(cost_target, batch.cost + 0.99 * algo._aggregate_cost(members))
+
+
+# ---------------------------------------------------------------------------------------------
+# diagnostics
+
+
+def test_discounted_to_go_by_hand():
+    from ccac.diagnostics import discounted_to_go
+
+    values = np.array([1.0, 2.0, 4.0, 1.0, 1.0])
+    episode = np.array([0, 0, 0, 1, 1])
+    # gamma 0.5: episode 0: 1 + 0.5 * (2 + 0.5 * 4) = 3, 2 + 2 = 4, 4; episode 1: 1.5, 1
+    assert discounted_to_go(values, episode, 0.5).tolist() == [3.0, 4.0, 4.0, 1.5, 1.0]
+
+
+def test_diagnose_reports_a_flat_softplus_and_a_saturated_actor(tmp_path, data_file, capsys):
+    from ccac.diagnostics import critic_report
+
+    out = tmp_path / "run"
+    train("ccac", data_file, out, steps=5, seed=0, device="cpu", progress=False,
+          overrides=TINY_OVERRIDES + ["ood_source=offline"])
+    algo, data = load_policy(out), dataset.load(data_file)
+    report = critic_report(algo, data, rows=50)
+    assert report["cost_flat_share"] == 0.0 and np.isfinite(list(report.values())).all()
+    with torch.no_grad():  # push every cost member into the flat region, the actor to a corner
+        algo.cost_critic.net.layers[-1].bias.fill_(-100.0)
+        algo.actor.mean.bias.fill_(50.0)
+    report = critic_report(algo, data, rows=50)
+    assert report["cost_flat_share"] == 1.0 and report["q_cost_data"] < 1e-6
+    assert report["actor_saturated_share"] == 1.0
+    assert cli.main(["diagnose", "--policy", str(out), "--data", str(data_file)]) == 0
+    assert "mc_cost_data" in capsys.readouterr().out
