@@ -119,7 +119,13 @@ def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
         with single_threaded_torch():
             for budget in tqdm(list(budgets), desc=f"rollout {task.name}", disable=not progress):
                 budget = float(budget)
-                rewards, costs, lengths = _run_budget(policy, pool, budget, switch, step_rows)
+                # Policies that sample at act time (BCQ-Lag's proposals) draw from torch's
+                # global generator: seed it per budget, in a fork so the caller's stream is
+                # left as it was.
+                with torch.random.fork_rng(devices=[]):
+                    torch.manual_seed(seed)
+                    rewards, costs, lengths = _run_budget(policy, pool, budget, switch,
+                                                          step_rows)
                 for i in range(episodes):
                     row = {"budget": budget, "seed": seed, "episode": i,
                            "reward_return": rewards[i], "cost_return": costs[i],

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -42,9 +43,16 @@ class Recorder:
 
     def __init__(self, policy):
         self.policy, self.actions = policy, []
+        self.stateful = getattr(policy, "stateful", False)  # pass CDT's history hooks through
 
-    def act(self, obs, kappa):
-        actions = self.policy.act(obs, kappa)
+    def reset(self, n, budget):
+        self.policy.reset(n, budget)
+
+    def observe(self, env_ids, rewards, costs):
+        self.policy.observe(env_ids, rewards, costs)
+
+    def act(self, obs, kappa, **kwargs):
+        actions = self.policy.act(obs, kappa, **kwargs)
         self.actions.append(np.asarray(actions))
         return actions
 
@@ -80,6 +88,8 @@ def test_algorithm_trains_saves_loads_and_rolls_out(name, tmp_path, data_file):
 
     recorder = Recorder(loaded)
     episodes = run_episodes(recorder, "BallRun", budgets=[5.0], episodes=2, seed=0)
+    again = run_episodes(loaded, "BallRun", budgets=[5.0], episodes=2, seed=0)
+    pd.testing.assert_frame_equal(episodes, again)  # seeded: sampling policies included
     assert len(episodes) == 2 and np.isfinite(episodes["reward_return"]).all()
     actions = np.concatenate(recorder.actions)
     assert actions.shape == (200, ACT_DIM)  # 2 episodes of BallRun's 100 steps
