@@ -330,3 +330,12 @@ class LogScalar(nn.Module):
 
     def forward(self) -> torch.Tensor:
         return self.log_value.exp()
+
+
+@torch.no_grad()
+def polyak_update(pairs, tau: float) -> None:
+    """target <- (1 - tau) target + tau online for each (target, online) module pair, in one
+    fused pass over all their parameters."""
+    targets = [p for target, _ in pairs for p in target.parameters()]
+    onlines = [p for _, online in pairs for p in online.parameters()]
+    torch._foreach_lerp_(targets, onlines, tau)

@@ -254,3 +254,17 @@ def test_registry_names_which_algorithms_adapt_to_the_budget():
     adaptive = {name for name in ALGORITHMS if get_algorithm(name).budget_adaptive}
     assert adaptive == BUDGET_ADAPTIVE == {"ccac", "cdt", "cql_saute"}
     assert all(get_algorithm(name).name == name for name in ALGORITHMS)
+
+
+def test_polyak_update_by_hand():
+    from ccac.nets import polyak_update
+
+    target, online = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        for p in target.parameters():
+            p.fill_(0.0)
+        for p in online.parameters():
+            p.fill_(1.0)
+    polyak_update([(target, online)], 0.25)
+    assert all(torch.all(p == 0.25) for p in target.parameters())
+    assert all(torch.all(p == 1.0) for p in online.parameters())

@@ -20,7 +20,7 @@ from ccac.algos.base import AlgoConfig, Algorithm
 from ccac.algos.lagrangian import PIDLagrangian, q_threshold
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
-from ccac.nets import ActionVAE, EnsembleCritic, mlp
+from ccac.nets import ActionVAE, EnsembleCritic, mlp, polyak_update
 from ccac.tasks import get_task
 
 
@@ -155,9 +155,7 @@ class BCQLag(Algorithm):
         loss_actor = (-q_r_pi + multiplier * q_c_pi).mean()
         self.step("actor", loss_actor)
 
-        with torch.no_grad():
-            for target, online in self._targets:
-                torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), c.tau)
+        polyak_update(self._targets, c.tau)
         return {"loss_vae": loss_vae.detach(), "loss_critic": loss_critic.detach(),
                 "loss_actor": loss_actor.detach(), "q_reward_pi": q_r_pi.detach().mean(),
                 "q_cost_pi": q_c_pi.detach().mean(), "lagrangian": multiplier}

@@ -20,7 +20,13 @@ from ccac.algos.bcq_lag import soft_clipped
 from ccac.algos.lagrangian import PIDLagrangian, q_threshold
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
-from ccac.nets import ActionVAE, EnsembleCritic, LogScalar, SquashedGaussianActor
+from ccac.nets import (
+    ActionVAE,
+    EnsembleCritic,
+    LogScalar,
+    SquashedGaussianActor,
+    polyak_update,
+)
 from ccac.tasks import get_task
 
 LOG_MMD_WEIGHT_MIN, LOG_MMD_WEIGHT_MAX = -5.0, 10.0
@@ -144,10 +150,8 @@ class BEARLag(Algorithm):
         loss_mmd_weight = -mmd_weight * (mmd.detach().mean() - c.mmd_threshold)
         self.step(("actor", "mmd_weight"), loss_actor + loss_mmd_weight)
 
-        with torch.no_grad():
-            for target, online in ((self.reward_critic_target, self.reward_critic),
-                                   (self.cost_critic_target, self.cost_critic)):
-                torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), c.tau)
+        polyak_update([(self.reward_critic_target, self.reward_critic),
+                       (self.cost_critic_target, self.cost_critic)], c.tau)
         return {"loss_vae": loss_vae.detach(), "loss_critics": loss_critics.detach(),
                 "loss_actor": loss_actor.detach(), "mmd": mmd.detach().mean(),
                 "mmd_weight": mmd_weight.detach(), "q_cost_pi": q_c_pi.detach().mean(),

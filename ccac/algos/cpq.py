@@ -20,7 +20,13 @@ from ccac.algos.base import AlgoConfig, Algorithm
 from ccac.algos.lagrangian import q_threshold
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
-from ccac.nets import ActionVAE, EnsembleCritic, LogScalar, SquashedGaussianActor
+from ccac.nets import (
+    ActionVAE,
+    EnsembleCritic,
+    LogScalar,
+    SquashedGaussianActor,
+    polyak_update,
+)
 from ccac.tasks import get_task
 
 
@@ -139,10 +145,8 @@ class CPQ(Algorithm):
         loss_entropy = -(self.entropy.log_value * (log_prob.detach() + self.target_entropy)).mean()
         self.step(("actor", "entropy"), loss_actor + loss_entropy)
 
-        with torch.no_grad():
-            for target, online in ((self.reward_critic_target, self.reward_critic),
-                                   (self.cost_critic_target, self.cost_critic)):
-                torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), c.tau)
+        polyak_update([(self.reward_critic_target, self.reward_critic),
+                       (self.cost_critic_target, self.cost_critic)], c.tau)
         return {"loss_vae": loss_vae.detach(), "loss_critics": loss_critics.detach(),
                 "loss_actor": loss_actor.detach(), "ood_share": ood.float().mean(),
                 "ood_q_cost": ood_q.detach(), "ood_weight": ood_weight.detach(),

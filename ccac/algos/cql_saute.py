@@ -19,7 +19,13 @@ import torch
 from ccac.algos.base import AlgoConfig, Algorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
-from ccac.nets import EnsembleCritic, KappaScale, LogScalar, SquashedGaussianActor
+from ccac.nets import (
+    EnsembleCritic,
+    KappaScale,
+    LogScalar,
+    SquashedGaussianActor,
+    polyak_update,
+)
 
 
 @dataclass(frozen=True)
@@ -128,9 +134,7 @@ class CQLSaute(Algorithm):
         loss_alpha = -(self.alpha.log_value * (log_prob.detach() + self.target_entropy)).mean()
         self.step("alpha", loss_alpha)
 
-        with torch.no_grad():
-            torch._foreach_lerp_(list(self.critic_target.parameters()),
-                                 list(self.critic.parameters()), c.tau)
+        polyak_update([(self.critic_target, self.critic)], c.tau)
         return {"loss_bellman": loss_bellman.detach(), "loss_cql": loss_cql.detach(),
                 "loss_actor": loss_actor.detach(), "q_data": q_data.detach().mean(),
                 "alpha": alpha}
