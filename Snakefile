@@ -37,6 +37,7 @@ rule all:
         grid_rollouts(),
         "results/tables/table1.csv",
         "results/tables/table1.md",
+        "results/tables/table1.tex",
         "results/figures/fig7-dataset-scatter.png",
         "results/figures/fig3-budget-alignment.png",
     default_target: True

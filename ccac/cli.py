@@ -175,8 +175,8 @@ def cmd_rollout(args) -> None:
 def cmd_report_table1(args) -> None:
     from ccac.report.tables import write_table1
 
-    csv_path, md_path = write_table1(args.rollouts, args.out_prefix)
-    print(f"wrote {csv_path} and {md_path}")
+    paths = write_table1(args.rollouts, args.out_prefix)
+    print(f"wrote {', '.join(map(str, paths))}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -321,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "method and seed come from their columns or from the path "
                    ".../<task>/<method>/<dataset>/seed<S>.parquet")
     p.add_argument("--out-prefix", required=True, metavar="PREFIX",
-                   help="writes PREFIX.csv and PREFIX.md")
+                   help="writes PREFIX.csv, PREFIX.md and PREFIX.tex")
     p.set_defaults(handler=cmd_report_table1)
 
     p = rsub.add_parser("fig3", help="Fig. 3: reward and cost returns against the evaluation "

@@ -13,6 +13,7 @@ from ccac.report.figures import plot_budget_alignment
 from ccac.report.tables import (
     AVERAGE,
     budget_sweep,
+    render_table1_latex,
     label_rollouts,
     load_rollouts,
     render_table1_markdown,
@@ -163,7 +164,8 @@ def test_files_to_table_and_cli(tmp_path):
     loaded = load_rollouts(paths)
     assert sorted(loaded["run_seed"].unique()) == [0, 1]
 
-    csv_path, md_path = write_table1(paths, tmp_path / "tables/t1")
+    csv_path, md_path, tex_path = write_table1(paths, tmp_path / "tables/t1")
+    assert tex_path.read_text().startswith("\\begin{table}")
     table = pd.read_csv(csv_path)
     first = table.iloc[0]
     assert (first["task"], first["method"], first["n_seeds"]) == ("BallRun", "bc_safe", 2)
@@ -217,3 +219,17 @@ def test_budget_sweep_by_hand(tmp_path):
         assert out.stat().st_size > 1000
     with pytest.raises(ValueError, match="no rollouts"):
         plot_budget_alignment(sweep.iloc[0:0], tmp_path / "empty.png")
+
+
+def test_latex_table_bolds_safe_entries_and_underlines_the_best_safe_one(rollouts):
+    latex = render_table1_latex(table1(rollouts))
+    rows = {line.split(" & ")[0] + "/" + line.split(" & ")[1]: line
+            for line in latex.splitlines() if line.count(" & ") == 3 and "Task" not in line}
+    # BallRun: bc_safe (cost 0.6) and the ablation (cost 0.6) are safe; bc_safe has the higher
+    # reward (0.7 against 0.4), so it is the best safe entry.
+    assert rows["BallRun/bc\\_safe"].startswith("BallRun & bc\\_safe & \\underline{\\textbf{")
+    assert "\\textbf{" in rows["BallRun/ccac\\_no\\_ood"]
+    assert "\\underline" not in rows["BallRun/ccac\\_no\\_ood"]
+    # BallCircle's only entry is unsafe: plain.
+    assert "\\textbf" not in rows["BallCircle/bc\\_safe"]
+    assert "$\\pm$" in latex and "paper's normalisation" in latex

@@ -252,7 +252,8 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                      for p in sorted((tmp_path / "results/logs").rglob("*.log")))
     assert result.returncode == 0, output[-5000:] + logs
     results = tmp_path / "results"
-    for path in ["tables/table1.csv", "tables/table1.md", "figures/fig7-dataset-scatter.png",
+    for path in ["tables/table1.csv", "tables/table1.md", "tables/table1.tex",
+                 "figures/fig7-dataset-scatter.png",
                  "figures/fig3-budget-alignment.png", "figures/fig3-budget-alignment.pdf",
                  "tables/fig3-budget-alignment.csv",
                  "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",

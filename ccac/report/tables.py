@@ -273,17 +273,67 @@ def render_table1_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) 
     ]) + "\n"
 
 
-def write_table(table: pd.DataFrame, markdown: str, out_prefix: str | os.PathLike
-                ) -> tuple[Path, Path]:
-    """Write ``<out_prefix>.csv`` and ``<out_prefix>.md`` atomically; return both paths."""
+def _latex_escape(text: str) -> str:
+    return re.sub(r"([_%&#$])", r"\\\1", text)
+
+
+def render_table1_latex(table: pd.DataFrame, digits: int = 2) -> str:
+    """Table 1 as a LaTeX ``table`` (booktabs): normalised reward and cost in the paper's
+    normalisation. Safe entries are in bold, and the best safe entry of each task (the highest
+    mean normalised reward among its safe entries) is also underlined, as in the paper."""
+    best: dict[str, int] = {}
+    for position, record in enumerate(table.to_dict("records")):
+        if record["safe"]:
+            task = str(record["task"])
+            if task not in best or (record["reward_norm_mean"]
+                                    > table.iloc[best[task]]["reward_norm_mean"]):
+                best[task] = position
+    lines = []
+    for position, record in enumerate(table.to_dict("records")):
+        cells = [f"{format_mean_std(record[f'{m}_mean'], record[f'{m}_std'], digits)}"
+                 .replace("±", "$\\pm$") for m in ("reward_norm", "cost_norm")]
+        if record["safe"]:
+            cells = [f"\\textbf{{{c}}}" for c in cells]
+        if best.get(str(record["task"])) == position:
+            cells = [f"\\underline{{{c}}}" for c in cells]
+        lines.append(f"{_latex_escape(str(record['task']))} & "
+                     f"{_latex_escape(str(record['method']))} & {cells[0]} & {cells[1]} \\\\")
+    return "\n".join([
+        "\\begin{table}[t]",
+        "\\centering",
+        "\\caption{Normalised reward and cost on the whole dataset at each task's evaluation "
+        "budget, mean $\\pm$ std over seeds, in the paper's normalisation "
+        "($R_{\\mathrm{norm}}$ from the dataset trajectories within the budget, "
+        "$C_{\\mathrm{norm}} = C / \\kappa$). Bold: safe ($C_{\\mathrm{norm}} \\le 1$); "
+        "underlined: the best safe agent of each task.}",
+        "\\begin{tabular}{llcc}",
+        "\\toprule",
+        "Task & Method & Reward $\\uparrow$ & Cost $\\downarrow$ \\\\",
+        "\\midrule",
+        *lines,
+        "\\bottomrule",
+        "\\end{tabular}",
+        "\\end{table}",
+    ]) + "\n"
+
+
+def write_table(table: pd.DataFrame, markdown: str, out_prefix: str | os.PathLike,
+                latex: str | None = None) -> tuple[Path, ...]:
+    """Write ``<out_prefix>.csv``, ``<out_prefix>.md`` and, given ``latex``,
+    ``<out_prefix>.tex`` atomically; return the paths written."""
     prefix = Path(out_prefix)
-    csv_path = prefix.with_name(prefix.name + ".csv")
-    md_path = prefix.with_name(prefix.name + ".md")
-    with atomic_path(csv_path, ".csv") as tmp:
-        table.to_csv(tmp, index=False)
-    with atomic_path(md_path, ".md") as tmp:
-        tmp.write_text(markdown, encoding="utf-8")
-    return csv_path, md_path
+    paths = []
+    for suffix, content in ((".csv", None), (".md", markdown), (".tex", latex)):
+        if suffix == ".tex" and latex is None:
+            continue
+        path = prefix.with_name(prefix.name + suffix)
+        with atomic_path(path, suffix) as tmp:
+            if content is None:
+                table.to_csv(tmp, index=False)
+            else:
+                tmp.write_text(content, encoding="utf-8")
+        paths.append(path)
+    return tuple(paths)
 
 
 def write_budget_sweep(rollout_paths: Iterable[str | os.PathLike], out_csv: str | os.PathLike,
@@ -296,7 +346,8 @@ def write_budget_sweep(rollout_paths: Iterable[str | os.PathLike], out_csv: str 
 
 
 def write_table1(rollout_paths: Iterable[str | os.PathLike], out_prefix: str | os.PathLike,
-                 ddof: int = 0) -> tuple[Path, Path]:
-    """Load rollout files, build Table 1, write its CSV and Markdown; return both paths."""
+                 ddof: int = 0) -> tuple[Path, ...]:
+    """Load rollout files, build Table 1, write its CSV, Markdown and LaTeX; return the paths."""
     table = table1(load_rollouts(rollout_paths), ddof=ddof)
-    return write_table(table, render_table1_markdown(table, ddof=ddof), out_prefix)
+    return write_table(table, render_table1_markdown(table, ddof=ddof), out_prefix,
+                       latex=render_table1_latex(table))

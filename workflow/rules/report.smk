@@ -10,6 +10,7 @@ rule table1:
     output:
         csv="results/tables/table1.csv",
         md="results/tables/table1.md",
+        tex="results/tables/table1.tex",
     log:
         "results/logs/report/table1.log",
     params:
