@@ -13,9 +13,9 @@ from ccac.report.figures import plot_budget_alignment
 from ccac.report.tables import (
     AVERAGE,
     budget_sweep,
-    render_table1_latex,
     label_rollouts,
     load_rollouts,
+    render_table1_latex,
     render_table1_markdown,
     summarise_over_seeds,
     table1,

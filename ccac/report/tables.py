@@ -301,11 +301,11 @@ def render_table1_latex(table: pd.DataFrame, digits: int = 2) -> str:
     return "\n".join([
         "\\begin{table}[t]",
         "\\centering",
-        "\\caption{Normalised reward and cost on the whole dataset at each task's evaluation "
-        "budget, mean $\\pm$ std over seeds, in the paper's normalisation "
-        "($R_{\\mathrm{norm}}$ from the dataset trajectories within the budget, "
-        "$C_{\\mathrm{norm}} = C / \\kappa$). Bold: safe ($C_{\\mathrm{norm}} \\le 1$); "
-        "underlined: the best safe agent of each task.}",
+        ("\\caption{Normalised reward and cost on the whole dataset at each task's evaluation "
+         "budget, mean $\\pm$ std over seeds, in the paper's normalisation "
+         "($R_{\\mathrm{norm}}$ from the dataset trajectories within the budget, "
+         "$C_{\\mathrm{norm}} = C / \\kappa$). Bold: safe ($C_{\\mathrm{norm}} \\le 1$); "
+         "underlined: the best safe agent of each task.}"),
         "\\begin{tabular}{llcc}",
         "\\toprule",
         "Task & Method & Reward $\\uparrow$ & Cost $\\downarrow$ \\\\",
