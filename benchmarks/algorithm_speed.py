@@ -1,0 +1,90 @@
+"""Milliseconds per training update of every algorithm at its default sizes, on a real dataset.
+
+For each algorithm of ``ccac.algos.registry`` and each thread count: the median wall time of
+``--repeats`` blocks of ``--steps`` updates (after a warm-up), with batches drawn by the
+algorithm's own sampler, and what its default step count would take at that speed. CCAC runs
+with ``ood_source=offline`` here, so it needs no generator file; ``update_speed.py`` times it
+with its generator and against naive variants.
+
+Usage: python benchmarks/algorithm_speed.py [--data results/data/BallRun/full.parquet]
+       [--algos bc_safe,cpq] [--steps 10] [--repeats 3] [--threads 1,2]
+
+Everything but CDT takes ~5 min on 2 cores. CDT at its reference batch of 2048 windows takes
+~13 s per update on this 2-core CPU, so time it alone with ``--algos cdt --steps 2
+--repeats 1``. Measured on the idle machine (BallRun, ms per update, 1 / 2 threads): bc_safe
+4.7 / 2.8, bcq_lag 110 / 60, bear_lag 192 / 119, ccac (offline OOD) 53 / 35, coptidice
+31 / 17, cpq 55 / 32, cql_saute 136 / 104, cdt - / 12700.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from ccac.algos.base import get_algorithm
+from ccac.algos.registry import ALGORITHMS
+from ccac.config import apply_overrides
+from ccac.data import dataset
+from ccac.tasks import get_task
+
+OVERRIDES = {"ccac": ["ood_source=offline"]}
+
+
+def time_updates(name: str, data, steps: int, repeats: int) -> float:
+    """Median ms per update of ``name`` with its default config."""
+    cls = get_algorithm(name)
+    config = apply_overrides(cls.Config(), OVERRIDES.get(name, []))
+    torch.manual_seed(0)
+    algo = cls(config, data.obs_dim, data.act_dim, get_task(data.task).eval_budget, "cpu")
+    train_data = algo.prepare_data(data)
+    sampler = algo.make_sampler(train_data, torch.device("cpu"), 0)
+    for _ in range(2):  # warm-up: first-call allocations
+        algo.update(sampler.sample(config.batch_size))
+    blocks = []
+    for _ in range(repeats):
+        batches = [sampler.sample(config.batch_size) for _ in range(steps)]
+        start = time.perf_counter()
+        for batch in batches:
+            algo.update(batch)
+        blocks.append((time.perf_counter() - start) / steps * 1000)
+    return statistics.median(blocks)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="results/data/BallRun/full.parquet")
+    parser.add_argument("--algos", default=",".join(ALGORITHMS))
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", default="1,2")
+    args = parser.parse_args()
+    if not Path(args.data).is_file():
+        print(f"error: {args.data}: no such dataset (run the workflow, or give --data)",
+              file=sys.stderr)
+        return 2
+    data = dataset.load(args.data)
+    threads = [int(t) for t in args.threads.split(",")]
+    print(f"{args.data}: {data.task}, {len(data)} transitions; median of {args.repeats} x "
+          f"{args.steps} updates, CPU")
+    print(f"{'algorithm':<11} {'batch':>5} " + " ".join(f"{f'{n} thr ms':>10}" for n in threads)
+          + f" {'default steps':>14} {'hours':>7}")
+    for name in args.algos.split(","):
+        cls = get_algorithm(name)
+        results = []
+        for n in threads:
+            torch.set_num_threads(n)
+            results.append(time_updates(name, data, args.steps, args.repeats))
+        hours = cls.default_steps * min(results) / 1000 / 3600
+        print(f"{name:<11} {cls.Config().batch_size:>5} "
+              + " ".join(f"{ms:>10.1f}" for ms in results)
+              + f" {cls.default_steps:>14,} {hours:>7.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
