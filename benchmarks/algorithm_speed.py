@@ -10,7 +10,8 @@ Usage: python benchmarks/algorithm_speed.py [--data results/data/BallRun/full.pa
        [--algos bc_safe,cpq] [--steps 10] [--repeats 3] [--threads 1,2]
 
 Everything but CDT takes ~5 min on 2 cores. CDT at its reference batch of 2048 windows takes
-~13 s per update on this 2-core CPU, so time it alone with ``--algos cdt --steps 2
+~13 s per update on this 2-core CPU (~300 GFLOP per update; 76 GFLOP at batch 512, which runs
+at ~61 GFLOP/s), so time it alone with ``--algos cdt --steps 2
 --repeats 1``. Measured on the idle machine (BallRun, ms per update, 1 / 2 threads): bc_safe
 4.7 / 2.8, bcq_lag 110 / 60, bear_lag 192 / 119, ccac (offline OOD) 53 / 35, coptidice
 31 / 17, cpq 55 / 32, cql_saute 136 / 104, cdt - / 12700.
