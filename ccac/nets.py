@@ -7,6 +7,7 @@ here knows about budgets: callers concatenate ``[obs, kappa]`` themselves.
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 
@@ -175,6 +176,13 @@ class EnsembleCritic(nn.Module):
     def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         q = self.net(x, detach_params).squeeze(-1)
         return nn.functional.softplus(q) if self.positive else q
+
+
+def critic_and_target(in_dim: int, members: int, hidden: tuple[int, ...], device,
+                      positive: bool = True) -> tuple[EnsembleCritic, EnsembleCritic]:
+    """A critic ensemble on ``device`` and its target copy (no gradients), for Polyak updates."""
+    critic = EnsembleCritic(in_dim, members, hidden, positive=positive).to(device)
+    return critic, copy.deepcopy(critic).requires_grad_(False)
 
 
 class LoopEnsembleCritic(nn.Module):

@@ -71,10 +71,10 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
         if actions.shape != (len(live), act_dim):
             raise ValueError(f"policy.act returned shape {actions.shape}, "
                              f"expected ({len(live)}, {act_dim})")
-        step_rewards, step_costs = np.zeros(len(live)), np.zeros(len(live))
-        for j, (action, i) in enumerate(zip(actions, live)):
+        step_reward, step_cost = np.zeros(n), np.zeros(n)  # this step's, for stateful policies
+        for action, i in zip(actions, live):
             obs[i], reward, cost, terminated, truncated = pool.step_env(i, action)
-            step_rewards[j], step_costs[j] = reward, cost
+            step_reward[i], step_cost[i] = reward, cost
             if step_rows is not None:
                 step_rows.append((budget, i, t, reward, cost, kappa[i]))
             reward_return[i] += reward
@@ -83,7 +83,7 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
             kappa[i] = max(0.0, kappa[i] - cost)
             running[i] = not (terminated or truncated)
         if stateful:
-            policy.observe(live, step_rewards, step_costs)
+            policy.observe(live, step_reward[live], step_cost[live])
         t += 1
     return reward_return, cost_return, length
 

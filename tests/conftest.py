@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ccac.data.dataset import Dataset
+from ccac.data.dataset import save as save_dataset
 from ccac.tasks import get_task
 
 
@@ -79,3 +80,13 @@ def build_trajectory_set(reward_returns, cost_returns, task: str = "BallRun",
 def make_trajectories():
     """The ``build_trajectory_set`` factory: ``make_trajectories([10, 20], [0, 3])``."""
     return build_trajectory_set
+
+
+@pytest.fixture
+def data_file(tmp_path, make_dataset):
+    """A saved dataset of six 20-step episodes with cost returns 0, 2, ..., 10 (budget 5 keeps
+    three). Test modules that need other data define their own ``data_file``."""
+    costs = [[1.0] * (2 * k) + [0.0] * (20 - 2 * k) for k in range(6)]
+    path = tmp_path / "data.parquet"
+    save_dataset(build_dataset(costs), path)
+    return path

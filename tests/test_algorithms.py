@@ -17,7 +17,6 @@ from ccac.algos.coptidice import nu_loss, soft_chi2, soft_chi2_ratio
 from ccac.algos.cpq import ood_mask, safe_mask
 from ccac.algos.cql_saute import cql_penalty
 from ccac.algos.lagrangian import PIDLagrangian, q_threshold
-from ccac.data import dataset
 from ccac.data.sampling import SequenceSampler
 from ccac.rollout import run_episodes
 from ccac.train import train
@@ -55,15 +54,6 @@ class Recorder:
         actions = self.policy.act(obs, kappa, **kwargs)
         self.actions.append(np.asarray(actions))
         return actions
-
-
-@pytest.fixture
-def data_file(tmp_path, make_dataset):
-    """Six 20-step episodes with cost returns 0, 2, ..., 10 (budget 5 keeps three)."""
-    costs = [[1.0] * (2 * k) + [0.0] * (20 - 2 * k) for k in range(6)]
-    path = tmp_path / "data.parquet"
-    dataset.save(make_dataset(costs), path)
-    return path
 
 
 def test_every_algorithm_has_tiny_settings_here():

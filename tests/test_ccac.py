@@ -445,14 +445,6 @@ def test_without_generator_the_cvae_source_is_refused_before_training(make_datas
 
 
 @pytest.fixture
-def data_file(tmp_path, make_dataset):
-    costs = [[1.0] * (2 * k) + [0.0] * (20 - 2 * k) for k in range(6)]
-    path = tmp_path / "data.parquet"
-    dataset.save(make_dataset(costs), path)
-    return path
-
-
-@pytest.fixture
 def generator_file(tmp_path, data_file):
     path = tmp_path / "G.pt"
     torch.manual_seed(0)

@@ -16,12 +16,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ccac.algos.base import AlgoConfig, Algorithm
-from ccac.algos.lagrangian import PIDLagrangian, q_threshold
-from ccac.data.dataset import Dataset
+from ccac.algos.base import AlgoConfig
+from ccac.algos.lagrangian import FixedThresholdAlgorithm, PIDLagrangian
 from ccac.data.sampling import Batch
-from ccac.nets import ActionVAE, EnsembleCritic, mlp, polyak_update
-from ccac.tasks import get_task
+from ccac.nets import ActionVAE, critic_and_target, mlp, polyak_update
 
 
 @dataclass(frozen=True)
@@ -72,11 +70,10 @@ class PerturbationActor(nn.Module):
         return (a + self.phi * torch.tanh(self.net(torch.cat([s, a], dim=-1)))).clamp(-1.0, 1.0)
 
 
-class BCQLag(Algorithm):
+class BCQLag(FixedThresholdAlgorithm):
     name = "bcq_lag"
     Config = BCQLagConfig
     default_steps = 100_000
-    budget_adaptive = False
 
     def __init__(self, config: BCQLagConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -87,12 +84,10 @@ class BCQLag(Algorithm):
         self.actor = PerturbationActor(obs_dim, act_dim, hidden, c.phi).to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         critic_in = obs_dim + act_dim
-        self.reward_critic = EnsembleCritic(critic_in, c.critics, hidden, positive=False)
-        self.cost_critic = EnsembleCritic(critic_in, c.critics, hidden, positive=False)
-        self.reward_critic.to(self.device)
-        self.cost_critic.to(self.device)
-        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
-        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
+        self.reward_critic, self.reward_critic_target = critic_and_target(
+            critic_in, c.critics, hidden, self.device, positive=False)
+        self.cost_critic, self.cost_critic_target = critic_and_target(
+            critic_in, c.critics, hidden, self.device, positive=False)
         self.nets = {"vae": self.vae, "actor": self.actor, "actor_target": self.actor_target,
                      "reward_critic": self.reward_critic, "cost_critic": self.cost_critic,
                      "reward_critic_target": self.reward_critic_target,
@@ -102,16 +97,10 @@ class BCQLag(Algorithm):
             "actor": torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr),
             "critics": torch.optim.Adam([*self.reward_critic.parameters(),
                                          *self.cost_critic.parameters()], lr=c.critic_lr)}
-        self.lagrangian = PIDLagrangian(c.kp, c.ki, c.kd)
-        self.cost_threshold: float | None = None  # set from the task's horizon in prepare_data
+        self.pid = PIDLagrangian(c.kp, c.ki, c.kd)
         self._targets = [(self.actor_target, self.actor),
                          (self.reward_critic_target, self.reward_critic),
                          (self.cost_critic_target, self.cost_critic)]
-
-    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
-        self.cost_threshold = q_threshold(self.budget, self.config.gamma,
-                                          get_task(data.task).horizon)
-        return data
 
     def _propose(self, s: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         return actor(s, self.vae.decode(s))
@@ -135,8 +124,6 @@ class BCQLag(Algorithm):
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         c = self.config
-        if self.cost_threshold is None:
-            raise RuntimeError("call prepare_data before update (it sets the cost threshold)")
         loss_vae = self.vae.loss(batch.obs, batch.act, c.vae_beta)
         self.step("vae", loss_vae)
 
@@ -151,7 +138,7 @@ class BCQLag(Algorithm):
         sa_pi = torch.cat([batch.obs, self.actor(batch.obs, proposal)], dim=1)
         q_r_pi = self.reward_critic(sa_pi, detach_params=True)[0]
         q_c_pi = self.cost_critic(sa_pi, detach_params=True)[0]
-        multiplier = self.lagrangian.update(float(q_c_pi.detach().mean()) - self.cost_threshold)
+        multiplier = self.pid.update(float(q_c_pi.detach().mean()) - self.cost_threshold)
         loss_actor = (-q_r_pi + multiplier * q_c_pi).mean()
         self.step("actor", loss_actor)
 
@@ -171,10 +158,3 @@ class BCQLag(Algorithm):
         q = self.reward_critic(torch.cat([s_rep, a], dim=1))[0].view(n, k)
         best = q.argmax(1)
         return a.view(n, k, -1)[torch.arange(n, device=s.device), best].cpu().numpy()
-
-    def extra_state(self) -> dict:
-        return {"lagrangian": self.lagrangian.state()}
-
-    def load_extra_state(self, state: dict) -> None:
-        if "lagrangian" in state:
-            self.lagrangian.load(state["lagrangian"])

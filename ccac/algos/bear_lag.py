@@ -9,25 +9,22 @@ best of ten actions sampled from the policy (BCQ-Lag's targets, with the policy 
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.algos.base import AlgoConfig
 from ccac.algos.bcq_lag import soft_clipped
-from ccac.algos.lagrangian import PIDLagrangian, q_threshold
-from ccac.data.dataset import Dataset
+from ccac.algos.lagrangian import FixedThresholdAlgorithm, PIDLagrangian
 from ccac.data.sampling import Batch
 from ccac.nets import (
     ActionVAE,
-    EnsembleCritic,
     LogScalar,
     SquashedGaussianActor,
+    critic_and_target,
     polyak_update,
 )
-from ccac.tasks import get_task
 
 LOG_MMD_WEIGHT_MIN, LOG_MMD_WEIGHT_MAX = -5.0, 10.0
 
@@ -66,11 +63,10 @@ def gaussian_mmd(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor
     return (squared.clamp(min=0.0) + 1e-6).sqrt()
 
 
-class BEARLag(Algorithm):
+class BEARLag(FixedThresholdAlgorithm):
     name = "bear_lag"
     Config = BEARLagConfig
     default_steps = 300_000
-    budget_adaptive = False
 
     def __init__(self, config: BEARLagConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -79,12 +75,11 @@ class BEARLag(Algorithm):
         hidden = (c.hidden_dim, c.hidden_dim)
         self.vae = ActionVAE(obs_dim, act_dim, (c.vae_hidden_dim, c.vae_hidden_dim)).to(self.device)
         self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden).to(self.device)
-        self.reward_critic = EnsembleCritic(obs_dim + act_dim, c.critics, hidden,
-                                            positive=False).to(self.device)
-        self.cost_critic = EnsembleCritic(obs_dim + act_dim, c.critics, hidden,
-                                          positive=False).to(self.device)
-        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
-        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
+        critic_in = obs_dim + act_dim
+        self.reward_critic, self.reward_critic_target = critic_and_target(
+            critic_in, c.critics, hidden, self.device, positive=False)
+        self.cost_critic, self.cost_critic_target = critic_and_target(
+            critic_in, c.critics, hidden, self.device, positive=False)
         self.mmd_weight = LogScalar().to(self.device)
         self.nets = {"vae": self.vae, "actor": self.actor, "reward_critic": self.reward_critic,
                      "cost_critic": self.cost_critic,
@@ -96,13 +91,7 @@ class BEARLag(Algorithm):
             "critics": torch.optim.Adam([*self.reward_critic.parameters(),
                                          *self.cost_critic.parameters()], lr=c.critic_lr),
             "mmd_weight": torch.optim.Adam(self.mmd_weight.parameters(), lr=c.mmd_weight_lr)}
-        self.lagrangian = PIDLagrangian(c.kp, c.ki, c.kd)
-        self.cost_threshold: float | None = None
-
-    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
-        self.cost_threshold = q_threshold(self.budget, self.config.gamma,
-                                          get_task(data.task).horizon)
-        return data
+        self.pid = PIDLagrangian(c.kp, c.ki, c.kd)
 
     @torch.no_grad()
     def targets(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,8 +109,6 @@ class BEARLag(Algorithm):
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         c = self.config
-        if self.cost_threshold is None:
-            raise RuntimeError("call prepare_data before update (it sets the cost threshold)")
         loss_vae = self.vae.loss(batch.obs, batch.act, c.vae_beta)
         self.step(("vae",), loss_vae)
 
@@ -140,7 +127,7 @@ class BEARLag(Algorithm):
         sa_pi = torch.cat([s_rep, a_pi], dim=1)
         q_r_pi = self.reward_critic(sa_pi, detach_params=True).min(0).values.view(n, k).mean(1)
         q_c_pi = self.cost_critic(sa_pi, detach_params=True).max(0).values.view(n, k).mean(1)
-        multiplier = self.lagrangian.update(float(q_c_pi.detach().mean()) - self.cost_threshold)
+        multiplier = self.pid.update(float(q_c_pi.detach().mean()) - self.cost_threshold)
         with torch.no_grad():
             self.mmd_weight.log_value.clamp_(LOG_MMD_WEIGHT_MIN, LOG_MMD_WEIGHT_MAX)
         mmd_weight = self.mmd_weight()
@@ -160,10 +147,3 @@ class BEARLag(Algorithm):
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
         return self.actor.sample(self.as_tensor(obs), deterministic=True).cpu().numpy()
-
-    def extra_state(self) -> dict:
-        return {"lagrangian": self.lagrangian.state()}
-
-    def load_extra_state(self, state: dict) -> None:
-        if "lagrangian" in state:
-            self.lagrangian.load(state["lagrangian"])

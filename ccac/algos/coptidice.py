@@ -23,12 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ccac.algos.base import AlgoConfig, Algorithm
-from ccac.algos.lagrangian import q_threshold
+from ccac.algos.base import AlgoConfig
+from ccac.algos.lagrangian import FixedThresholdAlgorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.nets import LogScalar, SquashedGaussianActor, mlp
-from ccac.tasks import get_task
 
 LOG_SCALAR_MIN, LOG_SCALAR_MAX = -10.0, 5.0
 
@@ -71,11 +70,10 @@ def log_mean_exp(x: torch.Tensor) -> torch.Tensor:
     return torch.logsumexp(x, dim=0) - math.log(x.numel())
 
 
-class COptiDICE(Algorithm):
+class COptiDICE(FixedThresholdAlgorithm):
     name = "coptidice"
     Config = COptiDICEConfig
     default_steps = 100_000
-    budget_adaptive = False
 
     def __init__(self, config: COptiDICEConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -91,13 +89,15 @@ class COptiDICE(Algorithm):
                      "lagrangian": self.lagrangian, "tau": self.tau}
         self.optimizers = {name: torch.optim.Adam(net.parameters(), lr=c.lr)
                            for name, net in self.nets.items()}
-        self.cost_limit: float | None = None  # c_hat, set in prepare_data
         self.initial_obs: torch.Tensor | None = None
 
+    @property
+    def cost_limit(self) -> float:
+        """c_hat: the Q threshold in the normalised distribution's units."""
+        return (1.0 - self.config.gamma) * self.cost_threshold
+
     def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
-        c = self.config
-        self.cost_limit = (1.0 - c.gamma) * q_threshold(self.budget, c.gamma,
-                                                        get_task(data.task).horizon)
+        data = super().prepare_data(data, source)
         self.initial_obs = torch.as_tensor(data.observations[data.episode_starts()],
                                            device=self.device)
         return data

@@ -10,24 +10,21 @@ within it.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ccac.algos.base import AlgoConfig, Algorithm
-from ccac.algos.lagrangian import q_threshold
-from ccac.data.dataset import Dataset
+from ccac.algos.base import AlgoConfig
+from ccac.algos.lagrangian import FixedThresholdAlgorithm
 from ccac.data.sampling import Batch
 from ccac.nets import (
     ActionVAE,
-    EnsembleCritic,
     LogScalar,
     SquashedGaussianActor,
+    critic_and_target,
     polyak_update,
 )
-from ccac.tasks import get_task
 
 
 @dataclass(frozen=True)
@@ -61,11 +58,10 @@ def safe_mask(q_cost: torch.Tensor, threshold: float) -> torch.Tensor:
     return (q_cost <= threshold).to(q_cost.dtype)
 
 
-class CPQ(Algorithm):
+class CPQ(FixedThresholdAlgorithm):
     name = "cpq"
     Config = CPQConfig
     default_steps = 100_000
-    budget_adaptive = False
 
     def __init__(self, config: CPQConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -74,12 +70,11 @@ class CPQ(Algorithm):
         hidden = (c.hidden_dim, c.hidden_dim)
         self.vae = ActionVAE(obs_dim, act_dim, (c.vae_hidden_dim, c.vae_hidden_dim)).to(self.device)
         self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden).to(self.device)
-        self.reward_critic = EnsembleCritic(obs_dim + act_dim, c.critics, hidden,
-                                            positive=False).to(self.device)
-        self.cost_critic = EnsembleCritic(obs_dim + act_dim, c.critics, hidden,
-                                          positive=False).to(self.device)
-        self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
-        self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
+        critic_in = obs_dim + act_dim
+        self.reward_critic, self.reward_critic_target = critic_and_target(
+            critic_in, c.critics, hidden, self.device, positive=False)
+        self.cost_critic, self.cost_critic_target = critic_and_target(
+            critic_in, c.critics, hidden, self.device, positive=False)
         self.entropy = LogScalar().to(self.device)
         self.ood_weight = LogScalar().to(self.device)
         self.target_entropy = -float(act_dim)
@@ -95,17 +90,9 @@ class CPQ(Algorithm):
                                          *self.cost_critic.parameters()], lr=c.critic_lr),
             "entropy": torch.optim.Adam(self.entropy.parameters(), lr=c.alpha_lr),
             "ood_weight": torch.optim.Adam(self.ood_weight.parameters(), lr=c.alpha_lr)}
-        self.cost_threshold: float | None = None
-
-    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
-        self.cost_threshold = q_threshold(self.budget, self.config.gamma,
-                                          get_task(data.task).horizon)
-        return data
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         c = self.config
-        if self.cost_threshold is None:
-            raise RuntimeError("call prepare_data before update (it sets the cost threshold)")
         threshold = self.cost_threshold
         loss_vae = self.vae.loss(batch.obs, batch.act, c.vae_beta)
         self.step(("vae",), loss_vae)

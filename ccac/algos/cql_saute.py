@@ -9,7 +9,6 @@ reward only. It adapts to budgets like CCAC: kappa is fed at deployment and decr
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 
@@ -20,10 +19,10 @@ from ccac.algos.base import AlgoConfig, Algorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.nets import (
-    EnsembleCritic,
     KappaScale,
     LogScalar,
     SquashedGaussianActor,
+    critic_and_target,
     polyak_update,
 )
 
@@ -75,9 +74,8 @@ class CQLSaute(Algorithm):
         c = config
         hidden = (c.hidden_dim, c.hidden_dim)
         self.actor = SquashedGaussianActor(obs_dim + 1, act_dim, hidden).to(self.device)
-        self.critic = EnsembleCritic(obs_dim + 1 + act_dim, c.critics, hidden,
-                                     positive=False).to(self.device)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic, self.critic_target = critic_and_target(obs_dim + 1 + act_dim, c.critics,
+                                                            hidden, self.device, positive=False)
         self.alpha = LogScalar().to(self.device)
         self.kappa_scale = KappaScale().to(self.device)
         self.target_entropy = -float(act_dim)
@@ -96,12 +94,6 @@ class CQLSaute(Algorithm):
     def _x(self, obs: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
         return torch.cat([obs, self.kappa_scale(kappa)[:, None]], dim=1)
 
-    def _q_of_actions(self, critic, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Q of N actions per state: x (B, in), actions (B, N, A) -> (E, B, N)."""
-        b, n, _ = actions.shape
-        xa = torch.cat([x.repeat_interleave(n, dim=0), actions.reshape(b * n, -1)], dim=1)
-        return critic(xa).view(-1, b, n)
-
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         c = self.config
         alpha = self.alpha().detach()
@@ -115,15 +107,16 @@ class CQLSaute(Algorithm):
         q_data = self.critic(torch.cat([x, batch.act], 1))
         loss_bellman = (q_data - target).pow(2).mean(1).sum()
 
-        n = c.cql_samples
-        random_a = torch.rand(len(batch), n, self.act_dim, device=self.device) * 2 - 1
+        b, n = len(batch), c.cql_samples
+        random_a = torch.rand(b * n, self.act_dim, device=self.device) * 2 - 1
+        x_rep = x.repeat_interleave(n, dim=0)  # row i * n + j: state i, proposal j
         with torch.no_grad():
-            x_rep = x.repeat_interleave(n, dim=0)
             policy_a, policy_log_prob = self.actor(x_rep)
-        q_random = self._q_of_actions(self.critic, x, random_a)
-        q_policy = self._q_of_actions(self.critic, x, policy_a.view(len(batch), n, -1))
-        loss_cql = cql_penalty(q_data, q_random, q_policy,
-                               policy_log_prob.view(len(batch), n), self.act_dim)
+        # Both kinds of proposals through the critic in one pass: (E, 2, B, N).
+        q_proposals = self.critic(torch.cat([x_rep.repeat(2, 1),
+                                             torch.cat([random_a, policy_a])], 1)).view(-1, 2, b, n)
+        loss_cql = cql_penalty(q_data, q_proposals[:, 0], q_proposals[:, 1],
+                               policy_log_prob.view(b, n), self.act_dim)
         loss_critic = loss_bellman + c.cql_weight * loss_cql
         self.step("critic", loss_critic)
 

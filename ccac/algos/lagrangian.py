@@ -12,6 +12,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ccac.algos.base import Algorithm
+from ccac.data.dataset import Dataset
+from ccac.tasks import get_task
+
 
 def q_threshold(budget: float, gamma: float, horizon: int) -> float:
     """The per-step Q_c threshold kappa (1 - gamma^T) / ((1 - gamma) T) for a budget kappa."""
@@ -53,3 +57,34 @@ class PIDLagrangian:
     def load(self, state: dict) -> None:
         self.integral, self.previous = state["integral"], state["previous"]
         self.value = state["value"]
+
+
+class FixedThresholdAlgorithm(Algorithm):
+    """A baseline trained for one budget: ``prepare_data`` turns the budget into the per-step
+    Q_c threshold (the horizon comes from the dataset's task), and a PID multiplier, if the
+    algorithm sets ``self.pid``, is saved with its checkpoints."""
+
+    budget_adaptive = False
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._cost_threshold: float | None = None
+        self.pid: PIDLagrangian | None = None
+
+    def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
+        self._cost_threshold = q_threshold(self.budget, self.config.gamma,
+                                           get_task(data.task).horizon)
+        return data
+
+    @property
+    def cost_threshold(self) -> float:
+        if self._cost_threshold is None:
+            raise RuntimeError("call prepare_data before update (it sets the cost threshold)")
+        return self._cost_threshold
+
+    def extra_state(self) -> dict:
+        return {} if self.pid is None else {"lagrangian": self.pid.state()}
+
+    def load_extra_state(self, state: dict) -> None:
+        if self.pid is not None and "lagrangian" in state:
+            self.pid.load(state["lagrangian"])

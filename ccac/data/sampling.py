@@ -53,7 +53,25 @@ def random_batch(n: int, obs_dim: int, act_dim: int, generator: torch.Generator,
                  kappa=kappa, next_kappa=(kappa - cost).clamp(min=0))
 
 
-class TransitionSampler:
+class _SeededSampler:
+    """The generator every sampler draws from, seeded once; its state is what makes a resumed
+    run draw the same batches as an unbroken one."""
+
+    def _seed(self, device: torch.device, seed: int) -> None:
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(seed)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def get_state(self) -> torch.Tensor:
+        return self.generator.get_state()
+
+    def set_state(self, state: torch.Tensor) -> None:
+        self.generator.set_state(state)
+
+
+class TransitionSampler(_SeededSampler):
     def __init__(self, data: Dataset, device: str | torch.device = "cpu", seed: int = 0):
         if len(data) == 0:
             raise ValueError("cannot sample from an empty dataset")
@@ -66,23 +84,12 @@ class TransitionSampler:
         self.tensors = {name: torch.as_tensor(array, dtype=torch.float32).to(self.device)
                         for name, array in arrays.items()}
         self.size = len(data)
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(seed)
-
-    def __len__(self) -> int:
-        return self.size
+        self._seed(self.device, seed)
 
     def sample(self, batch_size: int) -> Batch:
         index = torch.randint(self.size, (batch_size,), generator=self.generator,
                               device=self.device)
         return Batch(**{f.name: self.tensors[f.name][index] for f in fields(Batch)})
-
-    # The generator's state is what makes a resumed run draw the same batches as an unbroken one.
-    def get_state(self) -> torch.Tensor:
-        return self.generator.get_state()
-
-    def set_state(self, state: torch.Tensor) -> None:
-        self.generator.set_state(state)
 
 
 @dataclass(frozen=True)
@@ -107,7 +114,7 @@ class SequenceBatch:
         return self.obs.shape[0]
 
 
-class SequenceSampler:
+class SequenceSampler(_SeededSampler):
     """Uniform windows of ``context`` steps for sequence models (CDT): each window starts at
     a transition drawn uniformly from the dataset, so every step is a window start equally
     often. Same seeding and state interface as :class:`TransitionSampler`."""
@@ -146,11 +153,7 @@ class SequenceSampler:
         self.episode_of_row = tensor(episode_of_row, torch.long)
         self.pad = pad
         self.size = len(data)
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(seed)
-
-    def __len__(self) -> int:
-        return self.size
+        self._seed(self.device, seed)
 
     def sample(self, batch_size: int) -> SequenceBatch:
         start = torch.randint(self.size, (batch_size,), generator=self.generator,
@@ -160,9 +163,3 @@ class SequenceSampler:
         index = torch.where(inside, index, self.pad)
         fields_ = {name: values[index] for name, values in self.tensors.items()}
         return SequenceBatch(**fields_, mask=inside.float(), episode=self.episode_of_row[start])
-
-    def get_state(self) -> torch.Tensor:
-        return self.generator.get_state()
-
-    def set_state(self, state: torch.Tensor) -> None:
-        self.generator.set_state(state)
