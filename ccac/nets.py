@@ -243,10 +243,14 @@ class MultiplierNet(nn.Module):
         super().__init__()
         self.net = mlp(1, 1, hidden)
 
+    def log_lambda(self, kappa: torch.Tensor) -> torch.Tensor:
+        """``kappa (B,)`` -> the network's raw output ``(B,)``, log lambda before the clamp."""
+        return self.net(kappa.unsqueeze(-1)).squeeze(-1)
+
     def forward(self, kappa: torch.Tensor) -> torch.Tensor:
         """``kappa (B,)`` -> ``lambda (B,)``."""
-        log_lambda = self.net(kappa.unsqueeze(-1)).squeeze(-1)
-        return clamp_straight_through(log_lambda, LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX).exp()
+        return clamp_straight_through(self.log_lambda(kappa), LOG_MULTIPLIER_MIN,
+                                      LOG_MULTIPLIER_MAX).exp()
 
 
 class KappaScale(nn.Module):
@@ -277,15 +281,18 @@ class ScalarMultiplier(nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.log_lambda = nn.Parameter(torch.zeros(()))
+        self.log_lambda_param = nn.Parameter(torch.zeros(()))
 
-    def forward(self, kappa: torch.Tensor) -> torch.Tensor:
+    def log_lambda(self, kappa: torch.Tensor) -> torch.Tensor:
         # Project the parameter itself (the analogue of the reference's in-place clamp of a
         # network output): a straight-through clamp of a parameter would let it wind up far
         # past the bound while the constraint is violated, and keep lambda saturated as long.
         with torch.no_grad():
-            self.log_lambda.clamp_(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX)
-        return self.log_lambda.exp().expand(kappa.shape)
+            self.log_lambda_param.clamp_(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX)
+        return self.log_lambda_param.expand(kappa.shape)
+
+    def forward(self, kappa: torch.Tensor) -> torch.Tensor:
+        return self.log_lambda(kappa).exp()
 
 
 # ------------------------------------------------------------------------------------------------

@@ -211,7 +211,7 @@ def test_scalar_multiplier_does_not_wind_up_past_its_bound():
         loss.backward()
         optim.step()
     assert float(scalar(kappa)[0].detach()) == pytest.approx(float(np.exp(5.0)))
-    assert float(scalar.log_lambda.detach()) <= 5.0
+    assert float(scalar.log_lambda_param.detach()) <= 5.0
     for _ in range(15):  # once it holds, lambda comes down as soon as Adam's momentum turns
         # (a wound-up parameter would need about 100 steps to get back under the bound)
         loss = scalar(kappa).sum()
@@ -233,6 +233,61 @@ def test_actor_multiplier_grows_while_violated_and_shrinks_otherwise(violated):
     before, after = _optimise(
         MultiplierNet((16, 16)),
         lambda lam, k, p: C.actor_multiplier_loss(lam, k + shift, k, p, l2=0.0))
+    assert ((after > before) if violated else (after < before)).all()
+
+
+def test_log_multiplier_loss_by_hand():
+    log_lambda = torch.tensor([0.0, -3.0, 5.5, -21.0, 6.0], requires_grad=True)
+    # gap > 0: the constraint holds. Rows 2 (above the ceiling, pushed up) and 3 (below the
+    # floor, pushed down) are projected out; row 4 is above the ceiling but pushed back down.
+    gap = torch.tensor([2.0, -4.0, -1.0, 3.0, 0.5])
+    param = torch.tensor([1.0, 2.0], requires_grad=True)
+    loss = C.log_multiplier_loss(log_lambda, gap, None, [param], l2=0.01)
+    assert float(loss.detach()) == pytest.approx((0.0 + 12.0 + 0.0 + 0.0 + 3.0) / 5 + 0.05)
+    loss.backward()
+    # d/d log_lambda is gap / B whatever lambda is: no vanishing gradient as lambda -> 0.
+    torch.testing.assert_close(log_lambda.grad, torch.tensor([0.4, -0.8, 0.0, 0.0, 0.1]))
+    mask = torch.tensor([True, True, False, False, False])
+    masked = C.log_multiplier_loss(log_lambda, gap, mask, [], l2=0.0)
+    assert float(masked.detach()) == pytest.approx(12.0 / 2)
+
+
+def test_log_multiplier_recovers_from_zero_where_the_reference_loss_cannot():
+    """A multiplier driven to ~0 (log lambda -15) whose constraint is then violated: the
+    reference loss's gradient is lambda * gap ~ 3e-7 * gap, the log loss's is the gap."""
+    torch.manual_seed(0)
+    kappa = torch.tensor([1.0, 3.0, 5.0])
+    lifted = {}
+    for kind in ("lambda", "log"):
+        net = MultiplierNet((16, 16))
+        with torch.no_grad():
+            net.net[-1].weight.zero_()
+            net.net[-1].bias.fill_(-15.0)
+        optim = torch.optim.SGD(net.parameters(), lr=0.1)
+        for _ in range(20):
+            q_ood = kappa - 2.0  # below epsilon = kappa: violated
+            if kind == "log":
+                loss = C.log_multiplier_loss(net.log_lambda(kappa), q_ood - kappa, None, [], 0.0)
+            else:
+                loss = C.cost_multiplier_loss(net(kappa), q_ood, kappa, None, [], 0.0)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+        lifted[kind] = float(net.log_lambda(kappa).mean().detach()) + 15.0
+    assert lifted["lambda"] < 1e-4 and lifted["log"] > 1.0
+
+
+@pytest.mark.parametrize("violated", [True, False])
+def test_log_multiplier_losses_move_both_multipliers_the_right_way(violated):
+    torch.manual_seed(0)
+    shift = 1.0 if violated else -1.0
+    # lambda_a: Q_c at the actor's action above kappa is a violation (gap = kappa - Q_c < 0).
+    before, after = _optimise(MultiplierNet((16, 16)), lambda lam, k, p: C.log_multiplier_loss(
+        torch.log(lam), k - (k + shift), None, p, l2=0.0))
+    assert ((after > before) if violated else (after < before)).all()
+    # lambda_c: Q_c on OOD pairs below epsilon is a violation (gap = Q_c - epsilon < 0).
+    before, after = _optimise(MultiplierNet((16, 16)), lambda lam, k, p: C.log_multiplier_loss(
+        torch.log(lam), (k - shift) - k, None, p, l2=0.0))
     assert ((after > before) if violated else (after < before)).all()
 
 
@@ -339,12 +394,18 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("kappa_input", v) for v in C.KAPPA_INPUTS] + \
     [("cost_aggregate", v) for v in C.COST_AGGREGATES] + \
     [("critic_output", v) for v in C.CRITIC_OUTPUTS] + \
+    [("multiplier_loss", v) for v in C.MULTIPLIER_LOSSES] + \
+    [("multiplier_loss=log lambda_c", "scalar")] + \
     [("epsilon", "kappa"), ("epsilon", "30")]
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)
 def test_every_option_value_runs_an_update(field, value):
-    algo = make_algo(**{field: value})
+    if " " in field:  # "extra=setting field": a combination of two options
+        extra, field = field.split(" ")
+        algo = make_algo(**dict([extra.split("=")]), **{field: value})
+    else:
+        algo = make_algo(**{field: value})
     before = {k: v.clone() for k, v in algo.actor.state_dict().items()}
     metrics = algo.update(make_batch())
     assert all(np.isfinite(float(v)) for v in metrics.values()), metrics

@@ -43,6 +43,8 @@ from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.generator import GeneratorTrainer, check_matches, load_generator
 from ccac.nets import (
+    LOG_MULTIPLIER_MAX,
+    LOG_MULTIPLIER_MIN,
     EnsembleCritic,
     KappaScale,
     MultiplierNet,
@@ -58,6 +60,7 @@ LAMBDA_C_KINDS = ("network", "scalar")
 KAPPA_INPUTS = ("normalised", "raw")
 COST_AGGREGATES = ("min", "max")
 CRITIC_OUTPUTS = ("softplus", "linear")
+MULTIPLIER_LOSSES = ("lambda", "log")
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,7 @@ class CCACConfig(AlgoConfig):
     kappa_input: str = "raw"  # kappa as network input: raw (reference) | normalised (/ max kappa)
     cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference) | max
     critic_output: str = "softplus"  # critics' output: softplus, Q >= 0 (reference) | linear
+    multiplier_loss: str = "lambda"  # multipliers' loss on lambda (reference) | log (log lambda)
 
     def __post_init__(self):
         super().__post_init__()
@@ -94,7 +98,8 @@ class CCACConfig(AlgoConfig):
                               ("generator_mode", GENERATOR_MODES),
                               ("lambda_c", LAMBDA_C_KINDS), ("kappa_input", KAPPA_INPUTS),
                               ("cost_aggregate", COST_AGGREGATES),
-                              ("critic_output", CRITIC_OUTPUTS)):
+                              ("critic_output", CRITIC_OUTPUTS),
+                              ("multiplier_loss", MULTIPLIER_LOSSES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -204,6 +209,24 @@ def actor_multiplier_loss(lambda_a: torch.Tensor, q_cost_pi: torch.Tensor, kappa
     actor's Q_c exceeds its budget and shrinks otherwise. ``q_cost_pi`` is the actor loss's
     min over members at a~ ~ pi(s, kappa), before the actor's step."""
     return (-lambda_a * (q_cost_pi.detach() - kappa)).mean() + l2_penalty(params, l2)
+
+
+def log_multiplier_loss(log_lambda: torch.Tensor, gap: torch.Tensor, mask: torch.Tensor | None,
+                        params: list[torch.Tensor], l2: float) -> torch.Tensor:
+    """Projected dual descent on log lambda: mean[log_lambda * gap] + L2, where ``gap`` > 0
+    means the constraint holds (lambda_c: Q_c(s~, a~) - epsilon; lambda_a: kappa - Q_c(s, a~)).
+
+    The reference losses above are mean[lambda * gap]: their gradient in log lambda is
+    lambda * gap, which vanishes with lambda, so a multiplier that once fell to ~0 (say while
+    the critic was still small at initialisation) never rises again, however violated its
+    constraint becomes. Here log lambda moves by the gap itself. Rows whose raw log lambda is
+    past a bound and pushed further out get no gradient, so the output cannot wind up beyond
+    [-20, 5] (the bound the multiplier applies) and come back late."""
+    gap = gap.detach()
+    beyond = (((log_lambda >= LOG_MULTIPLIER_MAX) & (gap < 0))
+              | ((log_lambda <= LOG_MULTIPLIER_MIN) & (gap > 0)))
+    step = torch.where(beyond, 0.0, gap)
+    return masked_mean(log_lambda * step, mask) + l2_penalty(params, l2)
 
 
 def expectile_loss(diff: torch.Tensor, tau: float) -> torch.Tensor:
@@ -446,13 +469,18 @@ class CCAC(Algorithm):
         else:
             q_all = self.cost_critic(torch.cat([xa, pairs.inputs]))
             q_cost, q_ood = q_all[:, :n], q_all[:, n:].min(0).values
-            lambda_ood = self._multiplier(self.lambda_c, pairs.kappa)
             epsilon = pairs.kappa if c.constant_epsilon is None else c.constant_epsilon
+            if c.multiplier_loss == "log":
+                log_lambda = self._multiplier(self.lambda_c, pairs.kappa, log=True)
+                lambda_ood = log_lambda.clamp(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX).exp()
+                losses["loss_lambda_c"] = log_multiplier_loss(
+                    log_lambda, q_ood - epsilon, mask, self._lambda_c_params, c.multiplier_l2)
+            else:
+                lambda_ood = self._multiplier(self.lambda_c, pairs.kappa)
+                losses["loss_lambda_c"] = cost_multiplier_loss(
+                    lambda_ood, q_ood, epsilon, mask, self._lambda_c_params, c.multiplier_l2)
             losses["loss_cost_critic"] = cost_critic_loss(q_cost, cost_target, q_ood, lambda_ood,
                                                           epsilon, mask)
-            losses["loss_lambda_c"] = cost_multiplier_loss(lambda_ood, q_ood, epsilon, mask,
-                                                           self._lambda_c_params,
-                                                           c.multiplier_l2)
         self.step(("value", "reward_critic", "cost_critic", "lambda_c"), sum(losses.values()))
 
         metrics = {name: loss.detach() for name, loss in losses.items()}
@@ -474,10 +502,16 @@ class CCAC(Algorithm):
         xa_pi = torch.cat([x, self.actor.sample(x)], dim=1)
         q_reward_pi = self.reward_critic(xa_pi, detach_params=True).min(0).values
         q_cost_pi = self._aggregate_cost(self.cost_critic(xa_pi, detach_params=True))
-        lambda_a = self._multiplier(self.lambda_a, batch.kappa)
+        if c.multiplier_loss == "log":
+            log_lambda = self._multiplier(self.lambda_a, batch.kappa, log=True)
+            lambda_a = log_lambda.clamp(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX).exp()
+            loss_lambda_a = log_multiplier_loss(log_lambda, batch.kappa - q_cost_pi, None,
+                                                self._lambda_a_params, c.multiplier_l2)
+        else:
+            lambda_a = self._multiplier(self.lambda_a, batch.kappa)
+            loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, batch.kappa,
+                                                  self._lambda_a_params, c.multiplier_l2)
         loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, batch.kappa)
-        loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, batch.kappa,
-                                              self._lambda_a_params, c.multiplier_l2)
         self.step(("actor", "lambda_a"), loss_actor + loss_lambda_a)
         return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
                 "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
@@ -492,15 +526,17 @@ class CCAC(Algorithm):
             return q_cost.max(0).values
         return q_cost.min(0).values
 
-    def _multiplier(self, net: nn.Module, kappa: torch.Tensor) -> torch.Tensor:
-        """net(kappa), evaluated once per distinct budget. Costs are mostly 0/1, so a batch's
+    def _multiplier(self, net: nn.Module, kappa: torch.Tensor, log: bool = False
+                    ) -> torch.Tensor:
+        """net(kappa) (``log``: its raw log lambda), evaluated once per distinct budget. Costs are mostly 0/1, so a batch's
         cost-to-go labels are a few dozen integers: the 512-unit multiplier networks (a third
         of an update's FLOPs otherwise) then run on those only. Gathering the values back makes
         the gradient the sum over each budget's rows, the same as evaluating every row."""
+        fn = net.log_lambda if log else net
         if not self.dedupe_kappa:
-            return net(self.kappa_scale(kappa))
+            return fn(self.kappa_scale(kappa))
         values, inverse = torch.unique(kappa, return_inverse=True)
-        return net(self.kappa_scale(values))[inverse]
+        return fn(self.kappa_scale(values))[inverse]
 
     # -- acting and state --------------------------------------------------------------------------
     @torch.no_grad()
