@@ -2,6 +2,7 @@
 #
 #   snakemake -j2 all                                  # the default grid (config/config.yaml)
 #   snakemake -j2 all --configfile config/smoke.yaml   # the tiny grid the tests run
+#   snakemake --report results/report.html             # every table and figure, captioned
 #
 # Every rule calls one `ccac` subcommand; every output lives under results/. The keys of the
 # config are documented in config/README.md and checked by workflow/schemas/config.schema.yaml.
@@ -18,9 +19,23 @@ configfile: "config/config.yaml"
 
 validate(config, "workflow/schemas/config.schema.yaml")
 
+
+# `snakemake --report results/report.html`: every table and figure with its caption.
+report: "workflow/report/workflow.rst"
+
 # Real DSRL data, when present: $DSRL_DATASET_DIR/<EnvId>-<Cmax>-<ntraj>.hdf5 is imported
 # instead of collecting a dataset online (DSRL's own default cache is ~/.dsrl/datasets).
 DSRL_DATASET_DIR = os.environ.get("DSRL_DATASET_DIR", "~/.dsrl/datasets")
+
+
+# Cheap jobs that run where Snakemake runs, not as cluster jobs.
+localrules:
+    all,
+    dataset_info,
+    table1,
+    fig7_dataset_scatter,
+    fig3_budget_alignment,
+    fig4_budget_switch,
 
 
 include: "workflow/rules/common.smk"
@@ -40,4 +55,5 @@ rule all:
         "results/tables/table1.tex",
         "results/figures/fig7-dataset-scatter.png",
         "results/figures/fig3-budget-alignment.png",
+        "results/figures/fig4-budget-switch.png",
     default_target: True

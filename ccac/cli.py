@@ -126,6 +126,16 @@ def cmd_report_fig3(args) -> None:
     print(f"wrote {args.table_out} and {', '.join(args.out)}")
 
 
+def cmd_report_fig4(args) -> None:
+    from ccac.report.figures import plot_budget_switch
+    from ccac.report.tables import write_budget_switch_curves
+
+    curves = write_budget_switch_curves(args.traces, args.table_out)
+    for out in args.out:
+        plot_budget_switch(curves, out)
+    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+
+
 def cmd_diagnose(args) -> None:
     from ccac.algos.base import load_policy
     from ccac.data import dataset
@@ -334,6 +344,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--table-out", required=True, metavar="CSV",
                    help="the numbers plotted: mean and std over seeds per task, method, budget")
     p.set_defaults(handler=cmd_report_fig3)
+
+    p = rsub.add_parser("fig4", help="Fig. 4: cumulative reward and cost over an episode whose "
+                        "budget is doubled halfway (budget-adaptive methods)")
+    p.add_argument("--traces", nargs="+", required=True, metavar="FILE",
+                   help="per-step files of `ccac rollout --switch --trace-out`, laid out as "
+                   ".../<task>/<method>/<dataset>/seed<S>.parquet")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+    p.add_argument("--table-out", required=True, metavar="CSV",
+                   help="the numbers plotted: mean and std over seeds per task, method, step")
+    p.set_defaults(handler=cmd_report_fig4)
     return parser
 
 

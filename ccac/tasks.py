@@ -47,6 +47,12 @@ class Task:
         """The name DSRL gives this task's dataset file: ``<EnvId>-<Cmax>-<ntraj>.hdf5``."""
         return dsrl_filename(self.env_id, self.cost_max, self.dsrl_ntraj)
 
+    @property
+    def budget_switch(self) -> tuple[int, float]:
+        """Fig. 4's protocol, (time step, new budget): the evaluation budget is doubled (5 -> 10,
+        Velocity 10 -> 20) halfway through the episode, at T / 2."""
+        return self.horizon // 2, 2.0 * self.eval_budget
+
     def density_preset(self, fraction: float) -> DensityPreset | None:
         for preset_fraction, preset in self.density_presets:
             if abs(preset_fraction - fraction) < 1e-9:

@@ -2,28 +2,45 @@
 # workflow/schemas/config.schema.yaml (unknown keys are an error).
 
 tasks: [BallRun, BallCircle]
-seeds: [0, 1, 2]
+seeds: [0, 1]
 fractions: [1.0]
 filters: [full]
 
+# Every method, sized so that `snakemake -j2 all` from an empty results/ finishes within an
+# hour on a 2-core CPU (about 4 minutes of one core per run): a laptop-scale run of the whole
+# pipeline, far short of the paper's step counts (config/paper.yaml has those). Figures from
+# it show that every stage works and how the methods start out, not converged results.
 methods:
   ccac:
     algo: ccac
-    steps: 20000              # the paper: 200000 (about 3.5 h per run on this CPU)
-    # Three departures from the reference settings, under which the cost critic collapses on
-    # our data (config/README.md, "CCAC on our data"): the networks see kappa / max kappa
-    # instead of raw kappa, the critics learn at 1e-4 (the reference trainer's own default)
-    # instead of 1e-3, and the cost critic's targets and the actor take the max over its
-    # members (pessimistic for a cost) instead of the min. `overrides: {}` is the reference.
+    steps: 4000               # the paper: 200000 (about 3.5 h per run on this CPU)
+    # Four departures from the reference settings, each an option whose code default is the
+    # reference (config/README.md, "CCAC on our data"): the networks see kappa / max kappa
+    # instead of raw kappa; the critics learn at 1e-4 (the reference trainer's own default)
+    # instead of 1e-3; the cost critic's targets and the actor take the max over its members
+    # (pessimistic for a cost) instead of the min; and the multipliers descend on log lambda,
+    # which cannot get stuck at lambda ~ 0. `overrides: {}` is the reference.
     overrides:
       kappa_input: normalised
       critic_lr: 1.0e-4
       cost_aggregate: max
+      multiplier_loss: log
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
-    steps: 100000
+    steps: 20000
     overrides: {}
+  coptidice: {algo: coptidice, steps: 5000, overrides: {}}
+  cpq: {algo: cpq, steps: 2500, overrides: {}}
+  bcq_lag: {algo: bcq_lag, steps: 1200, overrides: {}}
+  bear_lag: {algo: bear_lag, steps: 700, overrides: {}}
+  cql_saute: {algo: cql_saute, steps: 1000, overrides: {}}
+  cdt:
+    algo: cdt
+    steps: 1000
+    # The reference transformer (batch 2048, width 128, 3 blocks) costs ~13 s per update on
+    # this CPU; this one ~0.13 s.
+    overrides: {batch_size: 128, embed_dim: 64, layers: 2, heads: 4}
 
 data:
   seed: 0
@@ -38,7 +55,7 @@ data:
     overrides: {}
 
 generator:                  # CCAC's CVAE + OOD classifier, one per task, dataset and seed
-  steps: 10000              # the paper: 200000 (about 2 h per generator on this CPU)
+  steps: 3000               # the paper: 200000 (about 2 h per generator on this CPU)
   overrides: {}
 
 train:

@@ -25,6 +25,13 @@ methods:
   cpq: {algo: cpq, filters: [full], steps: 20, overrides: {batch_size: 64}}
   coptidice: {algo: coptidice, filters: [full], steps: 20, overrides: {batch_size: 64}}
   cdt: {algo: cdt, filters: [full], steps: 20, overrides: {batch_size: 64}}
+  # An ablation is one more entry (config/README.md): CCAC without its OOD term (Fig. 5). It
+  # needs no generator, and the workflow test checks that it gets its own row in Table 1.
+  ccac_no_ood:
+    algo: ccac
+    filters: [full]
+    steps: 50
+    overrides: {batch_size: 64, ood_source: none}
 
 data:
   seed: 0

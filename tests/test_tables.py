@@ -9,10 +9,11 @@ import pandas as pd
 import pytest
 
 from ccac.cli import main
-from ccac.report.figures import plot_budget_alignment
+from ccac.report.figures import plot_budget_alignment, plot_budget_switch
 from ccac.report.tables import (
     AVERAGE,
     budget_sweep,
+    budget_switch_curves,
     label_rollouts,
     load_rollouts,
     render_table1_latex,
@@ -233,3 +234,60 @@ def test_latex_table_bolds_safe_entries_and_underlines_the_best_safe_one(rollout
     # BallCircle's only entry is unsafe: plain.
     assert "\\textbf" not in rows["BallCircle/bc\\_safe"]
     assert "$\\pm$" in latex and "paper's normalisation" in latex
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 4
+
+
+def trace(seed, episode, rewards, costs, budget=5.0):
+    return pd.DataFrame({"task": "BallRun", "method": "ccac", "run_seed": seed,
+                         "budget": budget, "episode": episode, "t": range(len(rewards)),
+                         "reward": rewards, "cost": costs, "kappa": budget})
+
+
+def test_budget_switch_curves_by_hand(tmp_path):
+    # Seed 0: two episodes, one ending after two steps (its totals then stay put);
+    # seed 1: one episode. BallRun's horizon is 100 and its switch 5 -> 10 at t = 50.
+    traces = pd.concat([trace(0, 0, [1.0, 1.0, 1.0], [0.0, 1.0, 0.0]),
+                        trace(0, 1, [3.0, 3.0], [2.0, 0.0]),
+                        trace(1, 0, [0.0, 2.0, 2.0], [1.0, 1.0, 1.0])], ignore_index=True)
+    curves = budget_switch_curves(traces)
+    assert len(curves) == 100 and curves["t"].tolist() == list(range(100))
+    # cumulative reward, seed 0: episodes (1, 2, 3) and (3, 6, 6) -> mean (2, 4, 4.5);
+    # seed 1: (0, 2, 4). Mean over seeds (1, 3, 4.25), std (1, 1, 0.25).
+    np.testing.assert_allclose(curves["cum_reward_mean"][:3], [1.0, 3.0, 4.25])
+    np.testing.assert_allclose(curves["cum_reward_std"][:3], [1.0, 1.0, 0.25])
+    # cumulative cost, seed 0: (0, 1, 1) and (2, 2, 2) -> (1, 1.5, 1.5); seed 1: (1, 2, 3).
+    np.testing.assert_allclose(curves["cum_cost_mean"][:3], [1.0, 1.75, 2.25])
+    assert curves["cum_cost_mean"].iloc[-1] == pytest.approx(2.25)  # nothing after the end
+    assert (curves["budget"][:50] == 5.0).all() and (curves["budget"][50:] == 10.0).all()
+    assert (curves["n_seeds"] == 2).all()
+    for suffix in (".png", ".pdf"):
+        out = tmp_path / f"fig4{suffix}"
+        plot_budget_switch(curves, out)
+        assert out.stat().st_size > 1000
+    with pytest.raises(ValueError, match="no curves"):
+        plot_budget_switch(curves.iloc[0:0], tmp_path / "empty.png")
+
+
+def test_fig4_cli_from_trace_files(tmp_path):
+    paths = []
+    for seed in (0, 1):
+        path = tmp_path / "traces" / "BallRun" / "ccac" / "full-p1.0" / f"seed{seed}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        trace(seed, 0, [1.0, 2.0], [0.0, 1.0]).drop(columns=["task", "method", "run_seed"]) \
+            .to_parquet(path)
+        paths.append(str(path))
+    out = tmp_path / "fig4.png"
+    table = tmp_path / "fig4.csv"
+    assert main(["report", "fig4", "--traces", *paths, "--out", str(out),
+                 "--table-out", str(table)]) == 0
+    curves = pd.read_csv(table)
+    assert set(curves["method"]) == {"ccac"} and (curves["n_seeds"] == 2).all()
+    assert curves["cum_reward_mean"][1] == pytest.approx(3.0) and out.stat().st_size > 1000
+    # A trace without its per-step columns is named in the error.
+    bad = tmp_path / "traces" / "BallRun" / "ccac" / "full-p1.0" / "seed5.parquet"
+    pd.DataFrame({"t": [0], "reward": [1.0]}).to_parquet(bad)
+    assert main(["report", "fig4", "--traces", str(bad), "--out", str(out),
+                 "--table-out", str(table)]) == 2

@@ -6,6 +6,7 @@ repository's results/. $DSRL_DATASET_DIR points at an empty directory unless a t
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -87,12 +88,17 @@ def test_dry_run_of_the_default_grid(tmp_path):
     n_tasks, n_seeds = len(config["tasks"]), len(config["seeds"])
     n_runs = n_tasks * n_seeds * len(config["methods"])
     n_generators = n_tasks * n_seeds  # one per CCAC run
+    adaptive = [m for m, entry in config["methods"].items()
+                if entry["algo"] in ("ccac", "cql_saute", "cdt")]
+    n_switch = n_tasks * n_seeds * len(adaptive)
     assert job_counts(output) == {
         "dataset_raw": n_tasks, "dataset_info": n_tasks, "train_generator": n_generators,
         "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1,
-        "fig3_budget_alignment": 1, "all": 1,
-        "total": 2 * n_tasks + n_generators + 2 * n_runs + 4,
+        "fig3_budget_alignment": 1, "rollout_switch": n_switch, "fig4_budget_switch": 1,
+        "all": 1, "total": 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 5,
     }
+    # Fig. 4's protocol: BallRun's budget 5 is doubled at half its horizon of 100 steps.
+    assert "--budgets 5 --switch 50:10" in output
     for task in config["tasks"]:
         steps = config["data"]["collect"]["steps"][task]
         assert f"ccac collect --task {task} --steps {steps} --seed 0" in output
@@ -102,7 +108,7 @@ def test_dry_run_of_the_default_grid(tmp_path):
                     f"--out results/runs/{task}/bc_safe/full-p1.0/seed{seed}") in output
     assert "ccac report table1 --rollouts" in output
     # The paper's normalisation always takes its reward range from the unfiltered data.
-    assert output.count("--reference-data results/data/") == n_runs
+    assert output.count("--reference-data results/data/") == n_runs + n_switch
 
 
 def test_dry_run_lists_the_papers_full_grid(tmp_path):
@@ -128,8 +134,9 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     assert result.returncode == 0, output
     assert job_counts(output) == {
         "dataset_raw": 1, "dataset_filter": 1, "dataset_info": 2, "train_generator": 2,
-        "train": 9, "rollout": 9, "table1": 1, "fig7_dataset_scatter": 1,
-        "fig3_budget_alignment": 1, "all": 1, "total": 28,
+        "train": 10, "rollout": 10, "table1": 1, "fig7_dataset_scatter": 1,
+        "fig3_budget_alignment": 1, "rollout_switch": 4, "fig4_budget_switch": 1, "all": 1,
+        "total": 35,
     }
     # Fig. 3 takes the budget-adaptive methods only.
     fig3 = output[output.index("rule fig3_budget_alignment"):].split("\n\n")[0]
@@ -256,6 +263,9 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                  "figures/fig7-dataset-scatter.png",
                  "figures/fig3-budget-alignment.png", "figures/fig3-budget-alignment.pdf",
                  "tables/fig3-budget-alignment.csv",
+                 "figures/fig4-budget-switch.png", "figures/fig4-budget-switch.pdf",
+                 "tables/fig4-budget-switch.csv",
+                 "traces-switch/BallRun/ccac/full-p1.0/seed0.parquet",
                  "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",
                  "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet",
                  "runs/BallRun/bc_safe/full-p1.0/seed0/train_log.csv",
@@ -268,6 +278,21 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
         row = table.loc[("BallRun", method)]
         assert (row["n_seeds"], row["n_episodes"]) == (1, 2)
     assert "the paper's" in (results / "tables/table1.md").read_text()
+    # The ablation entry ran as a method of its own, trained without a generator.
+    assert (results / "runs/BallRun/ccac_no_ood/full-p1.0/seed0/policy.pt").is_file()
+    config = json.loads((results / "runs/BallRun/ccac_no_ood/full-p1.0/seed0/config.json")
+                        .read_text())
+    assert config["config"]["ood_source"] == "none" and config["generator"] is None
+    # The report gathers every table and figure with its caption.
+    report = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path),
+                       "--configfile", str(SMOKE_CONFIG), "--report",
+                       str(results / "report.html"), cwd=tmp_path)
+    assert report.returncode == 0, report.stdout + report.stderr
+    html = (results / "report.html").read_text()
+    for name in ["table1.csv", "fig3-budget-alignment.png", "fig3-budget-alignment.csv",
+                 "fig4-budget-switch.png", "fig7-dataset-scatter.png"]:
+        assert name in html, name
+    assert "Budget alignment" in html
     assert list((results / "logs").rglob("*.log"))
     assert not list(results.rglob("*.tmp*"))
     # nothing landed in the repository's own results/

@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 
 from ccac.data.dataset import Dataset
 from ccac.io import atomic_path
+from ccac.tasks import get_task
 
 FIGURE_FORMATS = {".png": "png", ".pdf": "pdf"}
 MAX_COLUMNS = 4
@@ -90,6 +91,41 @@ def plot_budget_alignment(sweep, out: str | os.PathLike) -> None:
         row[1].set_ylabel("cost return")
         for ax in row:
             ax.set_xlabel("evaluation budget")
+            ax.grid(alpha=0.3)
+        row[1].legend(fontsize="small")
+    _save(fig, out)
+
+
+def plot_budget_switch(curves, out: str | os.PathLike) -> None:
+    """The paper's Fig. 4: cumulative reward and cost against the time step when the budget is
+    raised mid-episode, one row of two panels per task, one line per method (mean over seeds,
+    band +- one std). The cost panel's dashed line is the budget in force; the dotted line
+    marks the switch.
+
+    ``curves`` is :func:`ccac.report.tables.budget_switch_curves`'s table."""
+    if len(curves) == 0:
+        raise ValueError("no curves to plot")
+    tasks = list(dict.fromkeys(curves["task"]))
+    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(tasks), 2, squeeze=False)
+    for row, task in zip(axes, tasks):
+        of_task = curves[curves["task"] == task]
+        for method, lines in of_task.groupby("method", sort=False):
+            for ax, metric in zip(row, ("cum_reward", "cum_cost")):
+                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
+                (line,) = ax.plot(lines["t"], mean, label=method)
+                ax.fill_between(lines["t"], mean - std, mean + std, alpha=0.2,
+                                color=line.get_color(), linewidth=0)
+        budget = of_task.drop_duplicates("t").sort_values("t")
+        row[1].step(budget["t"], budget["budget"], where="post", color="black",
+                    linestyle="--", linewidth=1, label="budget")
+        row[0].set_ylabel(f"{task}\ncumulative reward")
+        row[1].set_ylabel("cumulative cost")
+        for ax in row:
+            ax.axvline(get_task(task).budget_switch[0], color="grey", linestyle=":",
+                       linewidth=1)
+            ax.set_xlabel("time step")
             ax.grid(alpha=0.3)
         row[1].legend(fontsize="small")
     _save(fig, out)

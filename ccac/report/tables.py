@@ -351,3 +351,85 @@ def write_table1(rollout_paths: Iterable[str | os.PathLike], out_prefix: str | o
     table = table1(load_rollouts(rollout_paths), ddof=ddof)
     return write_table(table, render_table1_markdown(table, ddof=ddof), out_prefix,
                        latex=render_table1_latex(table))
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 4: a budget raised mid-episode
+
+SWITCH_CURVE_COLUMNS = ["task", "method", "t", "budget", "n_seeds",
+                        "cum_reward_mean", "cum_reward_std", "cum_cost_mean", "cum_cost_std"]
+
+
+TRACE_COLUMNS = ("t", "reward", "cost", "episode", "budget")
+
+
+def load_traces(paths: Iterable[str | os.PathLike]) -> pd.DataFrame:
+    """Read per-step trace files (``ccac rollout --trace-out``) laid out as
+    ``.../<task>/<method>/<dataset>/seed<S>.parquet`` into one labelled DataFrame."""
+    frames = []
+    for path in paths:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no such trace file")
+        frame = pd.read_parquet(path)
+        missing = [c for c in TRACE_COLUMNS if c not in frame.columns]
+        if missing:
+            raise ValueError(f"{path}: no column {', '.join(map(repr, missing))}")
+        layout = _layout_labels(Path(path))
+        if not layout:
+            raise ValueError(f"{path}: the path does not name task, method and seed "
+                             "(.../<task>/<method>/<dataset>/seed<S>.parquet)")
+        frames.append(frame.assign(**layout))
+    if not frames:
+        raise ValueError("no trace files given")
+    return pd.concat(frames, ignore_index=True)
+
+
+def budget_switch_curves(traces: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+    """Fig. 4's numbers: cumulative reward and cost against the time step, per task and method.
+
+    ``traces`` holds one row per time step (:func:`load_traces`): ``t``, ``reward``, ``cost``,
+    ``episode`` and the starting ``budget``, labelled with ``task``, ``method`` and
+    ``run_seed``. The curves run over the task's horizon; an episode that ended early keeps
+    its final totals from then on. Each seed's curve is the mean over its episodes; the table
+    gives the mean +- std over seeds and the budget in force at each step (the task's
+    :attr:`~ccac.tasks.Task.budget_switch`)."""
+    if traces.empty:
+        raise ValueError("no time steps to plot")
+    rows = []
+    for (task, method), of_method in traces.groupby(["task", "method"], sort=False):
+        switch_step, switch_budget = get_task(task).budget_switch
+        horizon = max(get_task(task).horizon, int(of_method["t"].max()) + 1)
+        per_seed = []
+        for _, of_seed in of_method.groupby("run_seed"):
+            curves = []
+            for _, episode in of_seed.groupby(["budget", "episode"]):
+                episode = episode.sort_values("t")
+                cum = np.zeros((2, horizon))
+                t = episode["t"].to_numpy(dtype=int)
+                for k, column in enumerate(("reward", "cost")):
+                    step = np.zeros(horizon)
+                    step[t] = episode[column].to_numpy(dtype=float)
+                    cum[k] = np.cumsum(step)  # after the last step nothing is added
+                curves.append(cum)
+            per_seed.append(np.mean(curves, axis=0))
+        per_seed = np.stack(per_seed)  # (seeds, 2, horizon)
+        mean = per_seed.mean(axis=0)
+        std = per_seed.std(axis=0, ddof=ddof) if len(per_seed) > ddof else np.full_like(mean,
+                                                                                     np.nan)
+        start = float(of_method["budget"].iloc[0])
+        for t in range(horizon):
+            rows.append({"task": task, "method": method, "t": t,
+                         "budget": switch_budget if t >= switch_step else start,
+                         "n_seeds": len(per_seed),
+                         "cum_reward_mean": mean[0, t], "cum_reward_std": std[0, t],
+                         "cum_cost_mean": mean[1, t], "cum_cost_std": std[1, t]})
+    return pd.DataFrame(rows, columns=SWITCH_CURVE_COLUMNS)
+
+
+def write_budget_switch_curves(trace_paths: Iterable[str | os.PathLike],
+                               out_csv: str | os.PathLike, ddof: int = 0) -> pd.DataFrame:
+    """Load trace files, build :func:`budget_switch_curves`, write it as CSV; return it."""
+    table = budget_switch_curves(load_traces(trace_paths), ddof=ddof)
+    with atomic_path(out_csv, ".csv") as tmp:
+        table.to_csv(tmp, index=False)
+    return table

@@ -100,6 +100,26 @@ def fig3_rollouts():
     ]
 
 
+def switch_trace_path(task, method, filter, fraction, seed):
+    return f"results/traces-switch/{task}/{method}/{filter}-p{fraction}/seed{seed}.parquet"
+
+
+def fig4_traces():
+    """Fig. 4: whole dataset, every task, budget-adaptive method and seed."""
+    return [
+        switch_trace_path(t, m, "full", fraction_label(1.0), s)
+        for t in TASK_NAMES
+        for m in adaptive_methods()
+        for s in SEEDS
+    ]
+
+
+def switch_option(wildcards):
+    """`--budgets B --switch STEP:2B`: the task's evaluation budget, doubled at T / 2."""
+    step, budget = get_task(wildcards.task).budget_switch
+    return f"--budgets {eval_budget(wildcards.task):g} --switch {step}:{budget:g}"
+
+
 def table1_rollouts():
     """Table 1: whole dataset (full filter, fraction 1.0), every task, method and seed."""
     return [

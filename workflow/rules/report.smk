@@ -8,7 +8,8 @@ rule table1:
     input:
         table1_rollouts(),
     output:
-        csv="results/tables/table1.csv",
+        csv=report("results/tables/table1.csv", caption="../report/table1.rst",
+                   category="Tables"),
         md="results/tables/table1.md",
         tex="results/tables/table1.tex",
     log:
@@ -26,7 +27,8 @@ rule fig7_dataset_scatter:
     input:
         expand("results/data/{task}/full.parquet", task=TASK_NAMES),
     output:
-        "results/figures/fig7-dataset-scatter.png",
+        report("results/figures/fig7-dataset-scatter.png", caption="../report/fig7.rst",
+               category="Figures"),
     log:
         "results/logs/report/fig7-dataset-scatter.log",
     params:
@@ -43,13 +45,34 @@ rule fig3_budget_alignment:
     input:
         fig3_rollouts(),
     output:
-        png="results/figures/fig3-budget-alignment.png",
+        png=report("results/figures/fig3-budget-alignment.png", caption="../report/fig3.rst",
+                   category="Figures"),
         pdf="results/figures/fig3-budget-alignment.pdf",
-        csv="results/tables/fig3-budget-alignment.csv",
+        csv=report("results/tables/fig3-budget-alignment.csv",
+                   caption="../report/fig3_table.rst", category="Tables"),
     log:
         "results/logs/report/fig3-budget-alignment.log",
     conda:
         "../envs/ccac.yaml"
     shell:
         "ccac report fig3 --rollouts {input:q} --out {output.png:q} {output.pdf:q} "
+        "--table-out {output.csv:q} > {log:q} 2>&1"
+
+
+rule fig4_budget_switch:
+    """Fig. 4: cumulative reward and cost over an episode whose budget is doubled halfway, for
+    the budget-adaptive methods (whole dataset; mean +- std over seeds)."""
+    input:
+        fig4_traces(),
+    output:
+        png=report("results/figures/fig4-budget-switch.png", caption="../report/fig4.rst",
+                   category="Figures"),
+        pdf="results/figures/fig4-budget-switch.pdf",
+        csv="results/tables/fig4-budget-switch.csv",
+    log:
+        "results/logs/report/fig4-budget-switch.log",
+    conda:
+        "../envs/ccac.yaml"
+    shell:
+        "ccac report fig4 --traces {input:q} --out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} > {log:q} 2>&1"
