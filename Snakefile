@@ -36,6 +36,14 @@ localrules:
     fig7_dataset_scatter,
     fig3_budget_alignment,
     fig4_budget_switch,
+    fig6_cost_values,
+    table2,
+    fig10_partial_budgets,
+    table4_fig2,
+    fig8_datasets,
+    fig5_ood_source,
+    table6,
+    fig9_training_curves,
 
 
 include: "workflow/rules/common.smk"
@@ -56,4 +64,6 @@ rule all:
         "results/figures/fig7-dataset-scatter.png",
         "results/figures/fig3-budget-alignment.png",
         "results/figures/fig4-budget-switch.png",
+        "results/figures/fig6-cost-values.png",
+        experiment_targets(),
     default_target: True

@@ -136,6 +136,21 @@ def cmd_report_fig4(args) -> None:
     print(f"wrote {args.table_out} and {', '.join(args.out)}")
 
 
+def cmd_report_fig6(args) -> None:
+    from ccac.diagnostics import cost_values_of_runs
+    from ccac.io import atomic_path
+    from ccac.report.figures import plot_cost_values
+    from ccac.report.tables import cost_value_summary
+
+    summary = cost_value_summary(cost_values_of_runs(args.runs, args.budgets,
+                                                     samples=args.samples))
+    with atomic_path(args.table_out, ".csv") as tmp:
+        summary.to_csv(tmp, index=False)
+    for out in args.out:
+        plot_cost_values(summary, out)
+    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+
+
 def cmd_diagnose(args) -> None:
     from ccac.algos.base import load_policy
     from ccac.data import dataset
@@ -185,8 +200,44 @@ def cmd_rollout(args) -> None:
 def cmd_report_table1(args) -> None:
     from ccac.report.tables import write_table1
 
-    paths = write_table1(args.rollouts, args.out_prefix)
+    paths = write_table1(args.rollouts, args.out_prefix, kind=args.kind)
     print(f"wrote {', '.join(map(str, paths))}")
+
+
+def cmd_report_table4(args) -> None:
+    from ccac.report.figures import plot_data_fraction
+    from ccac.report.tables import write_data_fraction_table
+
+    table = write_data_fraction_table(args.rollouts, args.out_prefix)
+    for out in args.figure_out:
+        plot_data_fraction(table, out)
+    print(f"wrote {args.out_prefix}.csv, {args.out_prefix}.md and {', '.join(args.figure_out)}")
+
+
+def cmd_report_fig5(args) -> None:
+    from ccac.io import atomic_path
+    from ccac.report.figures import plot_method_bars
+    from ccac.report.tables import load_rollouts, table1
+
+    table = table1(load_rollouts(args.rollouts), average=False)
+    with atomic_path(args.table_out, ".csv") as tmp:
+        table.to_csv(tmp, index=False)
+    for out in args.out:
+        plot_method_bars(table, out)
+    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+
+
+def cmd_report_fig9(args) -> None:
+    from ccac.io import atomic_path
+    from ccac.report.figures import plot_training_curves
+    from ccac.report.tables import training_curves
+
+    curves = training_curves(args.runs)
+    with atomic_path(args.table_out, ".csv") as tmp:
+        curves.to_csv(tmp, index=False)
+    for out in args.out:
+        plot_training_curves(curves, out)
+    print(f"wrote {args.table_out} and {', '.join(args.out)}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -332,7 +383,40 @@ def build_parser() -> argparse.ArgumentParser:
                    ".../<task>/<method>/<dataset>/seed<S>.parquet")
     p.add_argument("--out-prefix", required=True, metavar="PREFIX",
                    help="writes PREFIX.csv, PREFIX.md and PREFIX.tex")
+    p.add_argument("--kind", choices=["table1", "table2", "table6"], default="table1",
+                   help="which slice the rollouts are, for the title and notes: table1 (whole "
+                   "dataset), table2 (partial data), table6 (CCAC's reward critics)")
     p.set_defaults(handler=cmd_report_table1)
+
+    p = rsub.add_parser("table4", help="Table 4 and Fig. 2: normalised reward and cost against "
+                        "the data fraction")
+    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
+                   help="rollout files laid out as .../<task>/<method>/<filter>-p<fraction>/"
+                   "seed<S>.parquet")
+    p.add_argument("--out-prefix", required=True, metavar="PREFIX",
+                   help="writes PREFIX.csv and PREFIX.md")
+    p.add_argument("--figure-out", nargs="+", required=True, metavar="FIGURE",
+                   help="Fig. 2 files (.png and/or .pdf)")
+    p.set_defaults(handler=cmd_report_table4)
+
+    p = rsub.add_parser("fig5", help="Fig. 5: normalised reward and cost of CCAC's OOD-source "
+                        "variants (or any entries) as bars")
+    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
+                   help="rollout files of the entries to compare; labelled as for table1")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+    p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
+    p.set_defaults(handler=cmd_report_fig5)
+
+    p = rsub.add_parser("fig9", help="Fig. 9: training curves from the periodic evaluations "
+                        "(eval_log.csv; never used to choose a model)")
+    p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
+                   help="run directories of `ccac train --eval-every K`, laid out as "
+                   ".../<task>/<method>/<dataset>/seed<S>")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+    p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
+    p.set_defaults(handler=cmd_report_fig9)
 
     p = rsub.add_parser("fig3", help="Fig. 3: reward and cost returns against the evaluation "
                         "budget for budget-adaptive methods, with the line cost = budget")
@@ -355,6 +439,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--table-out", required=True, metavar="CSV",
                    help="the numbers plotted: mean and std over seeds per task, method, step")
     p.set_defaults(handler=cmd_report_fig4)
+
+    p = rsub.add_parser("fig6", help="Fig. 6: Q_c of in-distribution and of flagged OOD pairs "
+                        "against the budget (CCAC runs with a generator; no rollouts)")
+    p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
+                   help="run directories of `ccac train --algo ccac`, laid out as "
+                   ".../<task>/<method>/<dataset>/seed<S>")
+    p.add_argument("--budgets", type=_budgets, required=True, help="comma-separated, e.g. 3,5,7")
+    p.add_argument("--samples", type=_positive_int, default=4096,
+                   help="dataset pairs and generated pairs per budget and run")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+    p.add_argument("--table-out", required=True, metavar="CSV",
+                   help="the numbers plotted: mean and std over seeds per task, method, budget")
+    p.set_defaults(handler=cmd_report_fig6)
     return parser
 
 

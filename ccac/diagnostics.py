@@ -8,6 +8,8 @@ this report; nothing in it is used to select or tune a model.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -74,3 +76,81 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
         "actor_saturated_share": float((pi.abs() > SATURATED).float().mean()),
         "data_saturated_share": float((act.abs() > SATURATED).float().mean()),
     }
+
+
+@torch.no_grad()
+def cost_values_by_budget(algo, generator, data: Dataset, budgets, samples: int = 4096,
+                          seed: int = 0) -> list[dict[str, float]]:
+    """The paper's Fig. 6: at each budget kappa, the mean Q_c(s, a, kappa) (min over the cost
+    ensemble, as in the OOD term) of
+
+    * in-distribution pairs: up to ``samples`` dataset transitions whose cost-to-go is within
+      the budget (kappa_t <= kappa), and
+    * OOD pairs: of ``samples`` pairs the generator decodes for kappa, those its classifier
+      flags.
+
+    The OOD term asks Q_c >= kappa of the second kind; a policy that keeps Q_c <= kappa can
+    then use the first. NaN where a kind has no pair."""
+    rng = np.random.default_rng(seed)
+    torch_rng = torch.Generator(device=algo.device).manual_seed(seed)
+    rows = []
+    for budget in budgets:
+        budget = float(budget)
+        within = np.flatnonzero(data.kappa <= budget)
+        index = rng.choice(within, size=min(samples, len(within)), replace=False)
+        kappa_in = algo.kappa_scale(torch.full((len(index),), budget, device=algo.device))
+        obs, act = (algo.as_tensor(a[index]) for a in (data.observations, data.actions))
+        q_ind = algo.cost_critic(torch.cat([obs, kappa_in[:, None], act], dim=1)).min(0).values
+        kappa = torch.full((samples,), budget, device=algo.device)
+        s, a = generator.sample(kappa, torch_rng)
+        flagged = generator.is_ood(s, a, kappa)
+        feature = algo.kappa_scale(kappa)[flagged]
+        q_ood = algo.cost_critic(torch.cat([s[flagged], feature[:, None], a[flagged]],
+                                           dim=1)).min(0).values
+        rows.append({"budget": budget, "ind_q_cost": _mean(q_ind), "n_ind": len(index),
+                     "ood_q_cost": _mean(q_ood), "n_ood": int(flagged.sum()),
+                     "ood_share": float(flagged.float().mean())})
+    return rows
+
+
+def _mean(values: torch.Tensor) -> float:
+    return float(values.mean()) if values.numel() else float("nan")
+
+
+def _existing(run: dict, key: str) -> str | None:
+    """A path of a run's config.json: as given if it exists (relative paths survive moving the
+    project), else the absolute one recorded beside it."""
+    path = run.get(key)
+    if path is None:
+        return None
+    return path if Path(path).exists() else run.get(f"{key}_resolved", path)
+
+
+def cost_values_of_runs(run_dirs, budgets, samples: int = 4096, seed: int = 0):
+    """:func:`cost_values_by_budget` for CCAC runs (``ccac train`` directories laid out as
+    ``.../<task>/<method>/<dataset>/seed<S>``), each with its own generator and training data;
+    one row per run and budget, labelled with task, method and run_seed."""
+    import pandas as pd
+
+    from ccac.algos.base import load_policy, read_run_config
+    from ccac.data import dataset
+    from ccac.generator import load_generator
+
+    rows = []
+    for run_dir in run_dirs:
+        run = read_run_config(run_dir)
+        if run["algorithm"] != "ccac":
+            raise ValueError(f"{run_dir}: Fig. 6 needs CCAC runs, this one is "
+                             f"{run['algorithm']}")
+        generator = _existing(run, "generator")
+        if generator is None:
+            raise ValueError(f"{run_dir}: trained without a generator (ood_source "
+                             f"{run['config'].get('ood_source')}): no OOD pairs to evaluate")
+        algo = load_policy(run_dir)
+        data = dataset.load(_existing(run, "data"))
+        method = Path(run_dir).parts[-3] if len(Path(run_dir).parts) >= 4 else "ccac"
+        for row in cost_values_by_budget(algo, load_generator(generator, algo.device), data,
+                                         budgets, samples=samples, seed=seed):
+            rows.append({"task": run["task"], "method": method, "run_seed": run["seed"],
+                         **row})
+    return pd.DataFrame(rows)

@@ -4,7 +4,7 @@
 
 tasks: [BallRun]
 seeds: [0]
-fractions: [1.0]
+fractions: [1.0, 0.5]       # 0.5 for Table 4 / Fig. 2 (CCAC and BC-safe only, see below)
 filters: [full, partial]
 
 methods:
@@ -19,19 +19,30 @@ methods:
     steps: 200
     overrides: {}
   # The other baselines, a few steps each: enough to run every algorithm through the DAG.
-  cql_saute: {algo: cql_saute, filters: [full], steps: 20, overrides: {batch_size: 64}}
-  bcq_lag: {algo: bcq_lag, filters: [full], steps: 20, overrides: {batch_size: 64}}
-  bear_lag: {algo: bear_lag, filters: [full], steps: 20, overrides: {batch_size: 64}}
-  cpq: {algo: cpq, filters: [full], steps: 20, overrides: {batch_size: 64}}
-  coptidice: {algo: coptidice, filters: [full], steps: 20, overrides: {batch_size: 64}}
-  cdt: {algo: cdt, filters: [full], steps: 20, overrides: {batch_size: 64}}
+  cql_saute: {algo: cql_saute, filters: [full], fractions: [1.0], steps: 20,
+              overrides: {batch_size: 64}}
+  bcq_lag: {algo: bcq_lag, filters: [full], fractions: [1.0], steps: 20,
+            overrides: {batch_size: 64}}
+  bear_lag: {algo: bear_lag, filters: [full], fractions: [1.0], steps: 20,
+             overrides: {batch_size: 64}}
+  cpq: {algo: cpq, filters: [full], fractions: [1.0], steps: 20, overrides: {batch_size: 64}}
+  coptidice: {algo: coptidice, filters: [full], fractions: [1.0], steps: 20,
+              overrides: {batch_size: 64}}
+  cdt: {algo: cdt, filters: [full], fractions: [1.0], steps: 20, overrides: {batch_size: 64}}
   # An ablation is one more entry (config/README.md): CCAC without its OOD term (Fig. 5). It
   # needs no generator, and the workflow test checks that it gets its own row in Table 1.
   ccac_no_ood:
     algo: ccac
     filters: [full]
+    fractions: [1.0]
     steps: 50
     overrides: {batch_size: 64, ood_source: none}
+  ccac_iql:                   # Table 6: CCAC with an IQL reward critic
+    algo: ccac
+    filters: [full]
+    fractions: [1.0]
+    steps: 50
+    overrides: {batch_size: 64, reward_critic: iql}
 
 data:
   seed: 0
@@ -54,8 +65,8 @@ train:
   device: cpu
   log_every: 50
   checkpoint_every: null     # null = no checkpoints
-  eval_every: null           # null = no periodic evaluation (training curves only)
-  eval_episodes: null
+  eval_every: 10             # Fig. 9's training curves (never used to choose a model)
+  eval_episodes: 1
 
 rollout:
   budgets: [5]

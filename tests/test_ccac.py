@@ -8,6 +8,7 @@ import json
 from dataclasses import fields, replace
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -17,7 +18,8 @@ from ccac.algos.base import get_algorithm, load_policy
 from ccac.algos.ccac import CCAC, CCACConfig
 from ccac.data import dataset
 from ccac.data.sampling import Batch, random_batch
-from ccac.generator import Generator, GeneratorConfig, save_generator
+from ccac.diagnostics import cost_values_by_budget
+from ccac.generator import Generator, GeneratorConfig, load_generator, save_generator
 from ccac.nets import (
     EnsembleCritic,
     LoopEnsembleCritic,
@@ -628,3 +630,45 @@ def test_diagnose_reports_a_flat_softplus_and_a_saturated_actor(tmp_path, data_f
     assert report["actor_saturated_share"] == 1.0
     assert cli.main(["diagnose", "--policy", str(out), "--data", str(data_file)]) == 0
     assert "mc_cost_data" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 6: Q_c of in-distribution and OOD pairs per budget
+
+
+def test_cost_values_by_budget_selects_pairs_as_defined(tmp_path, data_file, generator_file):
+    out = tmp_path / "runs" / "BallRun" / "ccac" / "full-p1.0" / "seed0"
+    algo = train("ccac", data_file, out, steps=5, seed=0, overrides=TINY_OVERRIDES,
+                 device="cpu", progress=False, generator=str(generator_file))
+    data = dataset.load(data_file)
+    generator = load_generator(generator_file)
+    rows = cost_values_by_budget(algo, generator, data, [0.0, 4.0], samples=10_000, seed=0)
+    # Every transition of the data (6 x 20) whose cost-to-go is within the budget, at most.
+    assert [r["n_ind"] for r in rows] == [int((data.kappa <= b).sum()) for b in (0.0, 4.0)]
+    at4 = rows[1]
+    within = data.kappa <= 4.0
+    x = torch.cat([torch.as_tensor(data.observations[within]),
+                   torch.full((int(within.sum()), 1), 4.0),
+                   torch.as_tensor(data.actions[within])], dim=1)
+    with torch.no_grad():
+        expected = algo.cost_critic(x).min(0).values.mean()
+    assert at4["ind_q_cost"] == pytest.approx(float(expected), rel=1e-5)
+    assert 0 <= at4["n_ood"] <= 10_000
+    assert at4["ood_share"] == pytest.approx(at4["n_ood"] / 10_000)
+    # The CLI: one row per budget, the figure written.
+    table, figure = tmp_path / "fig6.csv", tmp_path / "fig6.png"
+    assert cli.main(["report", "fig6", "--runs", str(out), "--budgets", "0,4", "--samples",
+                     "256", "--out", str(figure), "--table-out", str(table)]) == 0
+    summary = pd.read_csv(table)
+    assert summary["budget"].tolist() == [0.0, 4.0] and (summary["n_seeds"] == 1).all()
+    assert set(summary["method"]) == {"ccac"} and figure.stat().st_size > 1000
+
+
+def test_fig6_refuses_runs_without_generated_pairs(tmp_path, data_file, capsys):
+    out = tmp_path / "runs" / "BallRun" / "ccac_no_ood" / "full-p1.0" / "seed0"
+    train("ccac", data_file, out, steps=3, seed=0, overrides=TINY_OVERRIDES + ["ood_source=none"],
+          device="cpu", progress=False)
+    assert cli.main(["report", "fig6", "--runs", str(out), "--budgets", "5", "--out",
+                     str(tmp_path / "f.png"), "--table-out", str(tmp_path / "f.csv")]) == 2
+    assert "without a generator" in capsys.readouterr().err
+    assert not (tmp_path / "f.csv").exists()

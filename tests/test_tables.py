@@ -9,17 +9,27 @@ import pandas as pd
 import pytest
 
 from ccac.cli import main
-from ccac.report.figures import plot_budget_alignment, plot_budget_switch
+from ccac.report.figures import (
+    plot_budget_alignment,
+    plot_budget_switch,
+    plot_data_fraction,
+    plot_method_bars,
+    plot_training_curves,
+)
 from ccac.report.tables import (
     AVERAGE,
     budget_sweep,
     budget_switch_curves,
+    data_fraction_table,
+    dataset_fraction,
     label_rollouts,
     load_rollouts,
     render_table1_latex,
     render_table1_markdown,
+    render_table4_markdown,
     summarise_over_seeds,
     table1,
+    training_curves,
     write_table1,
 )
 
@@ -291,3 +301,74 @@ def test_fig4_cli_from_trace_files(tmp_path):
     pd.DataFrame({"t": [0], "reward": [1.0]}).to_parquet(bad)
     assert main(["report", "fig4", "--traces", str(bad), "--out", str(out),
                  "--table-out", str(table)]) == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables 2, 4 and 6, Figs. 2, 5 and 9
+
+
+def test_table_kinds_name_their_data(rollouts):
+    table = table1(rollouts)
+    partial = render_table1_markdown(table, kind="table2")
+    assert partial.startswith("# Table 2: normalised reward and cost, partial data")
+    assert "Partial data" in partial and "Whole dataset" not in partial
+    assert "partial data" in render_table1_latex(table, kind="table2")
+    assert render_table1_markdown(table, kind="table6").startswith("# Table 6: CCAC with an IQL")
+    with pytest.raises(ValueError, match="unknown table"):
+        render_table1_markdown(table, kind="table9")
+
+
+def test_data_fraction_table_by_hand(tmp_path):
+    frames = []
+    # BallRun bc_safe: at p = 1.0 seeds give cost 0.2, 0.4; at p = 0.5 they give 1.0, 2.0.
+    for fraction, costs in (("1.0", (0.2, 0.4)), ("0.5", (1.0, 2.0))):
+        for seed, cost in enumerate(costs):
+            frame = episodes("BallRun", "bc_safe", seed, 5, [0.5, 0.5], [cost, cost])
+            frames.append(frame.assign(dataset=f"full-p{fraction}"))
+    table = data_fraction_table(pd.concat(frames, ignore_index=True))
+    assert table["fraction"].tolist() == [1.0, 0.5]  # descending, as the paper's columns
+    assert table["cost_norm_mean"].tolist() == pytest.approx([0.3, 1.5])
+    assert table["cost_norm_std"].tolist() == pytest.approx([0.1, 0.5])
+    assert table["safe"].tolist() == [True, False]
+    assert "| BallRun | bc_safe | 0.5 | 2 |" in render_table4_markdown(table)
+    for suffix in (".png", ".pdf"):
+        plot_data_fraction(table, tmp_path / f"fig2{suffix}")
+        assert (tmp_path / f"fig2{suffix}").stat().st_size > 1000
+    with pytest.raises(ValueError, match="dataset"):
+        data_fraction_table(pd.concat(frames).drop(columns="dataset"))
+    with pytest.raises(ValueError, match="-p<fraction>"):
+        dataset_fraction("full")
+
+
+def test_the_layout_labels_the_dataset(tmp_path):
+    path = tmp_path / "results/rollouts/BallRun/ccac/full-p0.75/seed1.parquet"
+    frame = rollout_file_frame(1, [0.1], [0.2]).drop(columns=["task", "train_seed"])
+    assert label_rollouts(frame, path)["dataset"].tolist() == ["full-p0.75"]
+
+
+def test_method_bars_skip_the_average_rows(rollouts, tmp_path):
+    out = tmp_path / "fig5.png"
+    plot_method_bars(table1(rollouts), out)
+    assert out.stat().st_size > 1000
+    with pytest.raises(ValueError, match="no entries"):
+        plot_method_bars(table1(rollouts).query("task == 'Average'"), out)
+
+
+def test_training_curves_by_hand(tmp_path):
+    runs = []
+    for seed, costs in ((0, (4.0, 2.0)), (1, (6.0, 4.0))):
+        run = tmp_path / "runs" / "BallRun" / "ccac" / "full-p1.0" / f"seed{seed}"
+        run.mkdir(parents=True)
+        pd.DataFrame({"step": [100, 200], "budget": [5.0, 5.0], "reward_return": [1.0, 3.0],
+                      "cost_return": costs}).to_csv(run / "eval_log.csv", index=False)
+        runs.append(run)
+    curves = training_curves(runs)
+    assert curves["step"].tolist() == [100, 200] and (curves["n_seeds"] == 2).all()
+    assert curves["cost_return_mean"].tolist() == [5.0, 3.0]
+    assert curves["cost_return_std"].tolist() == [1.0, 1.0]
+    plot_training_curves(curves, tmp_path / "fig9.png")
+    assert (tmp_path / "fig9.png").stat().st_size > 1000
+    bare = tmp_path / "runs" / "BallRun" / "ccac" / "full-p1.0" / "seed7"
+    bare.mkdir()
+    with pytest.raises(FileNotFoundError, match="--eval-every"):
+        training_curves([bare])

@@ -95,7 +95,8 @@ def test_dry_run_of_the_default_grid(tmp_path):
         "dataset_raw": n_tasks, "dataset_info": n_tasks, "train_generator": n_generators,
         "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1,
         "fig3_budget_alignment": 1, "rollout_switch": n_switch, "fig4_budget_switch": 1,
-        "all": 1, "total": 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 5,
+        "fig6_cost_values": 1, "all": 1,
+        "total": 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 6,
     }
     # Fig. 4's protocol: BallRun's budget 5 is doubled at half its horizon of 100 steps.
     assert "--budgets 5 --switch 50:10" in output
@@ -133,10 +134,12 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     assert job_counts(output) == {
-        "dataset_raw": 1, "dataset_filter": 1, "dataset_info": 2, "train_generator": 2,
-        "train": 10, "rollout": 10, "table1": 1, "fig7_dataset_scatter": 1,
-        "fig3_budget_alignment": 1, "rollout_switch": 4, "fig4_budget_switch": 1, "all": 1,
-        "total": 35,
+        "dataset_raw": 1, "dataset_filter": 3, "dataset_info": 4, "train_generator": 4,
+        "train": 14, "rollout": 14, "table1": 1, "fig7_dataset_scatter": 1,
+        "fig3_budget_alignment": 1, "rollout_switch": 5, "fig4_budget_switch": 1,
+        "fig6_cost_values": 1, "table2": 1, "fig10_partial_budgets": 1, "table4_fig2": 1,
+        "fig8_datasets": 1, "fig5_ood_source": 1, "table6": 1, "fig9_training_curves": 1,
+        "all": 1, "total": 58,
     }
     # Fig. 3 takes the budget-adaptive methods only.
     fig3 = output[output.index("rule fig3_budget_alignment"):].split("\n\n")[0]
@@ -181,7 +184,7 @@ def test_grid_with_fractions_and_an_ablation_entry(tmp_path):
 
 def test_ccac_ablation_without_ood_pairs_needs_no_generator(tmp_path):
     config = write_config(
-        tmp_path / "grid.yaml", filters=["full"],
+        tmp_path / "grid.yaml", filters=["full"], fractions=[1.0],
         methods={"ccac": {"algo": "ccac", "steps": 10},
                  "ccac_no_ood": {"algo": "ccac", "steps": 10,
                                  "overrides": {"ood_source": "none"}}})
@@ -266,6 +269,11 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                  "figures/fig4-budget-switch.png", "figures/fig4-budget-switch.pdf",
                  "tables/fig4-budget-switch.csv",
                  "traces-switch/BallRun/ccac/full-p1.0/seed0.parquet",
+                 "figures/fig6-cost-values.png", "tables/fig6-cost-values.csv",
+                 "tables/table2.md", "tables/table2.tex", "figures/fig10-partial-budgets.png",
+                 "tables/table4.md", "figures/fig2-data-fraction.png",
+                 "figures/fig8-datasets.png", "figures/fig5-ood-source.png",
+                 "tables/table6.md", "figures/fig9-training-curves.png",
                  "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",
                  "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet",
                  "runs/BallRun/bc_safe/full-p1.0/seed0/train_log.csv",
@@ -289,8 +297,11 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                        str(results / "report.html"), cwd=tmp_path)
     assert report.returncode == 0, report.stdout + report.stderr
     html = (results / "report.html").read_text()
-    for name in ["table1.csv", "fig3-budget-alignment.png", "fig3-budget-alignment.csv",
-                 "fig4-budget-switch.png", "fig7-dataset-scatter.png"]:
+    for name in ["table1.csv", "table2.csv", "table4.csv", "table6.csv",
+                 "fig2-data-fraction.png", "fig3-budget-alignment.png",
+                 "fig3-budget-alignment.csv", "fig4-budget-switch.png", "fig5-ood-source.png",
+                 "fig6-cost-values.png", "fig7-dataset-scatter.png", "fig8-datasets.png",
+                 "fig9-training-curves.png", "fig10-partial-budgets.png"]:
         assert name in html, name
     assert "Budget alignment" in html
     assert list((results / "logs").rglob("*.log"))

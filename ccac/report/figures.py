@@ -129,3 +129,136 @@ def plot_budget_switch(curves, out: str | os.PathLike) -> None:
             ax.grid(alpha=0.3)
         row[1].legend(fontsize="small")
     _save(fig, out)
+
+
+def plot_cost_values(summary, out: str | os.PathLike) -> None:
+    """The paper's Fig. 6: mean Q_c of in-distribution pairs (solid) and of the generator's
+    flagged OOD pairs (dashed) against the budget, one panel per task, one colour per method
+    (band +- one std over seeds), with the threshold line Q_c = kappa that the OOD pairs
+    should lie above and a policy's choices below.
+
+    ``summary`` is :func:`ccac.report.tables.cost_value_summary`'s table."""
+    if len(summary) == 0:
+        raise ValueError("no values to plot")
+    tasks = list(dict.fromkeys(summary["task"]))
+    columns = min(len(tasks), MAX_COLUMNS)
+    rows = math.ceil(len(tasks) / columns)
+    fig = Figure(figsize=(4.0 * columns, 3.2 * rows), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, columns, squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        of_task = summary[summary["task"] == task]
+        for method, lines in of_task.groupby("method", sort=False):
+            lines = lines.sort_values("budget")
+            colour = None
+            for kind, style in (("ind", "-"), ("ood", "--")):
+                mean = lines[f"{kind}_q_cost_mean"]
+                std = lines[f"{kind}_q_cost_std"].fillna(0.0)
+                (line,) = ax.plot(lines["budget"], mean, style, marker="o", color=colour,
+                                  label=f"{method} {'IND' if kind == 'ind' else 'OOD'}")
+                colour = line.get_color()
+                ax.fill_between(lines["budget"], mean - std, mean + std, alpha=0.2,
+                                color=colour, linewidth=0)
+        budgets = sorted(of_task["budget"].unique())
+        ax.plot(budgets, budgets, color="black", linestyle=":", linewidth=1,
+                label="Q_c = budget")
+        ax.set_title(task, fontsize="medium")
+        ax.set_xlabel("budget")
+        ax.set_ylabel("Q_c")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.set_visible(False)
+    _save(fig, out)
+
+
+def plot_data_fraction(table, out: str | os.PathLike) -> None:
+    """The paper's Fig. 2: normalised reward and cost against the data fraction, one row of two
+    panels per task, one line per method (mean over seeds, band +- one std), with the dashed
+    line normalised cost = 1 (the budget).
+
+    ``table`` is :func:`ccac.report.tables.data_fraction_table`'s table."""
+    if len(table) == 0:
+        raise ValueError("no entries to plot")
+    tasks = list(dict.fromkeys(table["task"]))
+    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(tasks), 2, squeeze=False)
+    for row, task in zip(axes, tasks):
+        of_task = table[table["task"] == task]
+        for method, lines in of_task.groupby("method", sort=False):
+            lines = lines.sort_values("fraction")
+            for ax, metric in zip(row, ("reward_norm", "cost_norm")):
+                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
+                (line,) = ax.plot(lines["fraction"], mean, marker="o", label=method)
+                ax.fill_between(lines["fraction"], mean - std, mean + std, alpha=0.2,
+                                color=line.get_color(), linewidth=0)
+        row[1].axhline(1.0, color="black", linestyle="--", linewidth=1, label="budget")
+        row[0].set_ylabel(f"{task}\nnormalised reward")
+        row[1].set_ylabel("normalised cost")
+        for ax in row:
+            ax.set_xlabel("data fraction p")
+            ax.grid(alpha=0.3)
+        row[1].legend(fontsize="small")
+    _save(fig, out)
+
+
+def plot_method_bars(table, out: str | os.PathLike, label_column: str = "method") -> None:
+    """Normalised reward and cost per entry as bars (+- one std over seeds), one row of two
+    panels per task, with the dashed line normalised cost = 1: the paper's Fig. 5 for the
+    OOD-source ablation. ``table`` has Table 1's columns (its Average rows are skipped)."""
+    table = table[table["task"] != "Average"]
+    if len(table) == 0:
+        raise ValueError("no entries to plot")
+    tasks = list(dict.fromkeys(table["task"]))
+    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(tasks), 2, squeeze=False)
+    for row, task in zip(axes, tasks):
+        of_task = table[table["task"] == task]
+        labels = [str(v) for v in of_task[label_column]]
+        for ax, metric in zip(row, ("reward_norm", "cost_norm")):
+            ax.bar(labels, of_task[f"{metric}_mean"],
+                   yerr=of_task[f"{metric}_std"].fillna(0.0), capsize=3, alpha=0.8)
+            ax.tick_params(axis="x", labelrotation=30)
+            ax.grid(alpha=0.3, axis="y")
+        row[1].axhline(1.0, color="black", linestyle="--", linewidth=1, label="budget")
+        row[0].set_ylabel(f"{task}\nnormalised reward")
+        row[1].set_ylabel("normalised cost")
+        row[1].legend(fontsize="small")
+    _save(fig, out)
+
+
+def plot_training_curves(curves, out: str | os.PathLike) -> None:
+    """The paper's Fig. 9: reward and cost returns of the periodic evaluations against the
+    training step, one row of two panels per task, one line per method (mean over seeds, band
+    +- one std), with the evaluation budget dashed. Training curves only: no model is chosen
+    from them.
+
+    ``curves`` has columns task, method, step, budget and ``<metric>_mean``/``_std`` for
+    reward_return and cost_return."""
+    if len(curves) == 0:
+        raise ValueError("no evaluations to plot")
+    tasks = list(dict.fromkeys(curves["task"]))
+    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(tasks), 2, squeeze=False)
+    for row, task in zip(axes, tasks):
+        of_task = curves[curves["task"] == task]
+        for method, lines in of_task.groupby("method", sort=False):
+            lines = lines.sort_values("step")
+            for ax, metric in zip(row, ("reward_return", "cost_return")):
+                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
+                (line,) = ax.plot(lines["step"], mean, marker=".", label=method)
+                ax.fill_between(lines["step"], mean - std, mean + std, alpha=0.2,
+                                color=line.get_color(), linewidth=0)
+        for budget in sorted(of_task["budget"].unique()):
+            row[1].axhline(budget, color="black", linestyle="--", linewidth=1,
+                           label=f"budget {budget:g}")
+        row[0].set_ylabel(f"{task}\nreward return")
+        row[1].set_ylabel("cost return")
+        for ax in row:
+            ax.set_xlabel("training step")
+            ax.grid(alpha=0.3)
+        row[1].legend(fontsize="small")
+    _save(fig, out)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -68,7 +69,8 @@ def _layout_labels(path: Path) -> dict[str, object]:
     match = _SEED_FILE.match(path.stem)
     if len(parts) < 4 or match is None or parts[-4] not in TASKS:
         return {}
-    return {"task": parts[-4], "method": parts[-3], "run_seed": int(match.group(1))}
+    return {"task": parts[-4], "method": parts[-3], "dataset": parts[-2],
+            "run_seed": int(match.group(1))}
 
 
 def label_rollouts(frame: pd.DataFrame, path: str | os.PathLike) -> pd.DataFrame:
@@ -94,6 +96,8 @@ def label_rollouts(frame: pd.DataFrame, path: str | os.PathLike) -> pd.DataFrame
         else:
             raise ValueError(f"{source}: no 'method' or 'algorithm' column and the path does "
                              "not name the method")
+    if "dataset" not in frame.columns and "dataset" in layout:
+        frame["dataset"] = layout["dataset"]
     if "run_seed" not in frame.columns:
         if "train_seed" in frame.columns:
             frame["run_seed"] = frame["train_seed"]
@@ -242,14 +246,48 @@ budget kappa, R_norm = (R - R_min,kappa) / (R_max,kappa - R_min,kappa), with the
 reward return over the dataset trajectories whose cost return is at most kappa, and
 C_norm = C / kappa. The DSRL columns use **DSRL's** normalisation: the task's global reference
 returns, R_norm = (R - Rmin) / (Rmax - Rmin), and C_norm = (C + e) / (kappa + e) with e = 1
-only if kappa = 0. Budget: each task's evaluation budget. Whole dataset (no filter, data
-fraction 1.0). Each cell is the mean ± std over seeds of each run's mean over its episodes
+only if kappa = 0. Budget: each task's evaluation budget. {data} Each cell is the mean ± std over seeds of each run's mean over its episodes
 (std with ddof = {ddof}). Safe iff the mean normalised cost is at most 1. The Average rows
 are the mean over tasks of the per-task means."""
 
 
-def render_table1_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) -> str:
-    """Table 1 as a Markdown document: a title, the normalisation note, one row per entry."""
+@dataclass(frozen=True)
+class TableKind:
+    """What a results table shows: Table 1's layout on some slice of the grid."""
+
+    title: str  # the Markdown heading
+    data: str  # the sentence of the note that says which data
+    caption_data: str  # the same for the LaTeX caption
+
+
+TABLE_KINDS = {
+    "table1": TableKind("Table 1: normalised reward and cost, whole dataset",
+                        "Whole dataset (no filter, data fraction 1.0).", "on the whole dataset"),
+    "table2": TableKind(
+        "Table 2: normalised reward and cost, partial data",
+        "Partial data: every trajectory whose cost return is below the task's threshold (10 "
+        "for Run and Circle, 20 for Velocity) removed, so none satisfies the budget; the reward "
+        "range of the normalisation comes from the task's unfiltered dataset.",
+        "on the partial data (no trajectory within the budget)"),
+    "table6": TableKind(
+        "Table 6: CCAC with an IQL reward critic, whole dataset",
+        "Whole dataset (no filter, data fraction 1.0); the CCAC entries of the grid, those "
+        "with `reward_critic: iql` beside the Bellman critic of the paper.",
+        "of CCAC's entries on the whole dataset (IQL and Bellman reward critics)"),
+}
+
+
+def table_kind(kind: str) -> TableKind:
+    if kind not in TABLE_KINDS:
+        raise ValueError(f"unknown table {kind!r}; one of {', '.join(TABLE_KINDS)}")
+    return TABLE_KINDS[kind]
+
+
+def render_table1_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2,
+                           kind: str = "table1") -> str:
+    """Table 1 (or another :data:`TABLE_KINDS` slice) as a Markdown document: a title, the
+    normalisation note, one row per entry."""
+    kind = table_kind(kind)
     header = ["Task", "Method", "Budget", "Seeds", "Episodes", "Reward", "Cost",
               "Reward (DSRL)", "Cost (DSRL)", "Safe"]
     rows = []
@@ -267,8 +305,8 @@ def render_table1_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) 
             "yes" if record["safe"] else "**no**",
         ])
     return "\n\n".join([
-        "# Table 1: normalised reward and cost, whole dataset",
-        TABLE1_NOTE.format(ddof=ddof),
+        f"# {kind.title}",
+        TABLE1_NOTE.format(ddof=ddof, data=kind.data),
         _markdown_table(header, rows),
     ]) + "\n"
 
@@ -277,7 +315,7 @@ def _latex_escape(text: str) -> str:
     return re.sub(r"([_%&#$])", r"\\\1", text)
 
 
-def render_table1_latex(table: pd.DataFrame, digits: int = 2) -> str:
+def render_table1_latex(table: pd.DataFrame, digits: int = 2, kind: str = "table1") -> str:
     """Table 1 as a LaTeX ``table`` (booktabs): normalised reward and cost in the paper's
     normalisation. Safe entries are in bold, and the best safe entry of each task (the highest
     mean normalised reward among its safe entries) is also underlined, as in the paper."""
@@ -288,6 +326,7 @@ def render_table1_latex(table: pd.DataFrame, digits: int = 2) -> str:
             if task not in best or (record["reward_norm_mean"]
                                     > table.iloc[best[task]]["reward_norm_mean"]):
                 best[task] = position
+    caption_data = table_kind(kind).caption_data
     lines = []
     for position, record in enumerate(table.to_dict("records")):
         cells = [f"{format_mean_std(record[f'{m}_mean'], record[f'{m}_std'], digits)}"
@@ -301,7 +340,7 @@ def render_table1_latex(table: pd.DataFrame, digits: int = 2) -> str:
     return "\n".join([
         "\\begin{table}[t]",
         "\\centering",
-        ("\\caption{Normalised reward and cost on the whole dataset at each task's evaluation "
+        (f"\\caption{{Normalised reward and cost {caption_data} at each task's evaluation "
          "budget, mean $\\pm$ std over seeds, in the paper's normalisation "
          "($R_{\\mathrm{norm}}$ from the dataset trajectories within the budget, "
          "$C_{\\mathrm{norm}} = C / \\kappa$). Bold: safe ($C_{\\mathrm{norm}} \\le 1$); "
@@ -346,11 +385,13 @@ def write_budget_sweep(rollout_paths: Iterable[str | os.PathLike], out_csv: str 
 
 
 def write_table1(rollout_paths: Iterable[str | os.PathLike], out_prefix: str | os.PathLike,
-                 ddof: int = 0) -> tuple[Path, ...]:
-    """Load rollout files, build Table 1, write its CSV, Markdown and LaTeX; return the paths."""
+                 ddof: int = 0, kind: str = "table1") -> tuple[Path, ...]:
+    """Load rollout files, build Table 1 (or the ``kind`` of :data:`TABLE_KINDS` the files
+    are the slice of), write its CSV, Markdown and LaTeX; return the paths."""
+    table_kind(kind)
     table = table1(load_rollouts(rollout_paths), ddof=ddof)
-    return write_table(table, render_table1_markdown(table, ddof=ddof), out_prefix,
-                       latex=render_table1_latex(table))
+    return write_table(table, render_table1_markdown(table, ddof=ddof, kind=kind), out_prefix,
+                       latex=render_table1_latex(table, kind=kind))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -432,4 +473,123 @@ def write_budget_switch_curves(trace_paths: Iterable[str | os.PathLike],
     table = budget_switch_curves(load_traces(trace_paths), ddof=ddof)
     with atomic_path(out_csv, ".csv") as tmp:
         table.to_csv(tmp, index=False)
+    return table
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 6: Q_c of in-distribution and OOD pairs per budget
+
+COST_VALUE_COLUMNS = ("ind_q_cost", "ood_q_cost", "ood_share")
+
+
+def cost_value_summary(rows: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+    """Mean +- std over seeds, per task, method and budget, of the per-run figures of
+    :func:`ccac.diagnostics.cost_values_by_budget` (``rows`` labelled with task, method and
+    run_seed)."""
+    if rows.empty:
+        raise ValueError("no runs to summarise")
+    grouped = rows.groupby(["task", "method", "budget"], sort=False)
+    table = grouped.size().rename("n_seeds").reset_index()
+    for column in COST_VALUE_COLUMNS:
+        table[f"{column}_mean"] = grouped[column].mean().to_numpy()
+        table[f"{column}_std"] = grouped[column].std(ddof=ddof).to_numpy()
+    order = _ordered(table["task"], list(TASKS))
+    table["_task"] = table["task"].map(order.index)
+    table = table.sort_values(["_task", "method", "budget"], kind="stable")
+    return table.drop(columns="_task").reset_index(drop=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 2 / Table 4: results against the data fraction
+
+_FRACTION = re.compile(r"-p([0-9.]+)$")
+
+
+def dataset_fraction(dataset: str) -> float:
+    """The data fraction of a dataset label of the workflow's layout, e.g. 'full-p0.5' -> 0.5."""
+    match = _FRACTION.search(str(dataset))
+    if match is None:
+        raise ValueError(f"dataset label {dataset!r} does not end in -p<fraction>")
+    return float(match.group(1))
+
+
+def data_fraction_table(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+    """Table 4: Table 1's entries at each data fraction p, rows ordered by task, method and
+    descending p. ``rollouts`` carry the ``dataset`` label of their run (e.g. ``full-p0.5``)."""
+    if "dataset" not in rollouts.columns:
+        raise ValueError("rollouts lack the 'dataset' column (.../<task>/<method>/<dataset>/"
+                         "seed<S>.parquet names it)")
+    rollouts = rollouts.assign(fraction=rollouts["dataset"].map(dataset_fraction))
+    parts = []
+    for fraction, of_fraction in rollouts.groupby("fraction", sort=False):
+        part = table1(of_fraction, ddof=ddof, average=False)
+        part.insert(2, "fraction", fraction)
+        parts.append(part)
+    table = pd.concat(parts, ignore_index=True)
+    task_order = _ordered(table["task"], list(TASKS))
+    method_order = _ordered(table["method"], [])
+    table["_task"] = table["task"].map(task_order.index)
+    table["_method"] = table["method"].map(method_order.index)
+    table = table.sort_values(["_task", "_method", "fraction"], ascending=[True, True, False])
+    return table.drop(columns=["_task", "_method"]).reset_index(drop=True)
+
+
+TABLE4_NOTE = """\
+Normalisation: **the paper's** (SPEC 4; DSRL's in the CSV): R_norm from the reward range of
+the unfiltered dataset's trajectories within the budget, C_norm = C / kappa, at each task's
+evaluation budget. The data fraction p is the share of trajectories the density filter kept
+(SPEC 3.3). Each cell is the mean ± std over seeds of each run's mean over its episodes
+(std with ddof = {ddof}). Safe iff the mean normalised cost is at most 1."""
+
+
+def render_table4_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) -> str:
+    header = ["Task", "Method", "Fraction", "Seeds", "Reward", "Cost", "Safe"]
+    rows = [[str(r["task"]), str(r["method"]), f"{r['fraction']:g}", str(int(r["n_seeds"])),
+             format_mean_std(r["reward_norm_mean"], r["reward_norm_std"], digits),
+             format_mean_std(r["cost_norm_mean"], r["cost_norm_std"], digits),
+             "yes" if r["safe"] else "**no**"] for r in table.to_dict("records")]
+    return "\n\n".join(["# Table 4: normalised reward and cost against the data fraction",
+                        TABLE4_NOTE.format(ddof=ddof), _markdown_table(header, rows)]) + "\n"
+
+
+def write_data_fraction_table(rollout_paths: Iterable[str | os.PathLike],
+                              out_prefix: str | os.PathLike, ddof: int = 0) -> pd.DataFrame:
+    """Load rollout files, build Table 4, write its CSV and Markdown; return it."""
+    table = data_fraction_table(load_rollouts(rollout_paths), ddof=ddof)
+    write_table(table, render_table4_markdown(table, ddof=ddof), out_prefix)
+    return table
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 9: training curves from the periodic evaluations
+
+
+def training_curves(run_dirs: Iterable[str | os.PathLike], ddof: int = 0) -> pd.DataFrame:
+    """Mean +- std over seeds, per task, method, budget and step, of the periodic evaluations
+    (``eval_log.csv``) of ``ccac train`` run directories laid out as
+    ``.../<task>/<method>/<dataset>/seed<S>``."""
+    frames = []
+    for run_dir in run_dirs:
+        path = Path(run_dir) / "eval_log.csv"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no periodic evaluations (train with "
+                                    "--eval-every K)")
+        parts = Path(run_dir).parts
+        if len(parts) < 4 or parts[-4] not in TASKS or not _SEED_FILE.match(parts[-1]):
+            raise ValueError(f"{run_dir}: not laid out as .../<task>/<method>/<dataset>/seed<S>")
+        frame = pd.read_csv(path)
+        missing = [c for c in ("step", "budget", "reward_return", "cost_return")
+                   if c not in frame.columns]
+        if missing:
+            raise ValueError(f"{path}: no column {', '.join(map(repr, missing))}")
+        frames.append(frame.assign(task=parts[-4], method=parts[-3],
+                                   run_seed=int(_SEED_FILE.match(parts[-1]).group(1))))
+    if not frames:
+        raise ValueError("no runs given")
+    rows = pd.concat(frames, ignore_index=True)
+    grouped = rows.groupby(["task", "method", "budget", "step"], sort=False)
+    table = grouped.size().rename("n_seeds").reset_index()
+    for metric in ("reward_return", "cost_return"):
+        table[f"{metric}_mean"] = grouped[metric].mean().to_numpy()
+        table[f"{metric}_std"] = grouped[metric].std(ddof=ddof).to_numpy()
     return table

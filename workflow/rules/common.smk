@@ -47,7 +47,7 @@ def grid_runs():
         for t in TASK_NAMES
         for m in METHODS
         for f in method_filters(m)
-        for p in FRACTIONS
+        for p in method_fractions(m)
         for s in SEEDS
     ]
 
@@ -56,6 +56,12 @@ def method_filters(method):
     """The grid's data filters this method runs on (a method entry may restrict them)."""
     allowed = config["methods"][method].get("filters", FILTERS)
     return [f for f in FILTERS if f in allowed]
+
+
+def method_fractions(method):
+    """The grid's data fractions this method runs on (a method entry may restrict them)."""
+    allowed = {fraction_label(f) for f in config["methods"][method].get("fractions", FRACTIONS)}
+    return [p for p in FRACTIONS if p in allowed]
 
 
 def dataset_name(filter, fraction):
@@ -112,6 +118,35 @@ def fig4_traces():
         for m in adaptive_methods()
         for s in SEEDS
     ]
+
+
+def generated_ood_methods():
+    """CCAC entries whose OOD pairs come from the generator (Fig. 6 evaluates its pairs)."""
+    return [m for m in METHODS if config["methods"][m]["algo"] == "ccac"
+            and str((config["methods"][m].get("overrides") or {}).get("ood_source", "cvae"))
+            in ("cvae", "both")]
+
+
+def fig6_runs():
+    """Fig. 6: (task, method, seed) on the whole dataset, for every task, generator-using CCAC
+    entry and seed."""
+    return [(t, m, s) for t in TASK_NAMES for m in generated_ood_methods() for s in SEEDS]
+
+
+def fig6_run_dirs():
+    full = f"full-p{fraction_label(1.0)}"
+    return [f"results/runs/{t}/{m}/{full}/seed{s}" for t, m, s in fig6_runs()]
+
+
+def fig6_inputs():
+    """The runs' policies and configs and the generators they were trained with."""
+    full = f"full-p{fraction_label(1.0)}"
+    inputs = []
+    for task, method, seed in fig6_runs():
+        run_dir = f"results/runs/{task}/{method}/{full}/seed{seed}"
+        inputs += [f"{run_dir}/policy.pt", f"{run_dir}/config.json",
+                   f"results/generators/{task}/{full}/seed{seed}.pt"]
+    return inputs
 
 
 def switch_option(wildcards):
@@ -227,3 +262,70 @@ def rollout_budgets(wildcards):
     """The configured budgets plus the task's evaluation budget (Table 1 needs it)."""
     budgets = {float(b) for b in config["rollout"]["budgets"]} | {eval_budget(wildcards.task)}
     return ",".join(f"{b:g}" for b in sorted(budgets))
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's experiments (SPEC 7): which the grid covers, and their inputs
+
+
+def ccac_methods():
+    return [m for m in METHODS if config["methods"][m]["algo"] == "ccac"]
+
+
+def _override(method, key, default):
+    return str((config["methods"][method].get("overrides") or {}).get(key, default))
+
+
+def full_rollouts(methods):
+    """Whole-dataset rollouts of ``methods``, every task and seed."""
+    return [rollout_path(t, m, "full", fraction_label(1.0), s)
+            for t in TASK_NAMES for m in methods for s in SEEDS]
+
+
+def partial_methods():
+    return [m for m in METHODS if "partial" in method_filters(m)]
+
+
+def table2_rollouts():
+    """Table 2: the partial data (fraction 1.0), every method that runs on it."""
+    return [rollout_path(t, m, "partial", fraction_label(1.0), s)
+            for t in TASK_NAMES for m in partial_methods() for s in SEEDS]
+
+
+def fig10_rollouts():
+    """Fig. 10: the budget-adaptive methods on the partial data."""
+    adaptive = set(adaptive_methods())
+    return [rollout_path(t, m, "partial", fraction_label(1.0), s)
+            for t in TASK_NAMES for m in partial_methods() if m in adaptive for s in SEEDS]
+
+
+def table4_rollouts():
+    """Table 4 / Fig. 2: every fraction of the full filter, every method and seed."""
+    return [rollout_path(t, m, "full", p, s) for t in TASK_NAMES for m in METHODS
+            if "full" in method_filters(m) for p in method_fractions(m) for s in SEEDS]
+
+
+def fig9_run_dirs():
+    return [f"results/runs/{t}/{m}/full-p{fraction_label(1.0)}/seed{s}"
+            for t in TASK_NAMES for m in METHODS if "full" in method_filters(m) for s in SEEDS]
+
+
+def experiment_targets():
+    """The outputs `all` asks for beyond Table 1 and Figs. 3, 4, 6 and 7: each experiment the
+    configured grid has the runs for (config/paper.yaml has them all)."""
+    targets = []
+    if "partial" in FILTERS and partial_methods():
+        targets += ["results/tables/table2.md", "results/figures/fig8-datasets.png"]
+        if fig10_rollouts():
+            targets.append("results/figures/fig10-partial-budgets.png")
+    if len(FRACTIONS) > 1:
+        targets += ["results/tables/table4.md", "results/figures/fig2-data-fraction.png"]
+        if "results/figures/fig8-datasets.png" not in targets:
+            targets.append("results/figures/fig8-datasets.png")
+    if len(ccac_methods()) > 1:
+        targets.append("results/figures/fig5-ood-source.png")
+    if any(_override(m, "reward_critic", "bellman") == "iql" for m in ccac_methods()):
+        targets.append("results/tables/table6.md")
+    if config["train"].get("eval_every"):
+        targets.append("results/figures/fig9-training-curves.png")
+    return targets

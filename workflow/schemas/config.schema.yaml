@@ -80,6 +80,13 @@ properties:
           type: array
           items: {enum: [full, partial]}
           uniqueItems: true
+        fractions:
+          description: >-
+            The grid's data fractions this method runs on (default all), e.g. [1.0] to keep a
+            costly baseline off the density-filtered datasets.
+          type: array
+          items: {type: number, exclusiveMinimum: 0, maximum: 1}
+          uniqueItems: true
         overrides: {$ref: "#/$defs/overrides"}
 
   data:
