@@ -4,10 +4,10 @@
 #
 #   bash tests/slurm/smoke-grid.sh [WORKDIR]      # outputs under WORKDIR/results/
 #
-# Not part of .ci/run: installing and starting Slurm plus the grid's ~30 jobs, each waiting for
-# the executor's status checks, take longer than CI can spare. The profile's cluster-sized
-# requests are scaled to this machine on the command line (one thread per job, no GPU); the
-# rest of it (keep-going, memory, runtime) is used as written.
+# Not part of .ci/run: it needs root, and installing Slurm plus the grid's 58 jobs (41 of them
+# Slurm jobs, each waiting for the executor's status checks) take about 8 minutes. The
+# profile is used from a copy scaled to this machine (one thread per job, no GPU); the rest
+# of it (keep-going, memory and runtime per rule) is as written.
 set -euo pipefail
 
 repo=$(cd "$(dirname "$0")/../.." && pwd)
@@ -64,14 +64,27 @@ done
 sinfo
 
 # --- the smoke grid through Slurm ----------------------------------------------------------------
+# The cluster profile as written, scaled to this machine: no GPU (Slurm here has none to give),
+# one thread per job, job states from squeue (no accounting database), no account.
+profile="$work/profile"
+mkdir -p "$profile"
+python - "$repo/profiles/slurm/config.yaml" "$profile/config.yaml" <<'PY'
+import sys
+
+import yaml
+
+profile = yaml.safe_load(open(sys.argv[1]))
+for resources in profile["set-resources"].values():
+    resources.pop("gpu", None)
+profile["set-threads"] = {rule: 1 for rule in profile["set-threads"]}
+profile.update({"slurm-status-command": "squeue", "slurm-no-account": True,
+                "slurm-keep-successful-logs": True,
+                "slurm-init-seconds-before-status-checks": 5})
+yaml.safe_dump(profile, open(sys.argv[2], "w"))
+PY
 start=$(date +%s)
 snakemake --snakefile "$repo/Snakefile" --directory "$work" all \
-    --configfile "$repo/config/smoke.yaml" --profile "$repo/profiles/slurm" \
-    --slurm-status-command squeue --slurm-no-account --slurm-keep-successful-logs \
-    --slurm-init-seconds-before-status-checks 5 \
-    --set-threads train=1 train_generator=1 \
-    --set-resources train:gpu=0 train_generator:gpu=0 \
-    --jobs "$cpus"
+    --configfile "$repo/config/smoke.yaml" --profile "$profile" --jobs "$cpus"
 echo "smoke grid under Slurm: $(( $(date +%s) - start )) s"
 
 for path in tables/table1.csv tables/table1.md tables/table1.tex \
