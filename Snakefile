@@ -62,8 +62,6 @@ rule all:
         "results/tables/table1.md",
         "results/tables/table1.tex",
         "results/figures/fig7-dataset-scatter.png",
-        "results/figures/fig3-budget-alignment.png",
-        "results/figures/fig4-budget-switch.png",
-        "results/figures/fig6-cost-values.png",
+        "results/figures/fig7-dataset-scatter.pdf",
         experiment_targets(),
     default_target: True

@@ -87,8 +87,9 @@ def cmd_dataset_plot(args) -> None:
     for path in args.paths:
         data = dataset.load(path)
         labelled.append((f"{data.task} ({Path(path).stem})", data))
-    plot_dataset_scatter(labelled, args.out, budget=args.budget)
-    print(f"wrote {args.out}")
+    for out in args.out:
+        plot_dataset_scatter(labelled, out, budget=args.budget)
+    print(f"wrote {', '.join(args.out)}")
 
 
 def cmd_dataset_filter(args) -> None:
@@ -282,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = dsub.add_parser("plot", help="scatter of trajectories' (cost return, reward return)")
     p.add_argument("paths", nargs="+", help="datasets; one panel each")
-    p.add_argument("--out", required=True, help="figure file (.png or .pdf)")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
     p.add_argument("--budget", type=float, default=None, help="draw a dashed budget line")
     p.set_defaults(handler=cmd_dataset_plot)
 

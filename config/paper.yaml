@@ -21,6 +21,7 @@ methods:
       kappa_input: normalised
       critic_lr: 1.0e-4
       cost_aggregate: max
+      multiplier_loss: log
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -31,7 +32,40 @@ methods:
   bear_lag: {algo: bear_lag, steps: 300000, overrides: {}}
   cpq: {algo: cpq, steps: 100000, overrides: {}}
   coptidice: {algo: coptidice, steps: 100000, overrides: {}}
-  cdt: {algo: cdt, steps: 100000, overrides: {}}
+  cdt:                        # the reference sizes, spelled out over the default's small ones
+    algo: cdt
+    steps: 100000
+    overrides: {batch_size: 2048, embed_dim: 128, layers: 3, heads: 8}
+  # Fig. 5's OOD-source ablation and Table 6's IQL reward critic: CCAC variants on the whole
+  # dataset (the default CCAC settings above, one option changed).
+  ccac_offline:
+    algo: ccac
+    filters: [full]
+    fractions: [1.0]
+    steps: 200000
+    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+                multiplier_loss: log, ood_source: offline}
+  ccac_both:
+    algo: ccac
+    filters: [full]
+    fractions: [1.0]
+    steps: 200000
+    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+                multiplier_loss: log, ood_source: both}
+  ccac_no_ood:
+    algo: ccac
+    filters: [full]
+    fractions: [1.0]
+    steps: 200000
+    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+                multiplier_loss: log, ood_source: none}
+  ccac_iql:
+    algo: ccac
+    filters: [full]
+    fractions: [1.0]
+    steps: 200000
+    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+                multiplier_loss: log, reward_critic: iql}
 
 data:
   seed: 0
@@ -53,8 +87,8 @@ train:
   device: auto                # CUDA when present
   log_every: null
   checkpoint_every: 10000     # long runs: resume after a preempted job
-  eval_every: null
-  eval_episodes: null
+  eval_every: 10000           # Fig. 9's training curves (never used to choose a model)
+  eval_episodes: 10
 
 rollout:
   budgets: [3, 4, 5, 6, 7, 8, 9]

@@ -26,6 +26,7 @@ from ccac.report.tables import (
     load_rollouts,
     render_table1_latex,
     render_table1_markdown,
+    render_table4_latex,
     render_table4_markdown,
     summarise_over_seeds,
     table1,
@@ -331,6 +332,10 @@ def test_data_fraction_table_by_hand(tmp_path):
     assert table["cost_norm_std"].tolist() == pytest.approx([0.1, 0.5])
     assert table["safe"].tolist() == [True, False]
     assert "| BallRun | bc_safe | 0.5 | 2 |" in render_table4_markdown(table)
+    latex = render_table4_latex(table)
+    # p = 1.0 is safe (bold, and the best safe entry of its task and fraction); 0.5 is not.
+    assert "BallRun & bc\\_safe & 1 & \\underline{\\textbf{0.50" in latex
+    assert "BallRun & bc\\_safe & 0.5 & 0.50 $\\pm$ 0.00 & 1.50" in latex
     for suffix in (".png", ".pdf"):
         plot_data_fraction(table, tmp_path / f"fig2{suffix}")
         assert (tmp_path / f"fig2{suffix}").stat().st_size > 1000

@@ -114,19 +114,34 @@ def test_dry_run_of_the_default_grid(tmp_path):
 
 def test_dry_run_lists_the_papers_full_grid(tmp_path):
     paper = REPO / "config" / "paper.yaml"
-    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n",
-                       "all", "--configfile", str(paper), cwd=tmp_path)
+    # As from the repository: the --configfile is merged over config/config.yaml.
+    (tmp_path / "config").mkdir()
+    (tmp_path / "config" / "config.yaml").write_text(DEFAULT_CONFIG.read_text())
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n", "-p",
+                       "all", "--configfile", str(paper), cwd=tmp_path, timeout=900)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
     config = yaml.safe_load(paper.read_text())
     assert len(config["tasks"]) == 8 and len(config["fractions"]) == 4
     tasks, seeds, fractions = 8, 3, 4
-    # BC-safe runs on the whole-data filter only; the other 7 methods on both filters.
-    runs_per_task_seed = (len(config["methods"]) - 1) * 2 * fractions + fractions
+    # The 7 baselines and CCAC; BC-safe runs on the whole-data filter only, the others on
+    # both filters; the 4 CCAC variants on the whole dataset only.
+    runs_per_task_seed = 7 * 2 * fractions + fractions + 4
     counts = job_counts(output)
-    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 1440
-    assert counts["train_generator"] == tasks * seeds * 2 * fractions  # CCAC: one per dataset
+    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 1536
+    # CCAC: one per dataset (the variants share the whole dataset's; ccac_no_ood needs none)
+    assert counts["train_generator"] == tasks * seeds * 2 * fractions
     assert counts["dataset_raw"] == tasks
+    # Every experiment of SPEC 7 is a target of this grid.
+    for rule in ("table1", "table2", "table4_fig2", "table6", "fig3_budget_alignment",
+                 "fig4_budget_switch", "fig5_ood_source", "fig6_cost_values",
+                 "fig7_dataset_scatter", "fig8_datasets", "fig9_training_curves",
+                 "fig10_partial_budgets"):
+        assert counts[rule] == 1, rule
+    # The default grid's laptop-sized settings do not leak into the reference runs.
+    assert "--set batch_size=128" not in output and "--set batch_size=2048" in output
+    assert "--algo ccac --data results/data/BallRun/full.parquet" in output
+    assert "--steps 20000 " not in output and "--steps 4000 " not in output
 
 
 def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
@@ -271,7 +286,8 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                  "traces-switch/BallRun/ccac/full-p1.0/seed0.parquet",
                  "figures/fig6-cost-values.png", "tables/fig6-cost-values.csv",
                  "tables/table2.md", "tables/table2.tex", "figures/fig10-partial-budgets.png",
-                 "tables/table4.md", "figures/fig2-data-fraction.png",
+                 "tables/table4.md", "tables/table4.tex", "figures/fig2-data-fraction.png",
+                 "figures/fig7-dataset-scatter.pdf", "figures/fig8-datasets.pdf",
                  "figures/fig8-datasets.png", "figures/fig5-ood-source.png",
                  "tables/table6.md", "figures/fig9-training-curves.png",
                  "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",
@@ -309,3 +325,28 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
     # nothing landed in the repository's own results/
     after = sorted((REPO / "results").rglob("*")) if (REPO / "results").exists() else []
     assert after == repo_results
+
+
+@pytest.mark.slow
+def test_a_failed_job_leaves_no_output_and_the_rest_keeps_going(tmp_path):
+    """One method's training fails (an unknown setting); with --keep-going the other method
+    is trained and rolled out, the failed run leaves nothing, its log names the cause, and
+    nothing downstream of it (Table 1) is built."""
+    config = write_config(
+        tmp_path / "grid.yaml", filters=["full"], fractions=[1.0],
+        methods={"bc_safe": {"algo": "bc_safe", "steps": 20, "overrides": {}},
+                 "broken": {"algo": "bc_safe", "steps": 20,
+                            "overrides": {"no_such_setting": 1}}})
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-j2",
+                       "--keep-going", "all", "--configfile", str(config), cwd=tmp_path,
+                       timeout=900)
+    output = result.stdout + result.stderr
+    assert result.returncode != 0, output[-3000:]
+    results = tmp_path / "results"
+    assert (results / "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet").is_file(), output
+    broken = results / "runs/BallRun/broken/full-p1.0/seed0"
+    assert not broken.exists() or not any(broken.iterdir())
+    assert "no_such_setting" in (results / "logs/train/BallRun/broken/full-p1.0/seed0.log"
+                                 ).read_text()
+    assert not (results / "tables/table1.csv").exists()
+    assert not list(results.rglob("*.tmp*"))

@@ -552,11 +552,51 @@ def render_table4_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) 
                         TABLE4_NOTE.format(ddof=ddof), _markdown_table(header, rows)]) + "\n"
 
 
+def render_table4_latex(table: pd.DataFrame, digits: int = 2) -> str:
+    """Table 4 as a LaTeX ``table``: one row per task, method and fraction; safe entries in
+    bold, the best safe entry of each task and fraction also underlined."""
+    best: dict[tuple[str, float], int] = {}
+    records = table.to_dict("records")
+    for position, record in enumerate(records):
+        key = (str(record["task"]), float(record["fraction"]))
+        if record["safe"] and (key not in best or record["reward_norm_mean"]
+                               > records[best[key]]["reward_norm_mean"]):
+            best[key] = position
+    lines = []
+    for position, record in enumerate(records):
+        cells = [format_mean_std(record[f"{m}_mean"], record[f"{m}_std"], digits)
+                 .replace("±", "$\\pm$") for m in ("reward_norm", "cost_norm")]
+        if record["safe"]:
+            cells = [f"\\textbf{{{c}}}" for c in cells]
+        if best.get((str(record["task"]), float(record["fraction"]))) == position:
+            cells = [f"\\underline{{{c}}}" for c in cells]
+        lines.append(f"{_latex_escape(str(record['task']))} & "
+                     f"{_latex_escape(str(record['method']))} & {record['fraction']:g} & "
+                     f"{cells[0]} & {cells[1]} \\\\")
+    return "\n".join([
+        "\\begin{table}[t]",
+        "\\centering",
+        ("\\caption{Normalised reward and cost against the data fraction $p$ at each task's "
+         "evaluation budget, mean $\\pm$ std over seeds, in the paper's normalisation. Bold: "
+         "safe ($C_{\\mathrm{norm}} \\le 1$); underlined: the best safe agent of each task "
+         "and fraction.}"),
+        "\\begin{tabular}{llccc}",
+        "\\toprule",
+        "Task & Method & $p$ & Reward $\\uparrow$ & Cost $\\downarrow$ \\\\",
+        "\\midrule",
+        *lines,
+        "\\bottomrule",
+        "\\end{tabular}",
+        "\\end{table}",
+    ]) + "\n"
+
+
 def write_data_fraction_table(rollout_paths: Iterable[str | os.PathLike],
                               out_prefix: str | os.PathLike, ddof: int = 0) -> pd.DataFrame:
-    """Load rollout files, build Table 4, write its CSV and Markdown; return it."""
+    """Load rollout files, build Table 4, write its CSV, Markdown and LaTeX; return it."""
     table = data_fraction_table(load_rollouts(rollout_paths), ddof=ddof)
-    write_table(table, render_table4_markdown(table, ddof=ddof), out_prefix)
+    write_table(table, render_table4_markdown(table, ddof=ddof), out_prefix,
+                latex=render_table4_latex(table))
     return table
 
 

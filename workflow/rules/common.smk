@@ -311,9 +311,14 @@ def fig9_run_dirs():
 
 
 def experiment_targets():
-    """The outputs `all` asks for beyond Table 1 and Figs. 3, 4, 6 and 7: each experiment the
-    configured grid has the runs for (config/paper.yaml has them all)."""
+    """The outputs `all` asks for beyond Table 1 and Fig. 7: each experiment the configured
+    grid has the runs for (config/paper.yaml has them all)."""
     targets = []
+    if adaptive_methods():
+        targets += ["results/figures/fig3-budget-alignment.png",
+                    "results/figures/fig4-budget-switch.png"]
+    if generated_ood_methods():
+        targets.append("results/figures/fig6-cost-values.png")
     if "partial" in FILTERS and partial_methods():
         targets += ["results/tables/table2.md", "results/figures/fig8-datasets.png"]
         if fig10_rollouts():

@@ -27,8 +27,9 @@ rule fig7_dataset_scatter:
     input:
         expand("results/data/{task}/full.parquet", task=TASK_NAMES),
     output:
-        report("results/figures/fig7-dataset-scatter.png", caption="../report/fig7.rst",
-               category="Figures"),
+        png=report("results/figures/fig7-dataset-scatter.png", caption="../report/fig7.rst",
+                   category="Figures"),
+        pdf="results/figures/fig7-dataset-scatter.pdf",
     log:
         "results/logs/report/fig7-dataset-scatter.log",
     params:
@@ -36,7 +37,8 @@ rule fig7_dataset_scatter:
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac dataset plot {input:q} --out {output:q} --budget {params.budget} > {log:q} 2>&1"
+        "ccac dataset plot {input:q} --out {output.png:q} {output.pdf:q} "
+        "--budget {params.budget} > {log:q} 2>&1"
 
 
 rule fig3_budget_alignment:
@@ -147,6 +149,7 @@ rule table4_fig2:
         csv=report("results/tables/table4.csv", caption="../report/table4.rst",
                    category="Tables"),
         md="results/tables/table4.md",
+        tex="results/tables/table4.tex",
         png=report("results/figures/fig2-data-fraction.png", caption="../report/fig2.rst",
                    category="Figures"),
         pdf="results/figures/fig2-data-fraction.pdf",
@@ -166,8 +169,9 @@ rule fig8_datasets:
     input:
         grid_datasets(),
     output:
-        report("results/figures/fig8-datasets.png", caption="../report/fig8.rst",
-               category="Figures"),
+        png=report("results/figures/fig8-datasets.png", caption="../report/fig8.rst",
+                   category="Figures"),
+        pdf="results/figures/fig8-datasets.pdf",
     log:
         "results/logs/report/fig8-datasets.log",
     params:
@@ -175,7 +179,8 @@ rule fig8_datasets:
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac dataset plot {input:q} --out {output:q} --budget {params.budget} > {log:q} 2>&1"
+        "ccac dataset plot {input:q} --out {output.png:q} {output.pdf:q} "
+        "--budget {params.budget} > {log:q} 2>&1"
 
 
 rule fig5_ood_source:
