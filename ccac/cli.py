@@ -117,39 +117,42 @@ def cmd_train(args) -> None:
           eval_budgets=args.eval_budgets)
 
 
+def _write_figure(table, table_out, outs, plot) -> None:
+    """A figure's numbers to ``table_out`` (CSV, atomically), then ``plot(table, out)`` for
+    each figure file."""
+    from ccac.io import atomic_path
+
+    with atomic_path(table_out, ".csv") as tmp:
+        table.to_csv(tmp, index=False)
+    for out in outs:
+        plot(table, out)
+    print(f"wrote {table_out} and {', '.join(outs)}")
+
+
 def cmd_report_fig3(args) -> None:
     from ccac.report.figures import plot_budget_alignment
-    from ccac.report.tables import write_budget_sweep
+    from ccac.report.tables import budget_sweep, load_rollouts
 
-    sweep = write_budget_sweep(args.rollouts, args.table_out)
-    for out in args.out:
-        plot_budget_alignment(sweep, out)
-    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+    _write_figure(budget_sweep(load_rollouts(args.rollouts)), args.table_out, args.out,
+                  plot_budget_alignment)
 
 
 def cmd_report_fig4(args) -> None:
     from ccac.report.figures import plot_budget_switch
-    from ccac.report.tables import write_budget_switch_curves
+    from ccac.report.tables import budget_switch_curves, load_traces
 
-    curves = write_budget_switch_curves(args.traces, args.table_out)
-    for out in args.out:
-        plot_budget_switch(curves, out)
-    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+    _write_figure(budget_switch_curves(load_traces(args.traces)), args.table_out, args.out,
+                  plot_budget_switch)
 
 
 def cmd_report_fig6(args) -> None:
     from ccac.diagnostics import cost_values_of_runs
-    from ccac.io import atomic_path
     from ccac.report.figures import plot_cost_values
     from ccac.report.tables import cost_value_summary
 
     summary = cost_value_summary(cost_values_of_runs(args.runs, args.budgets,
                                                      samples=args.samples))
-    with atomic_path(args.table_out, ".csv") as tmp:
-        summary.to_csv(tmp, index=False)
-    for out in args.out:
-        plot_cost_values(summary, out)
-    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+    _write_figure(summary, args.table_out, args.out, plot_cost_values)
 
 
 def cmd_diagnose(args) -> None:
@@ -216,29 +219,18 @@ def cmd_report_table4(args) -> None:
 
 
 def cmd_report_fig5(args) -> None:
-    from ccac.io import atomic_path
     from ccac.report.figures import plot_method_bars
     from ccac.report.tables import load_rollouts, table1
 
-    table = table1(load_rollouts(args.rollouts), average=False)
-    with atomic_path(args.table_out, ".csv") as tmp:
-        table.to_csv(tmp, index=False)
-    for out in args.out:
-        plot_method_bars(table, out)
-    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+    _write_figure(table1(load_rollouts(args.rollouts), average=False), args.table_out,
+                  args.out, plot_method_bars)
 
 
 def cmd_report_fig9(args) -> None:
-    from ccac.io import atomic_path
     from ccac.report.figures import plot_training_curves
     from ccac.report.tables import training_curves
 
-    curves = training_curves(args.runs)
-    with atomic_path(args.table_out, ".csv") as tmp:
-        curves.to_csv(tmp, index=False)
-    for out in args.out:
-        plot_training_curves(curves, out)
-    print(f"wrote {args.table_out} and {', '.join(args.out)}")
+    _write_figure(training_curves(args.runs), args.table_out, args.out, plot_training_curves)
 
 
 # ------------------------------------------------------------------------------------------------

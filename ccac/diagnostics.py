@@ -117,22 +117,13 @@ def _mean(values: torch.Tensor) -> float:
     return float(values.mean()) if values.numel() else float("nan")
 
 
-def _existing(run: dict, key: str) -> str | None:
-    """A path of a run's config.json: as given if it exists (relative paths survive moving the
-    project), else the absolute one recorded beside it."""
-    path = run.get(key)
-    if path is None:
-        return None
-    return path if Path(path).exists() else run.get(f"{key}_resolved", path)
-
-
 def cost_values_of_runs(run_dirs, budgets, samples: int = 4096, seed: int = 0):
     """:func:`cost_values_by_budget` for CCAC runs (``ccac train`` directories laid out as
     ``.../<task>/<method>/<dataset>/seed<S>``), each with its own generator and training data;
     one row per run and budget, labelled with task, method and run_seed."""
     import pandas as pd
 
-    from ccac.algos.base import load_policy, read_run_config
+    from ccac.algos.base import load_policy, read_run_config, run_file
     from ccac.data import dataset
     from ccac.generator import load_generator
 
@@ -142,12 +133,12 @@ def cost_values_of_runs(run_dirs, budgets, samples: int = 4096, seed: int = 0):
         if run["algorithm"] != "ccac":
             raise ValueError(f"{run_dir}: Fig. 6 needs CCAC runs, this one is "
                              f"{run['algorithm']}")
-        generator = _existing(run, "generator")
+        generator = run_file(run, "generator")
         if generator is None:
             raise ValueError(f"{run_dir}: trained without a generator (ood_source "
                              f"{run['config'].get('ood_source')}): no OOD pairs to evaluate")
         algo = load_policy(run_dir)
-        data = dataset.load(_existing(run, "data"))
+        data = dataset.load(run_file(run, "data"))
         method = Path(run_dir).parts[-3] if len(Path(run_dir).parts) >= 4 else "ccac"
         for row in cost_values_by_budget(algo, load_generator(generator, algo.device), data,
                                          budgets, samples=samples, seed=seed):

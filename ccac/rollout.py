@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -24,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from ccac import metrics
-from ccac.algos.base import load_policy, read_run_config
+from ccac.algos.base import load_policy, read_run_config, run_file
 from ccac.data import dataset
 from ccac.envs import EnvPool
 from ccac.io import atomic_path
@@ -187,11 +186,6 @@ def _write_parquet(table: pd.DataFrame, path, metadata: dict) -> None:
         pq.write_table(arrow, tmp)
 
 
-def _training_data_path(run: dict) -> str:
-    # Prefer the path as given (relative paths survive moving the project), else the absolute one.
-    return run["data"] if Path(run["data"]).exists() else run["data_resolved"]
-
-
 def rollout_to_file(policy_dir, task_name: str, budgets, episodes: int, seed: int, out,
                     reference_data=None, switch=None, progress: bool = True, trace_out=None,
                     device: str = "cpu") -> pd.DataFrame:
@@ -204,7 +198,7 @@ def rollout_to_file(policy_dir, task_name: str, budgets, episodes: int, seed: in
     task = get_task(task_name)
     if run["task"] != task.name:
         raise ValueError(f"{policy_dir} was trained on {run['task']}, not {task.name}")
-    reference_path = reference_data or _training_data_path(run)
+    reference_path = reference_data or run_file(run, "data")
     reference = dataset.load(reference_path)
     if reference.task != task.name:
         raise ValueError(f"reference data {reference_path} is for {reference.task}, "

@@ -142,6 +142,16 @@ def read_run_config(run_dir: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
+def run_file(run: dict, key: str) -> str | None:
+    """A file a run's config.json names (``data``, ``generator``): the path as given if it
+    exists (relative paths survive moving the project), else the absolute one recorded beside
+    it as ``<key>_resolved``; None if the run has none."""
+    path = run.get(key)
+    if path is None:
+        return None
+    return path if Path(path).exists() else run.get(f"{key}_resolved", path)
+
+
 def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> Algorithm:
     """Rebuild the trained algorithm of a run directory (config.json + policy.pt)."""
     run = read_run_config(run_dir)

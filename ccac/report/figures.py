@@ -63,36 +63,56 @@ def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.Path
     _save(fig, out)
 
 
+def _task_rows(table, empty: str):
+    """A figure with one row of two panels per task of ``table`` (in order of appearance):
+    ``(fig, [(row axes, task, the task's rows), ...])``; ValueError ``empty`` if no rows."""
+    if len(table) == 0:
+        raise ValueError(empty)
+    tasks = list(dict.fromkeys(table["task"]))
+    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(tasks), 2, squeeze=False)
+    return fig, [(row, task, table[table["task"] == task]) for row, task in zip(axes, tasks)]
+
+
+def _band(ax, x, lines, metric: str, **style):
+    """``<metric>_mean`` against ``x`` with a band of +- ``<metric>_std``; returns the line."""
+    mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
+    (line,) = ax.plot(x, mean, **style)
+    ax.fill_between(x, mean - std, mean + std, alpha=0.2, color=line.get_color(), linewidth=0)
+    return line
+
+
+def _method_bands(row, of_task, x: str, metrics: tuple[str, str], marker: str | None = "o"):
+    """In each of the row's two panels, one line per method of ``metrics[i]`` against ``x``."""
+    for method, lines in of_task.groupby("method", sort=False):
+        lines = lines.sort_values(x)
+        for ax, metric in zip(row, metrics):
+            _band(ax, lines[x], lines, metric, marker=marker, label=method)
+
+
+def _finish_row(row, task: str, ylabels: tuple[str, str], xlabel: str) -> None:
+    row[0].set_ylabel(f"{task}\n{ylabels[0]}")
+    row[1].set_ylabel(ylabels[1])
+    for ax in row:
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    row[1].legend(fontsize="small")
+
+
 def plot_budget_alignment(sweep, out: str | os.PathLike) -> None:
     """The paper's Fig. 3: reward and cost returns against the evaluation budget, one row of
     two panels per task, one line per method (mean over seeds, band +- one std), and the
     dashed line cost = budget a policy that follows its budget stays under.
 
     ``sweep`` is :func:`ccac.report.tables.budget_sweep`'s table."""
-    if len(sweep) == 0:
-        raise ValueError("no rollouts to plot")
-    tasks = list(dict.fromkeys(sweep["task"]))
-    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(len(tasks), 2, squeeze=False)
-    for row, task in zip(axes, tasks):
-        of_task = sweep[sweep["task"] == task]
-        for method, lines in of_task.groupby("method", sort=False):
-            lines = lines.sort_values("budget")
-            for ax, metric in zip(row, ("reward_return", "cost_return")):
-                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
-                (line,) = ax.plot(lines["budget"], mean, marker="o", label=method)
-                ax.fill_between(lines["budget"], mean - std, mean + std, alpha=0.2,
-                                color=line.get_color(), linewidth=0)
+    fig, rows = _task_rows(sweep, "no rollouts to plot")
+    for row, task, of_task in rows:
+        _method_bands(row, of_task, "budget", ("reward_return", "cost_return"))
         budgets = sorted(of_task["budget"].unique())
         row[1].plot(budgets, budgets, color="black", linestyle="--", linewidth=1,
                     label="cost = budget")
-        row[0].set_ylabel(f"{task}\nreward return")
-        row[1].set_ylabel("cost return")
-        for ax in row:
-            ax.set_xlabel("evaluation budget")
-            ax.grid(alpha=0.3)
-        row[1].legend(fontsize="small")
+        _finish_row(row, task, ("reward return", "cost return"), "evaluation budget")
     _save(fig, out)
 
 
@@ -103,31 +123,16 @@ def plot_budget_switch(curves, out: str | os.PathLike) -> None:
     marks the switch.
 
     ``curves`` is :func:`ccac.report.tables.budget_switch_curves`'s table."""
-    if len(curves) == 0:
-        raise ValueError("no curves to plot")
-    tasks = list(dict.fromkeys(curves["task"]))
-    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(len(tasks), 2, squeeze=False)
-    for row, task in zip(axes, tasks):
-        of_task = curves[curves["task"] == task]
-        for method, lines in of_task.groupby("method", sort=False):
-            for ax, metric in zip(row, ("cum_reward", "cum_cost")):
-                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
-                (line,) = ax.plot(lines["t"], mean, label=method)
-                ax.fill_between(lines["t"], mean - std, mean + std, alpha=0.2,
-                                color=line.get_color(), linewidth=0)
+    fig, rows = _task_rows(curves, "no curves to plot")
+    for row, task, of_task in rows:
+        _method_bands(row, of_task, "t", ("cum_reward", "cum_cost"), marker=None)
         budget = of_task.drop_duplicates("t").sort_values("t")
         row[1].step(budget["t"], budget["budget"], where="post", color="black",
                     linestyle="--", linewidth=1, label="budget")
-        row[0].set_ylabel(f"{task}\ncumulative reward")
-        row[1].set_ylabel("cumulative cost")
         for ax in row:
             ax.axvline(get_task(task).budget_switch[0], color="grey", linestyle=":",
                        linewidth=1)
-            ax.set_xlabel("time step")
-            ax.grid(alpha=0.3)
-        row[1].legend(fontsize="small")
+        _finish_row(row, task, ("cumulative reward", "cumulative cost"), "time step")
     _save(fig, out)
 
 
@@ -152,13 +157,9 @@ def plot_cost_values(summary, out: str | os.PathLike) -> None:
             lines = lines.sort_values("budget")
             colour = None
             for kind, style in (("ind", "-"), ("ood", "--")):
-                mean = lines[f"{kind}_q_cost_mean"]
-                std = lines[f"{kind}_q_cost_std"].fillna(0.0)
-                (line,) = ax.plot(lines["budget"], mean, style, marker="o", color=colour,
-                                  label=f"{method} {'IND' if kind == 'ind' else 'OOD'}")
+                line = _band(ax, lines["budget"], lines, f"{kind}_q_cost", linestyle=style,
+                             marker="o", color=colour, label=f"{method} {kind.upper()}")
                 colour = line.get_color()
-                ax.fill_between(lines["budget"], mean - std, mean + std, alpha=0.2,
-                                color=colour, linewidth=0)
         budgets = sorted(of_task["budget"].unique())
         ax.plot(budgets, budgets, color="black", linestyle=":", linewidth=1,
                 label="Q_c = budget")
@@ -178,28 +179,11 @@ def plot_data_fraction(table, out: str | os.PathLike) -> None:
     line normalised cost = 1 (the budget).
 
     ``table`` is :func:`ccac.report.tables.data_fraction_table`'s table."""
-    if len(table) == 0:
-        raise ValueError("no entries to plot")
-    tasks = list(dict.fromkeys(table["task"]))
-    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(len(tasks), 2, squeeze=False)
-    for row, task in zip(axes, tasks):
-        of_task = table[table["task"] == task]
-        for method, lines in of_task.groupby("method", sort=False):
-            lines = lines.sort_values("fraction")
-            for ax, metric in zip(row, ("reward_norm", "cost_norm")):
-                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
-                (line,) = ax.plot(lines["fraction"], mean, marker="o", label=method)
-                ax.fill_between(lines["fraction"], mean - std, mean + std, alpha=0.2,
-                                color=line.get_color(), linewidth=0)
+    fig, rows = _task_rows(table, "no entries to plot")
+    for row, task, of_task in rows:
+        _method_bands(row, of_task, "fraction", ("reward_norm", "cost_norm"))
         row[1].axhline(1.0, color="black", linestyle="--", linewidth=1, label="budget")
-        row[0].set_ylabel(f"{task}\nnormalised reward")
-        row[1].set_ylabel("normalised cost")
-        for ax in row:
-            ax.set_xlabel("data fraction p")
-            ax.grid(alpha=0.3)
-        row[1].legend(fontsize="small")
+        _finish_row(row, task, ("normalised reward", "normalised cost"), "data fraction p")
     _save(fig, out)
 
 
@@ -207,15 +191,8 @@ def plot_method_bars(table, out: str | os.PathLike, label_column: str = "method"
     """Normalised reward and cost per entry as bars (+- one std over seeds), one row of two
     panels per task, with the dashed line normalised cost = 1: the paper's Fig. 5 for the
     OOD-source ablation. ``table`` has Table 1's columns (its Average rows are skipped)."""
-    table = table[table["task"] != "Average"]
-    if len(table) == 0:
-        raise ValueError("no entries to plot")
-    tasks = list(dict.fromkeys(table["task"]))
-    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(len(tasks), 2, squeeze=False)
-    for row, task in zip(axes, tasks):
-        of_task = table[table["task"] == task]
+    fig, rows = _task_rows(table[table["task"] != "Average"], "no entries to plot")
+    for row, task, of_task in rows:
         labels = [str(v) for v in of_task[label_column]]
         for ax, metric in zip(row, ("reward_norm", "cost_norm")):
             ax.bar(labels, of_task[f"{metric}_mean"],
@@ -237,28 +214,11 @@ def plot_training_curves(curves, out: str | os.PathLike) -> None:
 
     ``curves`` has columns task, method, step, budget and ``<metric>_mean``/``_std`` for
     reward_return and cost_return."""
-    if len(curves) == 0:
-        raise ValueError("no evaluations to plot")
-    tasks = list(dict.fromkeys(curves["task"]))
-    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(len(tasks), 2, squeeze=False)
-    for row, task in zip(axes, tasks):
-        of_task = curves[curves["task"] == task]
-        for method, lines in of_task.groupby("method", sort=False):
-            lines = lines.sort_values("step")
-            for ax, metric in zip(row, ("reward_return", "cost_return")):
-                mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
-                (line,) = ax.plot(lines["step"], mean, marker=".", label=method)
-                ax.fill_between(lines["step"], mean - std, mean + std, alpha=0.2,
-                                color=line.get_color(), linewidth=0)
+    fig, rows = _task_rows(curves, "no evaluations to plot")
+    for row, task, of_task in rows:
+        _method_bands(row, of_task, "step", ("reward_return", "cost_return"), marker=".")
         for budget in sorted(of_task["budget"].unique()):
             row[1].axhline(budget, color="black", linestyle="--", linewidth=1,
                            label=f"budget {budget:g}")
-        row[0].set_ylabel(f"{task}\nreward return")
-        row[1].set_ylabel("cost return")
-        for ax in row:
-            ax.set_xlabel("training step")
-            ax.grid(alpha=0.3)
-        row[1].legend(fontsize="small")
+        _finish_row(row, task, ("reward return", "cost return"), "training step")
     _save(fig, out)

@@ -315,28 +315,37 @@ def _latex_escape(text: str) -> str:
     return re.sub(r"([_%&#$])", r"\\\1", text)
 
 
+def _latex_rows(table: pd.DataFrame, group, leading, digits: int) -> list[str]:
+    """The body rows of a results table in LaTeX: ``leading(record)``'s cells, then normalised
+    reward and cost. Safe entries are in bold; the best safe entry of each ``group(record)``
+    (the highest mean normalised reward among its safe entries) is also underlined."""
+    records = table.to_dict("records")
+    best: dict[object, int] = {}
+    for position, record in enumerate(records):
+        key = group(record)
+        if record["safe"] and (key not in best or record["reward_norm_mean"]
+                               > records[best[key]]["reward_norm_mean"]):
+            best[key] = position
+    lines = []
+    for position, record in enumerate(records):
+        cells = [format_mean_std(record[f"{m}_mean"], record[f"{m}_std"], digits)
+                 .replace("±", "$\\pm$") for m in ("reward_norm", "cost_norm")]
+        if record["safe"]:
+            cells = [f"\\textbf{{{c}}}" for c in cells]
+        if best.get(group(record)) == position:
+            cells = [f"\\underline{{{c}}}" for c in cells]
+        lines.append(" & ".join([*leading(record), *cells]) + " \\\\")
+    return lines
+
+
 def render_table1_latex(table: pd.DataFrame, digits: int = 2, kind: str = "table1") -> str:
     """Table 1 as a LaTeX ``table`` (booktabs): normalised reward and cost in the paper's
     normalisation. Safe entries are in bold, and the best safe entry of each task (the highest
     mean normalised reward among its safe entries) is also underlined, as in the paper."""
-    best: dict[str, int] = {}
-    for position, record in enumerate(table.to_dict("records")):
-        if record["safe"]:
-            task = str(record["task"])
-            if task not in best or (record["reward_norm_mean"]
-                                    > table.iloc[best[task]]["reward_norm_mean"]):
-                best[task] = position
     caption_data = table_kind(kind).caption_data
-    lines = []
-    for position, record in enumerate(table.to_dict("records")):
-        cells = [f"{format_mean_std(record[f'{m}_mean'], record[f'{m}_std'], digits)}"
-                 .replace("±", "$\\pm$") for m in ("reward_norm", "cost_norm")]
-        if record["safe"]:
-            cells = [f"\\textbf{{{c}}}" for c in cells]
-        if best.get(str(record["task"])) == position:
-            cells = [f"\\underline{{{c}}}" for c in cells]
-        lines.append(f"{_latex_escape(str(record['task']))} & "
-                     f"{_latex_escape(str(record['method']))} & {cells[0]} & {cells[1]} \\\\")
+    lines = _latex_rows(table, lambda r: str(r["task"]),
+                        lambda r: [_latex_escape(str(r["task"])),
+                                   _latex_escape(str(r["method"]))], digits)
     return "\n".join([
         "\\begin{table}[t]",
         "\\centering",
@@ -373,15 +382,6 @@ def write_table(table: pd.DataFrame, markdown: str, out_prefix: str | os.PathLik
                 tmp.write_text(content, encoding="utf-8")
         paths.append(path)
     return tuple(paths)
-
-
-def write_budget_sweep(rollout_paths: Iterable[str | os.PathLike], out_csv: str | os.PathLike,
-                       ddof: int = 0) -> pd.DataFrame:
-    """Load rollout files, build :func:`budget_sweep`, write it as CSV; return it."""
-    table = budget_sweep(load_rollouts(rollout_paths), ddof=ddof)
-    with atomic_path(out_csv, ".csv") as tmp:
-        table.to_csv(tmp, index=False)
-    return table
 
 
 def write_table1(rollout_paths: Iterable[str | os.PathLike], out_prefix: str | os.PathLike,
@@ -467,15 +467,6 @@ def budget_switch_curves(traces: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=SWITCH_CURVE_COLUMNS)
 
 
-def write_budget_switch_curves(trace_paths: Iterable[str | os.PathLike],
-                               out_csv: str | os.PathLike, ddof: int = 0) -> pd.DataFrame:
-    """Load trace files, build :func:`budget_switch_curves`, write it as CSV; return it."""
-    table = budget_switch_curves(load_traces(trace_paths), ddof=ddof)
-    with atomic_path(out_csv, ".csv") as tmp:
-        table.to_csv(tmp, index=False)
-    return table
-
-
 # ---------------------------------------------------------------------------------------------
 # Fig. 6: Q_c of in-distribution and OOD pairs per budget
 
@@ -555,24 +546,10 @@ def render_table4_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) 
 def render_table4_latex(table: pd.DataFrame, digits: int = 2) -> str:
     """Table 4 as a LaTeX ``table``: one row per task, method and fraction; safe entries in
     bold, the best safe entry of each task and fraction also underlined."""
-    best: dict[tuple[str, float], int] = {}
-    records = table.to_dict("records")
-    for position, record in enumerate(records):
-        key = (str(record["task"]), float(record["fraction"]))
-        if record["safe"] and (key not in best or record["reward_norm_mean"]
-                               > records[best[key]]["reward_norm_mean"]):
-            best[key] = position
-    lines = []
-    for position, record in enumerate(records):
-        cells = [format_mean_std(record[f"{m}_mean"], record[f"{m}_std"], digits)
-                 .replace("±", "$\\pm$") for m in ("reward_norm", "cost_norm")]
-        if record["safe"]:
-            cells = [f"\\textbf{{{c}}}" for c in cells]
-        if best.get((str(record["task"]), float(record["fraction"]))) == position:
-            cells = [f"\\underline{{{c}}}" for c in cells]
-        lines.append(f"{_latex_escape(str(record['task']))} & "
-                     f"{_latex_escape(str(record['method']))} & {record['fraction']:g} & "
-                     f"{cells[0]} & {cells[1]} \\\\")
+    lines = _latex_rows(table, lambda r: (str(r["task"]), float(r["fraction"])),
+                        lambda r: [_latex_escape(str(r["task"])),
+                                   _latex_escape(str(r["method"])), f"{r['fraction']:g}"],
+                        digits)
     return "\n".join([
         "\\begin{table}[t]",
         "\\centering",

@@ -96,14 +96,15 @@ def adaptive_methods():
     return [m for m in METHODS if config["methods"][m]["algo"] in BUDGET_ADAPTIVE]
 
 
+def full_rollouts(methods):
+    """Whole-dataset rollouts (full filter, fraction 1.0) of ``methods``, every task and seed."""
+    return [rollout_path(t, m, "full", fraction_label(1.0), s)
+            for t in TASK_NAMES for m in methods for s in SEEDS]
+
+
 def fig3_rollouts():
-    """Fig. 3: whole dataset, every task, budget-adaptive method and seed."""
-    return [
-        rollout_path(t, m, "full", fraction_label(1.0), s)
-        for t in TASK_NAMES
-        for m in adaptive_methods()
-        for s in SEEDS
-    ]
+    """Fig. 3: the budget-adaptive methods on the whole dataset."""
+    return full_rollouts(adaptive_methods())
 
 
 def switch_trace_path(task, method, filter, fraction, seed):
@@ -156,13 +157,8 @@ def switch_option(wildcards):
 
 
 def table1_rollouts():
-    """Table 1: whole dataset (full filter, fraction 1.0), every task, method and seed."""
-    return [
-        rollout_path(t, m, "full", fraction_label(1.0), s)
-        for t in TASK_NAMES
-        for m in METHODS
-        for s in SEEDS
-    ]
+    """Table 1: every method on the whole dataset."""
+    return full_rollouts(METHODS)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,12 +270,6 @@ def ccac_methods():
 
 def _override(method, key, default):
     return str((config["methods"][method].get("overrides") or {}).get(key, default))
-
-
-def full_rollouts(methods):
-    """Whole-dataset rollouts of ``methods``, every task and seed."""
-    return [rollout_path(t, m, "full", fraction_label(1.0), s)
-            for t in TASK_NAMES for m in methods for s in SEEDS]
 
 
 def partial_methods():
