@@ -93,3 +93,15 @@ def test_collect_writes_a_valid_reproducible_dataset(tmp_path):
         np.testing.assert_array_equal(getattr(first, name), getattr(again, name))
     assert np.abs(loaded.actions).max() <= 1.0
     assert (tmp_path / "a.collect_log.csv").exists()
+
+
+def test_collected_observations_are_the_states_the_actions_were_taken_in(tmp_path):
+    # Within an episode each step starts where the last one ended, and the ball moves, so the
+    # observations change from step to step (a regression: they were once all the episode's
+    # last state, which hid the state from every method trained on the data).
+    data = collect(get_task("BallRun"), steps=600, seed=1, out=tmp_path / "d.parquet",
+                   config=TINY, progress=False)
+    continuing = ~data.dones[:-1].astype(bool)
+    np.testing.assert_array_equal(data.observations[1:][continuing],
+                                  data.next_observations[:-1][continuing])
+    assert np.abs(np.diff(data.observations, axis=0)[continuing]).max() > 0.01

@@ -267,7 +267,10 @@ def collect(task: Task, steps: int, seed: int, out: str | Path, config: CollectC
                 for i in range(n_envs):
                     next_obs, r, c, terminated, truncated = pool.step_env(i, action[i])
                     episode = current[i]
-                    for key, value in (("observations", obs[i]), ("next_observations", next_obs),
+                    # obs[i] is a view into the array this loop overwrites below: copy it, or
+                    # every stored observation of the episode becomes its last one.
+                    for key, value in (("observations", obs[i].copy()),
+                                       ("next_observations", next_obs),
                                        ("actions", action[i]), ("rewards", r), ("costs", c),
                                        ("terminals", terminated), ("timeouts", truncated)):
                         episode[key].append(value)
