@@ -14,17 +14,21 @@ methods:
   ccac:
     algo: ccac
     steps: 4000               # the paper: 200000 (about 3.5 h per run on this CPU)
-    # Four departures from the reference settings, each an option whose code default is the
+    # Six departures from the reference settings, each an option whose code default is the
     # reference (config/README.md, "CCAC on our data"): the networks see kappa / max kappa
     # instead of raw kappa; the critics learn at 1e-4 (the reference trainer's own default)
     # instead of 1e-3; the cost critic's targets and the actor take the max over its members
-    # (pessimistic for a cost) instead of the min; and the multipliers descend on log lambda,
-    # which cannot get stuck at lambda ~ 0. `overrides: {}` is the reference.
+    # (pessimistic for a cost) instead of the min; the multipliers descend on log lambda,
+    # which cannot get stuck at lambda ~ 0; the actor's own actions that the classifier
+    # flags are OOD pairs too; and the actor is pulled towards the data's actions (TD3+BC's
+    # form, which the paper does not have). `overrides: {}` is the reference.
     overrides:
       kappa_input: normalised
       critic_lr: 1.0e-4
       cost_aggregate: max
       multiplier_loss: log
+      policy_ood: true
+      bc_weight: 0.5
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

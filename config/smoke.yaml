@@ -11,8 +11,10 @@ methods:
   ccac:
     algo: ccac
     steps: 50
-    overrides:
+    overrides:                # the default grid's two options beyond the paper, on tiny data
       batch_size: 64
+      policy_ood: true
+      bc_weight: 0.5
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

@@ -171,6 +171,50 @@ def test_actor_and_actor_multiplier_losses_by_hand():
     torch.testing.assert_close(lam.grad, torch.tensor([-1.5, 1.0]))
 
 
+def test_behaviour_regularised_actor_loss_by_hand():
+    q_r = torch.tensor([3.0, 1.0])
+    q_c = torch.tensor([4.0, 0.0])
+    lam = torch.tensor([2.0, 1.0])
+    kappa = torch.tensor([1.0, 2.0])
+    act_pi = torch.tensor([[0.5, 0.0], [0.0, 0.0]], requires_grad=True)
+    act_data = torch.tensor([[0.0, 0.0], [0.0, 1.0]])
+    loss = C.actor_loss(q_r, q_c, lam, kappa, bc_weight=2.0, act_pi=act_pi, act_data=act_data)
+    # Eq. 8 rows: [-3 + 6, -1 - 2] = [3, -3]: mean 0, mean magnitude 3; BC: (0.25 + 1) / 2
+    assert float(loss.detach()) == pytest.approx(2.0 * 0.0 / 3.0 + 0.625)
+    loss.backward()
+    torch.testing.assert_close(act_pi.grad, torch.tensor([[0.5, 0.0], [0.0, -1.0]]))
+    # The Eq. 8 term keeps its direction but not its size: scaling every critic value by 10
+    # leaves the loss unchanged.
+    big = C.actor_loss(10 * q_r, 10 * q_c, lam, 10 * kappa, bc_weight=2.0, act_pi=act_pi,
+                       act_data=act_data)
+    assert float(big.detach()) == pytest.approx(float(loss.detach()))
+    assert float(C.actor_loss(q_r, q_c, lam, kappa)) == pytest.approx(0.0)
+
+
+def test_policy_ood_pairs_are_the_actors_actions_at_the_batch_states(make_dataset):
+    algo = make_algo(ood_source="none", policy_ood=True)
+    batch = make_batch()
+    x = torch.cat([batch.obs, batch.kappa[:, None]], 1)
+    # An untrained classifier scores everything near one value: put the threshold at the
+    # median of its scores on these pairs so that some are flagged and some not.
+    scores = algo.generator.ood_probability(batch.obs, algo.actor.sample(x), batch.kappa)
+    algo.generator.config = replace(algo.generator.config,
+                                    ood_threshold=float(scores.median()))
+    torch.manual_seed(4)
+    pairs = C.policy_ood_pairs(algo.generator, algo.actor, batch, x, batch.kappa / 10)
+    torch.manual_seed(4)
+    act = algo.actor.sample(x)
+    torch.testing.assert_close(pairs.inputs, torch.cat([batch.obs, batch.kappa[:, None] / 10,
+                                                        act], 1))
+    torch.testing.assert_close(pairs.kappa, batch.kappa)
+    torch.testing.assert_close(pairs.flagged, algo.generator.is_ood(batch.obs, act, batch.kappa))
+    assert 0 < int(pairs.flagged.sum()) < len(batch)  # the tiny classifier flags some, not all
+    assert algo.config.uses_generator  # the classifier is needed even with ood_source=none
+    with pytest.raises(C.MissingGeneratorError):
+        make_algo(generator=False, ood_source="none", policy_ood=True).prepare_data(
+            make_dataset([[0.0, 1.0]]))
+
+
 def test_expectile_loss_by_hand():
     diff = torch.tensor([-2.0, 1.0, 3.0])
     # weights 0.3 below zero, 0.7 above: (0.3 * 4 + 0.7 * 1 + 0.7 * 9) / 3
@@ -398,7 +442,8 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("critic_output", v) for v in C.CRITIC_OUTPUTS] + \
     [("multiplier_loss", v) for v in C.MULTIPLIER_LOSSES] + \
     [("multiplier_loss=log lambda_c", "scalar")] + \
-    [("epsilon", "kappa"), ("epsilon", "30")]
+    [("epsilon", "kappa"), ("epsilon", "30")] + \
+    [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)]
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)

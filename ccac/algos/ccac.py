@@ -6,6 +6,9 @@ the budget (pairs of trajectories that spent more than kappa), so the actor, whi
 Q_c(s, a, kappa) <= kappa, steers away from them. Where those OOD pairs come from is the
 ``ood_source`` option: decoded by a pre-trained CVAE and flagged by its classifier (the paper;
 ``ccac train-generator`` makes the file), taken from the batch itself, both, or neither.
+Two options go beyond the paper (both off by default): ``policy_ood`` adds the actor's own
+actions at the batch's states that the classifier flags, and ``bc_weight`` pulls the actor
+towards the batch's actions (config/README.md, "CCAC on our data", says why).
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
@@ -91,6 +94,8 @@ class CCACConfig(AlgoConfig):
     cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference) | max
     critic_output: str = "softplus"  # critics' output: softplus, Q >= 0 (reference) | linear
     multiplier_loss: str = "lambda"  # multipliers' loss on lambda (reference) | log (log lambda)
+    policy_ood: bool = False  # also OOD: the actor's own a~ ~ pi(s, kappa) the classifier flags
+    bc_weight: float = 0.0  # > 0: TD3+BC form, bc_weight * Eq. 8 / mean|Eq. 8| + ||a~ - a||^2
 
     def __post_init__(self):
         super().__post_init__()
@@ -117,6 +122,8 @@ class CCACConfig(AlgoConfig):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0:
             raise ValueError("tau must be in (0, 1] and gamma in [0, 1]")
+        if self.bc_weight < 0 or not math.isfinite(self.bc_weight):
+            raise ValueError(f"bc_weight must be a finite number >= 0, got {self.bc_weight}")
         if self.cost_scale != 1.0:
             # Q_c would be in scaled units while kappa, epsilon and the multipliers' inputs stay
             # in raw cost units: every constraint would compare different quantities.
@@ -132,7 +139,7 @@ class CCACConfig(AlgoConfig):
 
     @property
     def uses_generator(self) -> bool:
-        return self.ood_source in ("cvae", "both")
+        return self.ood_source in ("cvae", "both") or self.policy_ood
 
 
 # ---------------------------------------------------------------------------------------------
@@ -197,10 +204,21 @@ def cost_multiplier_loss(lambda_ood: torch.Tensor, q_ood: torch.Tensor,
 
 
 def actor_loss(q_reward_pi: torch.Tensor, q_cost_pi: torch.Tensor, lambda_a: torch.Tensor,
-               kappa: torch.Tensor) -> torch.Tensor:
+               kappa: torch.Tensor, bc_weight: float = 0.0, act_pi: torch.Tensor | None = None,
+               act_data: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 8: mean[-min_j Q_r + lambda_a(kappa).detached (min_j Q_c - kappa)] at a~ ~ pi(s, kappa).
-    No entropy and no behaviour-cloning term."""
-    return (-q_reward_pi + lambda_a.detach() * (q_cost_pi - kappa)).mean()
+    No entropy and no behaviour-cloning term (the reference).
+
+    ``bc_weight`` > 0 (an option, not the paper) adds TD3+BC's regulariser: the Eq. 8 term is
+    divided by its own detached mean magnitude, weighted, and ||a~ - a||^2 to the dataset's
+    action is added. The batch's actions were taken by trajectories with this cost-to-go, so
+    the pull is towards behaviour of the same budget; the normalisation keeps the pull's
+    share fixed however large lambda_a or the critics grow."""
+    rows = -q_reward_pi + lambda_a.detach() * (q_cost_pi - kappa)
+    if bc_weight <= 0:
+        return rows.mean()
+    scale = rows.abs().mean().detach().clamp(min=1e-6)
+    return bc_weight * rows.mean() / scale + (act_pi - act_data).pow(2).sum(1).mean()
 
 
 def actor_multiplier_loss(lambda_a: torch.Tensor, q_cost_pi: torch.Tensor, kappa: torch.Tensor,
@@ -274,6 +292,17 @@ def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None,
     flagged = generator.is_ood(s, a, batch.kappa)
     feature = batch.kappa if kappa_feature is None else kappa_feature
     return OODPairs(torch.cat([s, feature[:, None], a], dim=1), batch.kappa, flagged)
+
+
+def policy_ood_pairs(generator, actor, batch: Batch, x: torch.Tensor,
+                     kappa_feature: torch.Tensor) -> OODPairs:
+    """The actor's own action a~ ~ pi(s, kappa) at each batch state, flagged by the classifier
+    h(s, a~ | kappa). The generated and offline pairs sit at other states than the ones the
+    actor acts in, so they need not cover the actions it would take; these do."""
+    act = actor.sample(x)
+    flagged = generator.is_ood(batch.obs, act, batch.kappa)
+    return OODPairs(torch.cat([batch.obs, kappa_feature[:, None], act], dim=1), batch.kappa,
+                    flagged)
 
 
 def concat_pairs(parts: list[OODPairs]) -> OODPairs:
@@ -395,10 +424,11 @@ class CCAC(Algorithm):
         # Checked here, before the first step, rather than in __init__: load_policy builds the
         # algorithm without a generator, and acting needs none.
         if self.config.uses_generator and self.generator is None:
+            needs = (f"ood_source={self.config.ood_source}"
+                     if self.config.ood_source in ("cvae", "both") else "policy_ood=true")
             raise MissingGeneratorError(
-                f"ccac with ood_source={self.config.ood_source} needs a generator: give "
-                "--generator G.pt (from `ccac train-generator`), or set ood_source=offline "
-                "or none")
+                f"ccac with {needs} needs a generator: give --generator G.pt (from `ccac "
+                "train-generator`), or set ood_source=offline or none and policy_ood=false")
         if self.config.kappa_input == "normalised":
             self.kappa_scale.set_from_max(float(np.max(data.kappa, initial=0.0)))
         return data
@@ -417,7 +447,7 @@ class CCAC(Algorithm):
             torch._foreach_lerp_(*self._polyak_pairs, self.config.tau)
         return metrics
 
-    def _ood_pairs(self, batch: Batch) -> OODPairs | None:
+    def _ood_pairs(self, batch: Batch, x: torch.Tensor) -> OODPairs | None:
         source = self.config.ood_source
         parts = []
         feature = self.kappa_scale(batch.kappa)
@@ -425,6 +455,8 @@ class CCAC(Algorithm):
             parts.append(generated_ood_pairs(self.generator, batch, self.rng, feature))
         if source in ("offline", "both"):
             parts.append(offline_ood_pairs(batch, self.rng, feature))
+        if self.config.policy_ood:
+            parts.append(policy_ood_pairs(self.generator, self.actor, batch, x, feature))
         return concat_pairs(parts) if parts else None
 
     @torch.no_grad()
@@ -447,7 +479,7 @@ class CCAC(Algorithm):
         xa = torch.cat([x, batch.act], dim=1)
         reward_target, cost_target = self.targets(batch)
         with torch.no_grad():
-            pairs = self._ood_pairs(batch)
+            pairs = self._ood_pairs(batch, x)
             candidates = None if pairs is None else pairs.flagged.numel()
             if pairs is not None and self.gather_ood:
                 keep = pairs.flagged.nonzero().squeeze(1)
@@ -511,7 +543,9 @@ class CCAC(Algorithm):
             lambda_a = self._multiplier(self.lambda_a, batch.kappa)
             loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, batch.kappa,
                                                   self._lambda_a_params, c.multiplier_l2)
-        loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, batch.kappa)
+        loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, batch.kappa,
+                                bc_weight=c.bc_weight, act_pi=xa_pi[:, -self.act_dim:],
+                                act_data=batch.act)
         self.step(("actor", "lambda_a"), loss_actor + loss_lambda_a)
         return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
                 "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),

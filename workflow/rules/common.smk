@@ -222,8 +222,10 @@ def training_data(wildcards):
 def generator_input(wildcards):
     """CCAC's frozen generator for this run, unless its OOD pairs come from elsewhere (SPEC 5.7)."""
     method = config["methods"][wildcards.method]
-    ood_source = str((method.get("overrides") or {}).get("ood_source", "cvae"))
-    if method["algo"] != "ccac" or ood_source in ("offline", "none"):
+    overrides = method.get("overrides") or {}
+    ood_source = str(overrides.get("ood_source", "cvae"))
+    policy_ood = str(overrides.get("policy_ood", False)).lower() in ("true", "1")
+    if method["algo"] != "ccac" or (ood_source in ("offline", "none") and not policy_ood):
         return []
     return [
         f"results/generators/{wildcards.task}/{wildcards.filter}-p{wildcards.fraction}/"
