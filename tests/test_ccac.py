@@ -201,9 +201,9 @@ def test_policy_ood_pairs_are_the_actors_actions_at_the_batch_states(make_datase
     algo.generator.config = replace(algo.generator.config,
                                     ood_threshold=float(scores.median()))
     torch.manual_seed(4)
-    pairs = C.policy_ood_pairs(algo.generator, algo.actor, batch, x, batch.kappa / 10)
+    pairs = C.policy_ood_pairs(algo.generator, algo.actor, batch, batch.kappa / 10)
     torch.manual_seed(4)
-    act = algo.actor.sample(x)
+    act = algo.actor.sample(torch.cat([batch.obs, batch.kappa[:, None] / 10], 1))
     torch.testing.assert_close(pairs.inputs, torch.cat([batch.obs, batch.kappa[:, None] / 10,
                                                         act], 1))
     torch.testing.assert_close(pairs.kappa, batch.kappa)

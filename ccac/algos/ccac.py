@@ -294,15 +294,14 @@ def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None,
     return OODPairs(torch.cat([s, feature[:, None], a], dim=1), batch.kappa, flagged)
 
 
-def policy_ood_pairs(generator, actor, batch: Batch, x: torch.Tensor,
-                     kappa_feature: torch.Tensor) -> OODPairs:
+def policy_ood_pairs(generator, actor, batch: Batch, kappa_feature: torch.Tensor) -> OODPairs:
     """The actor's own action a~ ~ pi(s, kappa) at each batch state, flagged by the classifier
     h(s, a~ | kappa). The generated and offline pairs sit at other states than the ones the
     actor acts in, so they need not cover the actions it would take; these do."""
+    x = torch.cat([batch.obs, kappa_feature[:, None]], dim=1)
     act = actor.sample(x)
     flagged = generator.is_ood(batch.obs, act, batch.kappa)
-    return OODPairs(torch.cat([batch.obs, kappa_feature[:, None], act], dim=1), batch.kappa,
-                    flagged)
+    return OODPairs(torch.cat([x, act], dim=1), batch.kappa, flagged)
 
 
 def concat_pairs(parts: list[OODPairs]) -> OODPairs:
@@ -447,7 +446,7 @@ class CCAC(Algorithm):
             torch._foreach_lerp_(*self._polyak_pairs, self.config.tau)
         return metrics
 
-    def _ood_pairs(self, batch: Batch, x: torch.Tensor) -> OODPairs | None:
+    def _ood_pairs(self, batch: Batch) -> OODPairs | None:
         source = self.config.ood_source
         parts = []
         feature = self.kappa_scale(batch.kappa)
@@ -456,7 +455,7 @@ class CCAC(Algorithm):
         if source in ("offline", "both"):
             parts.append(offline_ood_pairs(batch, self.rng, feature))
         if self.config.policy_ood:
-            parts.append(policy_ood_pairs(self.generator, self.actor, batch, x, feature))
+            parts.append(policy_ood_pairs(self.generator, self.actor, batch, feature))
         return concat_pairs(parts) if parts else None
 
     @torch.no_grad()
@@ -479,7 +478,7 @@ class CCAC(Algorithm):
         xa = torch.cat([x, batch.act], dim=1)
         reward_target, cost_target = self.targets(batch)
         with torch.no_grad():
-            pairs = self._ood_pairs(batch, x)
+            pairs = self._ood_pairs(batch)
             candidates = None if pairs is None else pairs.flagged.numel()
             if pairs is not None and self.gather_ood:
                 keep = pairs.flagged.nonzero().squeeze(1)
