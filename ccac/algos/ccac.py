@@ -57,6 +57,7 @@ from ccac.nets import (
 )
 
 OOD_SOURCES = ("cvae", "offline", "both", "none")
+GENERATED_SOURCES = ("cvae", "both")  # the sources that decode pairs with the CVAE
 REWARD_CRITICS = ("bellman", "iql")
 GENERATOR_MODES = ("frozen", "finetune")
 LAMBDA_C_KINDS = ("network", "scalar")
@@ -139,7 +140,7 @@ class CCACConfig(AlgoConfig):
 
     @property
     def uses_generator(self) -> bool:
-        return self.ood_source in ("cvae", "both") or self.policy_ood
+        return self.ood_source in GENERATED_SOURCES or self.policy_ood
 
 
 # ---------------------------------------------------------------------------------------------
@@ -424,7 +425,7 @@ class CCAC(Algorithm):
         # algorithm without a generator, and acting needs none.
         if self.config.uses_generator and self.generator is None:
             needs = (f"ood_source={self.config.ood_source}"
-                     if self.config.ood_source in ("cvae", "both") else "policy_ood=true")
+                     if self.config.ood_source in GENERATED_SOURCES else "policy_ood=true")
             raise MissingGeneratorError(
                 f"ccac with {needs} needs a generator: give --generator G.pt (from `ccac "
                 "train-generator`), or set ood_source=offline or none and policy_ood=false")
@@ -450,7 +451,7 @@ class CCAC(Algorithm):
         source = self.config.ood_source
         parts = []
         feature = self.kappa_scale(batch.kappa)
-        if source in ("cvae", "both"):
+        if source in GENERATED_SOURCES:
             parts.append(generated_ood_pairs(self.generator, batch, self.rng, feature))
         if source in ("offline", "both"):
             parts.append(offline_ood_pairs(batch, self.rng, feature))

@@ -123,9 +123,7 @@ def fig4_traces():
 
 def generated_ood_methods():
     """CCAC entries whose OOD pairs come from the generator (Fig. 6 evaluates its pairs)."""
-    return [m for m in METHODS if config["methods"][m]["algo"] == "ccac"
-            and str((config["methods"][m].get("overrides") or {}).get("ood_source", "cvae"))
-            in ("cvae", "both")]
+    return [m for m in ccac_methods() if _override(m, "ood_source", "cvae") in ("cvae", "both")]
 
 
 def fig6_runs():
@@ -221,11 +219,12 @@ def training_data(wildcards):
 
 def generator_input(wildcards):
     """CCAC's frozen generator for this run, unless its OOD pairs come from elsewhere (SPEC 5.7)."""
-    method = config["methods"][wildcards.method]
-    overrides = method.get("overrides") or {}
-    ood_source = str(overrides.get("ood_source", "cvae"))
-    policy_ood = str(overrides.get("policy_ood", False)).lower() in ("true", "1")
-    if method["algo"] != "ccac" or (ood_source in ("offline", "none") and not policy_ood):
+    method = wildcards.method
+    ood_source = _override(method, "ood_source", "cvae")
+    policy_ood = _override(method, "policy_ood", False).lower() in ("true", "1")
+    if config["methods"][method]["algo"] != "ccac" or (
+        ood_source in ("offline", "none") and not policy_ood
+    ):
         return []
     return [
         f"results/generators/{wildcards.task}/{wildcards.filter}-p{wildcards.fraction}/"
