@@ -15,6 +15,7 @@ methods:
       batch_size: 64
       policy_ood: true
       bc_weight: 0.5
+      epsilon_margin: 10
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

@@ -247,6 +247,15 @@ def test_cost_multiplier_grows_while_violated_and_shrinks_otherwise(make):
     assert (after < before).all()
 
 
+@pytest.mark.parametrize("epsilon, margin, expected", [
+    ("kappa", 0.0, [1.0, 3.0, 5.0]), ("kappa", 10.0, [11.0, 13.0, 15.0]),
+    ("30", 0.0, [30.0] * 3), ("30", 2.5, [32.5] * 3)])
+def test_ood_threshold_is_kappa_or_the_constant_plus_the_margin(epsilon, margin, expected):
+    algo = make_algo(epsilon=epsilon, epsilon_margin=margin)
+    threshold = algo.ood_threshold(torch.tensor([1.0, 3.0, 5.0]))
+    assert torch.allclose(torch.as_tensor(threshold).expand(3), torch.tensor(expected))
+
+
 def test_scalar_multiplier_does_not_wind_up_past_its_bound():
     scalar = ScalarMultiplier()
     optim = torch.optim.Adam(scalar.parameters(), lr=0.5)
@@ -442,7 +451,7 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("critic_output", v) for v in C.CRITIC_OUTPUTS] + \
     [("multiplier_loss", v) for v in C.MULTIPLIER_LOSSES] + \
     [("multiplier_loss=log lambda_c", "scalar")] + \
-    [("epsilon", "kappa"), ("epsilon", "30")] + \
+    [("epsilon", "kappa"), ("epsilon", "30"), ("epsilon_margin", 10.0)] + \
     [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)]
 
 
@@ -493,6 +502,7 @@ def test_frozen_generator_stays_fixed_and_finetuned_one_learns():
 def test_config_rejects_bad_values():
     for changes, message in (({"ood_source": "vae"}, "ood_source must be one of"),
                              ({"epsilon": "big"}, "epsilon must be 'kappa' or a number"),
+                             ({"epsilon_margin": float("nan")}, "epsilon_margin must be finite"),
                              ({"lambda_c": "table"}, "lambda_c must be one of"),
                              ({"reward_critics": 0}, "reward_critics must be positive")):
         with pytest.raises(ValueError, match=message):

@@ -87,6 +87,7 @@ class CCACConfig(AlgoConfig):
     multiplier_hidden_layers: int = 2  # their number of hidden layers
     ood_source: str = "cvae"  # OOD pairs for Q_c: cvae | offline | both | none (SPEC 5.7)
     epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: "kappa" or a number
+    epsilon_margin: float = 0.0  # added to epsilon: > 0 puts flagged pairs past the actor's bound
     lambda_c: str = "network"  # the OOD multiplier: "network" of kappa, or one "scalar"
     reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
     iql_tau: float = 0.7  # expectile of the IQL value regression
@@ -123,6 +124,8 @@ class CCACConfig(AlgoConfig):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0:
             raise ValueError("tau must be in (0, 1] and gamma in [0, 1]")
+        if not math.isfinite(self.epsilon_margin):
+            raise ValueError(f"epsilon_margin must be finite, got {self.epsilon_margin}")
         if self.bc_weight < 0 or not math.isfinite(self.bc_weight):
             raise ValueError(f"bc_weight must be a finite number >= 0, got {self.bc_weight}")
         if self.cost_scale != 1.0:
@@ -501,7 +504,7 @@ class CCAC(Algorithm):
         else:
             q_all = self.cost_critic(torch.cat([xa, pairs.inputs]))
             q_cost, q_ood = q_all[:, :n], q_all[:, n:].min(0).values
-            epsilon = pairs.kappa if c.constant_epsilon is None else c.constant_epsilon
+            epsilon = self.ood_threshold(pairs.kappa)
             if c.multiplier_loss == "log":
                 log_lambda = self._multiplier(self.lambda_c, pairs.kappa, log=True)
                 lambda_ood = log_lambda.clamp(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX).exp()
@@ -550,6 +553,16 @@ class CCAC(Algorithm):
         return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
                 "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
                 "lambda_a": lambda_a.detach().mean()}
+
+    def ood_threshold(self, kappa: torch.Tensor) -> torch.Tensor | float:
+        """epsilon of the OOD constraint Q_c(s~, a~, kappa) >= epsilon for pairs of budget kappa.
+
+        With epsilon = kappa (the reference) a flagged pair is pushed exactly onto the actor's
+        own bound Q_c <= kappa, so the actor is indifferent to it; ``epsilon_margin`` > 0 puts
+        it past that bound by a fixed number of cost units."""
+        c = self.config
+        base = kappa if c.constant_epsilon is None else c.constant_epsilon
+        return base + c.epsilon_margin
 
     def _aggregate_cost(self, q_cost: torch.Tensor) -> torch.Tensor:
         """Q_c over the ensemble (E, B) -> (B,) for the Bellman target and the actor. The
