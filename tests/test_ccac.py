@@ -643,7 +643,8 @@ def test_resumed_finetune_run_equals_uninterrupted_run(tmp_path, data_file, gene
 def test_cost_targets_and_actor_take_the_configured_member_aggregate(aggregate):
     algo = make_algo(cost_aggregate=aggregate)
     q = torch.tensor([[1.0, 5.0], [3.0, 2.0], [2.0, 4.0], [0.5, 6.0]])  # 4 members, 2 rows
-    expected = q.min(0).values if aggregate == "min" else q.max(0).values
+    expected = {"min": torch.tensor([0.5, 2.0]), "mean": torch.tensor([1.625, 4.25]),
+                "max": torch.tensor([3.0, 6.0])}[aggregate]
     assert torch.equal(algo._aggregate_cost(q), expected)
     batch = make_batch(done=torch.zeros(32))
     with torch.no_grad():

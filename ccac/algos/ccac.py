@@ -6,9 +6,10 @@ the budget (pairs of trajectories that spent more than kappa), so the actor, whi
 Q_c(s, a, kappa) <= kappa, steers away from them. Where those OOD pairs come from is the
 ``ood_source`` option: decoded by a pre-trained CVAE and flagged by its classifier (the paper;
 ``ccac train-generator`` makes the file), taken from the batch itself, both, or neither.
-Two options go beyond the paper (both off by default): ``policy_ood`` adds the actor's own
-actions at the batch's states that the classifier flags, and ``bc_weight`` pulls the actor
-towards the batch's actions (config/README.md, "CCAC on our data", says why).
+Three options go beyond the paper (all off by default): ``policy_ood`` adds the actor's own
+actions at the batch's states that the classifier flags, ``bc_weight`` pulls the actor
+towards the batch's actions, and ``epsilon_margin`` pushes flagged pairs past the actor's
+bound instead of onto it (config/README.md, "CCAC on our data", says why).
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
@@ -62,7 +63,7 @@ REWARD_CRITICS = ("bellman", "iql")
 GENERATOR_MODES = ("frozen", "finetune")
 LAMBDA_C_KINDS = ("network", "scalar")
 KAPPA_INPUTS = ("normalised", "raw")
-COST_AGGREGATES = ("min", "max")
+COST_AGGREGATES = ("min", "mean", "max")
 CRITIC_OUTPUTS = ("softplus", "linear")
 MULTIPLIER_LOSSES = ("lambda", "log")
 
@@ -93,7 +94,7 @@ class CCACConfig(AlgoConfig):
     iql_tau: float = 0.7  # expectile of the IQL value regression
     generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
     kappa_input: str = "raw"  # kappa as network input: raw (reference) | normalised (/ max kappa)
-    cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference) | max
+    cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference)|mean|max
     critic_output: str = "softplus"  # critics' output: softplus, Q >= 0 (reference) | linear
     multiplier_loss: str = "lambda"  # multipliers' loss on lambda (reference) | log (log lambda)
     policy_ood: bool = False  # also OOD: the actor's own a~ ~ pi(s, kappa) the classifier flags
@@ -567,10 +568,13 @@ class CCAC(Algorithm):
     def _aggregate_cost(self, q_cost: torch.Tensor) -> torch.Tensor:
         """Q_c over the ensemble (E, B) -> (B,) for the Bellman target and the actor. The
         reference takes the min, which is optimistic for a cost: an action one member
-        underrates looks cheap. ``max`` is the pessimistic choice. The OOD term always takes
-        the min: pushing the lowest member up is what raises every member over time."""
+        underrates looks cheap. ``max`` is the pessimistic choice, but its bias compounds
+        through the Bellman targets; ``mean`` sits between. The OOD term always takes the
+        min: pushing the lowest member up is what raises every member over time."""
         if self.config.cost_aggregate == "max":
             return q_cost.max(0).values
+        if self.config.cost_aggregate == "mean":
+            return q_cost.mean(0)
         return q_cost.min(0).values
 
     def _multiplier(self, net: nn.Module, kappa: torch.Tensor, log: bool = False
