@@ -451,7 +451,7 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("critic_output", v) for v in C.CRITIC_OUTPUTS] + \
     [("multiplier_loss", v) for v in C.MULTIPLIER_LOSSES] + \
     [("multiplier_loss=log lambda_c", "scalar")] + \
-    [("epsilon", "kappa"), ("epsilon", "30"), ("epsilon_margin", 10.0)] + \
+    [("epsilon", "kappa"), ("epsilon", "30"), ("epsilon_margin", 10.0), ("cost_gamma", 1.0)] + \
     [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)]
 
 
@@ -503,6 +503,7 @@ def test_config_rejects_bad_values():
     for changes, message in (({"ood_source": "vae"}, "ood_source must be one of"),
                              ({"epsilon": "big"}, "epsilon must be 'kappa' or a number"),
                              ({"epsilon_margin": float("nan")}, "epsilon_margin must be finite"),
+                             ({"cost_gamma": 1.5}, "cost_gamma must be in"),
                              ({"lambda_c": "table"}, "lambda_c must be one of"),
                              ({"reward_critics": 0}, "reward_critics must be positive")):
         with pytest.raises(ValueError, match=message):
@@ -728,3 +729,20 @@ def test_fig6_refuses_runs_without_generated_pairs(tmp_path, data_file, capsys):
                      str(tmp_path / "f.png"), "--table-out", str(tmp_path / "f.csv")]) == 2
     assert "without a generator" in capsys.readouterr().err
     assert not (tmp_path / "f.csv").exists()
+
+
+@pytest.mark.parametrize("cost_gamma, discount", [(None, 0.99), (1.0, 1.0), (0.5, 0.5)])
+def test_cost_target_uses_cost_gamma_and_reward_target_keeps_gamma(cost_gamma, discount):
+    algo = make_algo(cost_gamma=cost_gamma)
+    batch = make_batch(done=torch.tensor([0.0, 1.0] * 16))
+    with torch.no_grad():
+        next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], 1)
+        torch.manual_seed(3)
+        next_xa = torch.cat([next_x, algo.actor.sample(next_x)], 1)
+        next_cost = algo._aggregate_cost(algo.cost_critic_target(next_xa))
+        next_reward = algo.reward_critic_target(next_xa).min(0).values
+        torch.manual_seed(3)
+        reward_target, cost_target = algo.targets(batch)
+    alive = 1.0 - batch.done
+    assert torch.allclose(cost_target, batch.cost + discount * alive * next_cost)
+    assert torch.allclose(reward_target, 0.1 * batch.reward + 0.99 * alive * next_reward)
