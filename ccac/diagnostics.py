@@ -37,8 +37,8 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
     """Health figures of a CCAC policy on ``rows`` random dataset transitions.
 
     * ``q_cost_data`` / ``mc_cost_data``: Q_c(s, a, kappa) at the data's actions against the
-      discounted cost the data went on to collect from there (the behaviour policy's value, a
-      yardstick of scale rather than the learnt policy's value);
+      cost the data went on to collect from there, discounted as Q_c is (the behaviour
+      policy's value, a yardstick of scale rather than the learnt policy's value);
     * ``q_reward_data`` / ``mc_reward_data``: likewise, rewards scaled as in training;
     * ``cost_flat_share``, ``reward_flat_share``: share of (row, member) pre-activations in the
       softplus's flat region (0 for a linear output);
@@ -51,7 +51,7 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
     c = algo.config
     index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
                                                replace=False)
-    mc_cost = discounted_to_go(data.costs, data.episode, c.gamma)[index]
+    mc_cost = discounted_to_go(data.costs, data.episode, c.cost_discount)[index]
     mc_reward = discounted_to_go(data.rewards * c.reward_scale, data.episode, c.gamma)[index]
     obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
                                                          data.kappa))
