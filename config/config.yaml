@@ -14,23 +14,25 @@ methods:
   ccac:
     algo: ccac
     steps: 4000               # the paper: 200000 (about 3.5 h per run on this CPU)
-    # Seven departures from the reference settings, each an option whose code default is the
+    # Eight departures from the reference settings, each an option whose code default is the
     # reference (config/README.md, "CCAC on our data"): the networks see kappa / max kappa
     # instead of raw kappa; the critics learn at 1e-4 (the reference trainer's own default)
     # instead of 1e-3; the cost critic's targets and the actor take the max over its members
     # (pessimistic for a cost) instead of the min; the multipliers descend on log lambda,
     # which cannot get stuck at lambda ~ 0; the actor's own actions that the classifier
     # flags are OOD pairs too; the actor is pulled towards the data's actions (TD3+BC's
-    # form, which the paper does not have); and flagged pairs are pushed to kappa + 10
-    # rather than onto the actor's own bound kappa. `overrides: {}` is the reference.
+    # form, which the paper does not have); flagged pairs are pushed to kappa + 10 rather
+    # than onto the actor's own bound kappa; and Q_c is undiscounted, like the budget it is
+    # compared with. `overrides: {}` is the reference.
     overrides:
       kappa_input: normalised
       critic_lr: 1.0e-4
       cost_aggregate: max
       multiplier_loss: log
       policy_ood: true
-      bc_weight: 0.5
+      bc_weight: 0.75
       epsilon_margin: 10
+      cost_gamma: 1.0
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

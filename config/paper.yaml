@@ -23,8 +23,9 @@ methods:
       cost_aggregate: max
       multiplier_loss: log
       policy_ood: true
-      bc_weight: 0.5
+      bc_weight: 0.75
       epsilon_margin: 10
+      cost_gamma: 1.0
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -47,31 +48,32 @@ methods:
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
-                ood_source: offline}
+                multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
+                cost_gamma: 1.0, ood_source: offline}
   ccac_both:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
-                ood_source: both}
+                multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
+                cost_gamma: 1.0, ood_source: both}
   ccac_no_ood:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
-                multiplier_loss: log, policy_ood: false, bc_weight: 0.5, ood_source: none}
+                multiplier_loss: log, policy_ood: false, bc_weight: 0.75, cost_gamma: 1.0,
+                ood_source: none}
   ccac_iql:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
-                reward_critic: iql}
+                multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
+                cost_gamma: 1.0, reward_critic: iql}
 
 data:
   seed: 0

@@ -14,8 +14,9 @@ methods:
     overrides:                # the default grid's two options beyond the paper, on tiny data
       batch_size: 64
       policy_ood: true
-      bc_weight: 0.5
+      bc_weight: 0.75
       epsilon_margin: 10
+      cost_gamma: 1.0
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
