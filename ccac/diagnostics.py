@@ -51,7 +51,7 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
     c = algo.config
     index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
                                                replace=False)
-    mc_cost = discounted_to_go(data.costs, data.episode, c.cost_discount)[index]
+    mc_cost = discounted_to_go(data.costs, data.episode, c.cost_gamma)[index]
     mc_reward = discounted_to_go(data.rewards * c.reward_scale, data.episode, c.gamma)[index]
     obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
                                                          data.kappa))

@@ -731,9 +731,9 @@ def test_fig6_refuses_runs_without_generated_pairs(tmp_path, data_file, capsys):
     assert not (tmp_path / "f.csv").exists()
 
 
-@pytest.mark.parametrize("cost_gamma, discount", [(None, 0.99), (1.0, 1.0), (0.5, 0.5)])
-def test_cost_target_uses_cost_gamma_and_reward_target_keeps_gamma(cost_gamma, discount):
-    algo = make_algo(cost_gamma=cost_gamma)
+@pytest.mark.parametrize("discount", [0.99, 1.0, 0.5])
+def test_cost_target_uses_cost_gamma_and_reward_target_keeps_gamma(discount):
+    algo = make_algo(cost_gamma=discount)
     batch = make_batch(done=torch.tensor([0.0, 1.0] * 16))
     with torch.no_grad():
         next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], 1)

@@ -72,8 +72,8 @@ MULTIPLIER_LOSSES = ("lambda", "log")
 class CCACConfig(AlgoConfig):
     """Defaults are the reference values (SPEC 5.1-5.3) and the paper-vs-code defaults of 5.6."""
 
-    gamma: float = 0.99  # discount of both critics (of Q_r only when cost_gamma is set)
-    cost_gamma: float | None = None  # discount of Q_c; None = gamma. 1: undiscounted, like kappa
+    gamma: float = 0.99  # discount of the reward critic (and V)
+    cost_gamma: float = 0.99  # discount of the cost critic (reference: gamma); 1: undiscounted
     tau: float = 0.005  # Polyak rate of the target critics
     reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
     cost_scale: float = 1.0  # costs likewise; kappa labels stay in raw cost units
@@ -126,8 +126,8 @@ class CCACConfig(AlgoConfig):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0:
             raise ValueError("tau must be in (0, 1] and gamma in [0, 1]")
-        if self.cost_gamma is not None and not 0.0 <= self.cost_gamma <= 1.0:
-            raise ValueError(f"cost_gamma must be in [0, 1] or null, got {self.cost_gamma}")
+        if not 0.0 <= self.cost_gamma <= 1.0:
+            raise ValueError(f"cost_gamma must be in [0, 1], got {self.cost_gamma}")
         if not math.isfinite(self.epsilon_margin):
             raise ValueError(f"epsilon_margin must be finite, got {self.epsilon_margin}")
         if self.bc_weight < 0 or not math.isfinite(self.bc_weight):
@@ -144,10 +144,6 @@ class CCACConfig(AlgoConfig):
     def constant_epsilon(self) -> float | None:
         """The constant threshold, or None for epsilon = kappa per sample."""
         return None if self.epsilon == "kappa" else float(self.epsilon)
-
-    @property
-    def cost_discount(self) -> float:
-        return self.gamma if self.cost_gamma is None else self.cost_gamma
 
     @property
     def uses_generator(self) -> bool:
@@ -483,7 +479,7 @@ class CCAC(Algorithm):
         else:
             next_reward = self.value(next_x)
         return (td_target(c.reward_scale * batch.reward, batch.done, next_reward, c.gamma),
-                td_target(c.cost_scale * batch.cost, batch.done, next_cost, c.cost_discount))
+                td_target(c.cost_scale * batch.cost, batch.done, next_cost, c.cost_gamma))
 
     def _critic_step(self, batch: Batch, x: torch.Tensor) -> dict[str, torch.Tensor]:
         c = self.config
