@@ -158,9 +158,11 @@ def cmd_report_fig6(args) -> None:
 def cmd_diagnose(args) -> None:
     from ccac.algos.base import load_policy
     from ccac.data import dataset
-    from ccac.diagnostics import critic_report
+    from ccac.diagnostics import critic_report, start_state_cost_values
 
-    report = critic_report(load_policy(args.policy), dataset.load(args.data), rows=args.rows)
+    algo, data = load_policy(args.policy), dataset.load(args.data)
+    report = critic_report(algo, data, rows=args.rows)
+    report.update(start_state_cost_values(algo, data, args.budgets))
     width = max(map(len, report))
     for key, value in report.items():
         print(f"{key:<{width}}  {value:.4g}")
@@ -321,10 +323,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("diagnose", help="health of a trained CCAC policy's critics and actor "
                        "on its dataset (no rollouts): Q against the data's discounted returns, "
-                       "softplus saturation, saturated actions")
+                       "softplus saturation, saturated actions, Q_c at start states per budget")
     p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
     p.add_argument("--data", required=True, help="its training dataset (.parquet)")
     p.add_argument("--rows", type=_positive_int, default=4096, help="transitions to sample")
+    p.add_argument("--budgets", type=_budgets, default=[3.0, 5.0, 7.0, 9.0],
+                   help="budgets of the start-state Q_c report (comma-separated)")
     p.set_defaults(handler=cmd_diagnose)
 
     p = sub.add_parser("settings", help="list the settings of an algorithm (or of the "

@@ -79,6 +79,31 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
 
 
 @torch.no_grad()
+def start_state_cost_values(algo, data: Dataset, budgets, seed: int = 0) -> dict[str, float]:
+    """Mean Q_c(s_0, a, kappa) over the dataset's episode start states, for each budget kappa,
+    at the actor's deterministic action (``q_cost_start_pi@kappa``) and at actions drawn
+    uniformly from the box (``q_cost_start_random@kappa``).
+
+    A rollout at budget kappa starts at such a state and must keep Q_c <= kappa there: if the
+    actor's value is above kappa, the bound is infeasible at that budget and the actor can
+    only minimise cost; if the two columns are close, Q_c barely depends on the action."""
+    starts = np.flatnonzero(data.step == 0)
+    obs = algo.as_tensor(data.observations[starts])
+    generator = torch.Generator(device=obs.device).manual_seed(seed)
+    random_act = torch.rand(len(starts), algo.act_dim, generator=generator,
+                            device=obs.device) * 2 - 1
+    report = {}
+    for budget in budgets:
+        kappa = algo.kappa_scale(torch.full((len(starts), 1), float(budget), device=obs.device))
+        x = torch.cat([obs, kappa], dim=1)
+        for name, act in (("pi", algo.actor.sample(x, deterministic=True)),
+                          ("random", random_act)):
+            q = algo._aggregate_cost(algo.cost_critic(torch.cat([x, act], dim=1)))
+            report[f"q_cost_start_{name}@{budget:g}"] = float(q.mean())
+    return report
+
+
+@torch.no_grad()
 def cost_values_by_budget(algo, generator, data: Dataset, budgets, samples: int = 4096,
                           seed: int = 0) -> list[dict[str, float]]:
     """The paper's Fig. 6: at each budget kappa, the mean Q_c(s, a, kappa) (min over the cost

@@ -689,6 +689,47 @@ def test_diagnose_reports_a_flat_softplus_and_a_saturated_actor(tmp_path, data_f
     assert "mc_cost_data" in capsys.readouterr().out
 
 
+class _KappaPlusActionSum(torch.nn.Module):
+    """A stand-in cost critic of 2 equal members: Q_c = kappa feature + sum of the action."""
+
+    def __init__(self, obs_dim):
+        super().__init__()
+        self.obs_dim = obs_dim
+
+    def forward(self, xa):
+        value = xa[:, self.obs_dim] + xa[:, self.obs_dim + 1:].sum(1)
+        return torch.stack([value, value])
+
+
+def test_start_state_cost_values_by_hand(tmp_path, data_file, capsys):
+    from ccac.diagnostics import start_state_cost_values
+
+    out = tmp_path / "run"
+    train("ccac", data_file, out, steps=3, seed=0, device="cpu", progress=False,
+          overrides=TINY_OVERRIDES + ["ood_source=offline"])
+    algo, data = load_policy(out), dataset.load(data_file)
+    algo.cost_critic = _KappaPlusActionSum(algo.obs_dim)
+    report = start_state_cost_values(algo, data, [2.0, 7.5], seed=3)
+    assert sorted(report) == ["q_cost_start_pi@2", "q_cost_start_pi@7.5",
+                              "q_cost_start_random@2", "q_cost_start_random@7.5"]
+    starts = np.flatnonzero(data.step == 0)
+    obs = torch.as_tensor(data.observations[starts], dtype=torch.float32)
+    uniform = torch.rand(len(starts), algo.act_dim, generator=torch.Generator().manual_seed(3))
+    for budget in (2.0, 7.5):
+        feature = algo.kappa_scale(torch.full((len(starts), 1), budget))
+        with torch.no_grad():
+            pi = algo.actor.sample(torch.cat([obs, feature], 1), deterministic=True)
+        expected_pi = float((feature[:, 0] + pi.sum(1)).mean())
+        expected_random = float((feature[:, 0] + (uniform * 2 - 1).sum(1)).mean())
+        assert report[f"q_cost_start_pi@{budget:g}"] == pytest.approx(expected_pi, rel=1e-5)
+        assert report[f"q_cost_start_random@{budget:g}"] == pytest.approx(expected_random,
+                                                                           rel=1e-5)
+    assert cli.main(["diagnose", "--policy", str(out), "--data", str(data_file),
+                     "--budgets", "4,6"]) == 0
+    printed = capsys.readouterr().out
+    assert "q_cost_start_pi@4" in printed and "q_cost_start_random@6" in printed
+
+
 # ---------------------------------------------------------------------------------------------
 # Fig. 6: Q_c of in-distribution and OOD pairs per budget
 
