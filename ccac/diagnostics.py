@@ -64,9 +64,9 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
             return 0.0
         return float((critic.net(xa).squeeze(-1) < FLAT_SOFTPLUS).float().mean())
 
-    q_cost = algo._aggregate_cost(algo.cost_critic(xa))
+    q_cost = _q_cost(algo, x, act)
     q_reward = algo.reward_critic(xa).min(0).values
-    q_cost_pi = algo._aggregate_cost(algo.cost_critic(torch.cat([x, pi], dim=1)))
+    q_cost_pi = _q_cost(algo, x, pi)
     return {
         "q_cost_data": float(q_cost.mean()), "mc_cost_data": float(mc_cost.mean()),
         "q_reward_data": float(q_reward.mean()), "mc_reward_data": float(mc_reward.mean()),
@@ -76,6 +76,12 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
         "actor_saturated_share": float((pi.abs() > SATURATED).float().mean()),
         "data_saturated_share": float((act.abs() > SATURATED).float().mean()),
     }
+
+
+def _q_cost(algo, x: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """Q_c at inputs ``x`` = [s, kappa feature] and ``act``, aggregated over the ensemble as the
+    actor and the Bellman targets see it."""
+    return algo._aggregate_cost(algo.cost_critic(torch.cat([x, act], dim=1)))
 
 
 @torch.no_grad()
@@ -98,8 +104,7 @@ def start_state_cost_values(algo, data: Dataset, budgets, seed: int = 0) -> dict
         x = torch.cat([obs, kappa], dim=1)
         for name, act in (("pi", algo.actor.sample(x, deterministic=True)),
                           ("random", random_act)):
-            q = algo._aggregate_cost(algo.cost_critic(torch.cat([x, act], dim=1)))
-            report[f"q_cost_start_{name}@{budget:g}"] = float(q.mean())
+            report[f"q_cost_start_{name}@{budget:g}"] = float(_q_cost(algo, x, act).mean())
     return report
 
 
