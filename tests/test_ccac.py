@@ -452,7 +452,8 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("multiplier_loss", v) for v in C.MULTIPLIER_LOSSES] + \
     [("multiplier_loss=log lambda_c", "scalar")] + \
     [("epsilon", "kappa"), ("epsilon", "30"), ("epsilon_margin", 10.0), ("cost_gamma", 1.0)] + \
-    [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)]
+    [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)] + \
+    [("actor_bound", v) for v in C.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")]
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)
@@ -505,6 +506,7 @@ def test_config_rejects_bad_values():
                              ({"epsilon_margin": float("nan")}, "epsilon_margin must be finite"),
                              ({"cost_gamma": 1.5}, "cost_gamma must be in"),
                              ({"lambda_c": "table"}, "lambda_c must be one of"),
+                             ({"actor_bound": "budget"}, "actor_bound must be one of"),
                              ({"reward_critics": 0}, "reward_critics must be positive")):
         with pytest.raises(ValueError, match=message):
             CCACConfig(**changes)
@@ -655,6 +657,54 @@ def test_cost_targets_and_actor_take_the_configured_member_aggregate(aggregate):
         torch.manual_seed(7)
         _, cost_target = algo.targets(batch)
     assert torch.allclose(cost_target, batch.cost + 0.99 * algo._aggregate_cost(members))
+
+
+class _OffsetCostCritic(torch.nn.Module):
+    """A stand-in cost critic of 2 members: Q_c = kappa feature + offset * s_0 + sum(a), the
+    second member 1 higher; ``offset`` is a state-dependent bias shared by every action."""
+
+    def __init__(self, obs_dim, offset):
+        super().__init__()
+        self.obs_dim, self.offset = obs_dim, offset
+
+    def forward(self, xa, detach_params=False):
+        value = (xa[:, self.obs_dim] + self.offset * xa[:, 0] + xa[:, self.obs_dim + 1:].sum(1))
+        return torch.stack([value, value + 1.0])
+
+
+@pytest.mark.parametrize("aggregate, extra", [("min", 0.0), ("mean", 0.5), ("max", 1.0)])
+def test_actor_bound_is_kappa_or_the_critic_at_the_data_action_by_hand(aggregate, extra):
+    batch = make_batch()
+    x = torch.cat([batch.obs, batch.kappa[:, None]], dim=1)  # raw kappa input (the default)
+    algo = make_algo(cost_aggregate=aggregate)
+    assert torch.equal(algo.actor_cost_bound(batch, x), batch.kappa)
+    algo = make_algo(cost_aggregate=aggregate, actor_bound="data")
+    algo.cost_critic = _OffsetCostCritic(OBS_DIM, offset=3.0)
+    expected = batch.kappa + 3.0 * batch.obs[:, 0] + batch.act.sum(1) + extra
+    torch.testing.assert_close(algo.actor_cost_bound(batch, x), expected)
+    metrics = algo._actor_step(batch, x)
+    torch.testing.assert_close(metrics["actor_bound"], expected.mean())
+
+
+def test_data_bound_cancels_an_offset_the_kappa_bound_cannot_meet():
+    """The gap bound - Q_c(s, a~) at one fixed a~: a +100 state offset makes it about -100 for
+    every row under the kappa bound (no action is feasible); under the data bound the gap is
+    sum(a) - sum(a~) whatever the offset."""
+    batch = make_batch()
+    batch = replace(batch, obs=torch.cat([torch.ones(len(batch), 1), batch.obs[:, 1:]], 1))
+    x = torch.cat([batch.obs, batch.kappa[:, None]], dim=1)  # s_0 = 1: offset per row = offset
+    act_pi = torch.zeros_like(batch.act)
+    gaps = {}
+    for bound in C.ACTOR_BOUNDS:
+        for offset in (0.0, 100.0):
+            algo = make_algo(actor_bound=bound)
+            algo.cost_critic = _OffsetCostCritic(OBS_DIM, offset)
+            q_pi = algo._aggregate_cost(algo.cost_critic(torch.cat([x, act_pi], 1)))
+            gaps[bound, offset] = algo.actor_cost_bound(batch, x) - q_pi
+    torch.testing.assert_close(gaps["kappa", 0.0], torch.zeros(len(batch)))
+    torch.testing.assert_close(gaps["kappa", 100.0], torch.full((len(batch),), -100.0))
+    torch.testing.assert_close(gaps["data", 0.0], batch.act.sum(1))
+    torch.testing.assert_close(gaps["data", 100.0], batch.act.sum(1))
 
 
 # ---------------------------------------------------------------------------------------------

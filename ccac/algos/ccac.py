@@ -66,6 +66,7 @@ KAPPA_INPUTS = ("normalised", "raw")
 COST_AGGREGATES = ("min", "mean", "max")
 CRITIC_OUTPUTS = ("softplus", "linear")
 MULTIPLIER_LOSSES = ("lambda", "log")
+ACTOR_BOUNDS = ("kappa", "data")
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,7 @@ class CCACConfig(AlgoConfig):
     multiplier_loss: str = "lambda"  # multipliers' loss on lambda (reference) | log (log lambda)
     policy_ood: bool = False  # also OOD: the actor's own a~ ~ pi(s, kappa) the classifier flags
     bc_weight: float = 0.0  # > 0: TD3+BC form, bc_weight * Eq. 8 / mean|Eq. 8| + ||a~ - a||^2
+    actor_bound: str = "kappa"  # actor keeps Q_c(s, a~) <= kappa (Eq. 8) | <= Q_c(s, a_data)
 
     def __post_init__(self):
         super().__post_init__()
@@ -108,7 +110,8 @@ class CCACConfig(AlgoConfig):
                               ("lambda_c", LAMBDA_C_KINDS), ("kappa_input", KAPPA_INPUTS),
                               ("cost_aggregate", COST_AGGREGATES),
                               ("critic_output", CRITIC_OUTPUTS),
-                              ("multiplier_loss", MULTIPLIER_LOSSES)):
+                              ("multiplier_loss", MULTIPLIER_LOSSES),
+                              ("actor_bound", ACTOR_BOUNDS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -212,29 +215,31 @@ def cost_multiplier_loss(lambda_ood: torch.Tensor, q_ood: torch.Tensor,
 
 
 def actor_loss(q_reward_pi: torch.Tensor, q_cost_pi: torch.Tensor, lambda_a: torch.Tensor,
-               kappa: torch.Tensor, bc_weight: float = 0.0, act_pi: torch.Tensor | None = None,
+               bound: torch.Tensor, bc_weight: float = 0.0, act_pi: torch.Tensor | None = None,
                act_data: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 8: mean[-min_j Q_r + lambda_a(kappa).detached (min_j Q_c - kappa)] at a~ ~ pi(s, kappa).
-    No entropy and no behaviour-cloning term (the reference).
+    No entropy and no behaviour-cloning term (the reference). ``bound`` is kappa in Eq. 8; the
+    ``actor_bound=data`` option passes Q_c at the batch's own action instead.
 
     ``bc_weight`` > 0 (an option, not the paper) adds TD3+BC's regulariser: the Eq. 8 term is
     divided by its own detached mean magnitude, weighted, and ||a~ - a||^2 to the dataset's
     action is added. The batch's actions were taken by trajectories with this cost-to-go, so
     the pull is towards behaviour of the same budget; the normalisation keeps the pull's
     share fixed however large lambda_a or the critics grow."""
-    rows = -q_reward_pi + lambda_a.detach() * (q_cost_pi - kappa)
+    rows = -q_reward_pi + lambda_a.detach() * (q_cost_pi - bound)
     if bc_weight <= 0:
         return rows.mean()
     scale = rows.abs().mean().detach().clamp(min=1e-6)
     return bc_weight * rows.mean() / scale + (act_pi - act_data).pow(2).sum(1).mean()
 
 
-def actor_multiplier_loss(lambda_a: torch.Tensor, q_cost_pi: torch.Tensor, kappa: torch.Tensor,
+def actor_multiplier_loss(lambda_a: torch.Tensor, q_cost_pi: torch.Tensor, bound: torch.Tensor,
                           params: list[torch.Tensor], l2: float) -> torch.Tensor:
     """Eq. 9: mean[-lambda_a(kappa) (Q_c.detached - kappa)] + L2: lambda_a grows while the
-    actor's Q_c exceeds its budget and shrinks otherwise. ``q_cost_pi`` is the actor loss's
-    min over members at a~ ~ pi(s, kappa), before the actor's step."""
-    return (-lambda_a * (q_cost_pi.detach() - kappa)).mean() + l2_penalty(params, l2)
+    actor's Q_c exceeds its bound (kappa in Eq. 9, as in ``actor_loss``) and shrinks
+    otherwise. ``q_cost_pi`` is the actor loss's min over members at a~ ~ pi(s, kappa), before
+    the actor's step."""
+    return (-lambda_a * (q_cost_pi.detach() - bound)).mean() + l2_penalty(params, l2)
 
 
 def log_multiplier_loss(log_lambda: torch.Tensor, gap: torch.Tensor, mask: torch.Tensor | None,
@@ -541,22 +546,40 @@ class CCAC(Algorithm):
         xa_pi = torch.cat([x, self.actor.sample(x)], dim=1)
         q_reward_pi = self.reward_critic(xa_pi, detach_params=True).min(0).values
         q_cost_pi = self._aggregate_cost(self.cost_critic(xa_pi, detach_params=True))
+        bound = self.actor_cost_bound(batch, x)
         if c.multiplier_loss == "log":
             log_lambda = self._multiplier(self.lambda_a, batch.kappa, log=True)
             lambda_a = log_lambda.clamp(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX).exp()
-            loss_lambda_a = log_multiplier_loss(log_lambda, batch.kappa - q_cost_pi, None,
+            loss_lambda_a = log_multiplier_loss(log_lambda, bound - q_cost_pi, None,
                                                 self._lambda_a_params, c.multiplier_l2)
         else:
             lambda_a = self._multiplier(self.lambda_a, batch.kappa)
-            loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, batch.kappa,
+            loss_lambda_a = actor_multiplier_loss(lambda_a, q_cost_pi, bound,
                                                   self._lambda_a_params, c.multiplier_l2)
-        loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, batch.kappa,
+        loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, bound,
                                 bc_weight=c.bc_weight, act_pi=xa_pi[:, -self.act_dim:],
                                 act_data=batch.act)
         self.step(("actor", "lambda_a"), loss_actor + loss_lambda_a)
         return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
                 "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
-                "lambda_a": lambda_a.detach().mean()}
+                "actor_bound": bound.mean(), "lambda_a": lambda_a.detach().mean()}
+
+    @torch.no_grad()
+    def actor_cost_bound(self, batch: Batch, x: torch.Tensor) -> torch.Tensor:
+        """The bound the actor keeps its Q_c under, per row: kappa (Eq. 8), or with
+        ``actor_bound=data`` the cost critic's own value at the batch's action,
+        Q_c(s, a, kappa), aggregated like the actor's.
+
+        On the data a pair's kappa label is its cost-to-go, so an exact critic gives
+        Q_c(s, a, kappa) = kappa there and both bounds agree. A fitted critic is off by an amount
+        that varies with the state (the OOD push bleeds into its neighbours, the ensemble's
+        aggregate has a bias); against kappa that offset can make the bound infeasible at every
+        action, and the multiplier then saturates. Measured against the data's own action, an
+        offset shared by all actions at a state cancels: the actor may do what the trajectories
+        of that budget did, and must not pick actions the critic rates costlier."""
+        if self.config.actor_bound == "kappa":
+            return batch.kappa
+        return self._aggregate_cost(self.cost_critic(torch.cat([x, batch.act], dim=1)))
 
     def ood_threshold(self, kappa: torch.Tensor) -> torch.Tensor | float:
         """epsilon of the OOD constraint Q_c(s~, a~, kappa) >= epsilon for pairs of budget kappa.
