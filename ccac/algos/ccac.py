@@ -6,10 +6,12 @@ the budget (pairs of trajectories that spent more than kappa), so the actor, whi
 Q_c(s, a, kappa) <= kappa, steers away from them. Where those OOD pairs come from is the
 ``ood_source`` option: decoded by a pre-trained CVAE and flagged by its classifier (the paper;
 ``ccac train-generator`` makes the file), taken from the batch itself, both, or neither.
-Three options go beyond the paper (all off by default): ``policy_ood`` adds the actor's own
+Four options go beyond the paper (all off by default): ``policy_ood`` adds the actor's own
 actions at the batch's states that the classifier flags, ``bc_weight`` pulls the actor
-towards the batch's actions, and ``epsilon_margin`` pushes flagged pairs past the actor's
-bound instead of onto it (config/README.md, "CCAC on our data", says why).
+towards the batch's actions, ``epsilon_margin`` pushes flagged pairs past the actor's bound
+instead of onto it, and ``actor_bound=data`` measures the actor's Q_c against the critic's
+value at the batch's own action rather than against kappa (config/README.md, "CCAC on our
+data", says why).
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
@@ -576,7 +578,13 @@ class CCAC(Algorithm):
         aggregate has a bias); against kappa that offset can make the bound infeasible at every
         action, and the multiplier then saturates. Measured against the data's own action, an
         offset shared by all actions at a state cancels: the actor may do what the trajectories
-        of that budget did, and must not pick actions the critic rates costlier."""
+        of that budget did, and must not pick actions the critic rates costlier.
+
+        It is still a bound on the episode's cost: by the performance difference lemma
+        (undiscounted), J_c(pi) - J_c(beta) = sum_t E_beta[Q_c^pi(s_t, pi) - Q_c^pi(s_t, a_t)]
+        over the states and actions of the behaviour beta, here the trajectories whose
+        cost-to-go was kappa, so keeping every term <= 0 keeps pi's cost at most beta's,
+        kappa."""
         if self.config.actor_bound == "kappa":
             return batch.kappa
         return self._aggregate_cost(self.cost_critic(torch.cat([x, batch.act], dim=1)))
