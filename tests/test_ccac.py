@@ -57,6 +57,19 @@ def make_algo(generator: bool = True, seed: int = 0, **changes) -> CCAC:
     return algo
 
 
+class _OffsetCostCritic(torch.nn.Module):
+    """A stand-in cost critic of 2 members: Q_c = kappa feature + offset * s_0 + sum(a), the
+    second member 1 higher; ``offset`` is a state-dependent bias shared by every action."""
+
+    def __init__(self, obs_dim, offset):
+        super().__init__()
+        self.obs_dim, self.offset = obs_dim, offset
+
+    def forward(self, xa, detach_params=False):
+        value = (xa[:, self.obs_dim] + self.offset * xa[:, 0] + xa[:, self.obs_dim + 1:].sum(1))
+        return torch.stack([value, value + 1.0])
+
+
 # ---------------------------------------------------------------------------------------------
 # networks
 
@@ -254,6 +267,31 @@ def test_ood_threshold_is_kappa_or_the_constant_plus_the_margin(epsilon, margin,
     algo = make_algo(epsilon=epsilon, epsilon_margin=margin)
     threshold = algo.ood_threshold(torch.tensor([1.0, 3.0, 5.0]))
     assert torch.allclose(torch.as_tensor(threshold).expand(3), torch.tensor(expected))
+    # only epsilon "data" reads the pairs' baseline
+    threshold = algo.ood_threshold(torch.tensor([1.0, 3.0, 5.0]), torch.tensor([7.0, 0.0, 2.0]))
+    assert torch.allclose(torch.as_tensor(threshold).expand(3), torch.tensor(expected))
+
+
+def test_data_epsilon_is_the_baseline_plus_the_margin_and_kappa_without_one():
+    algo = make_algo(epsilon="data", epsilon_margin=2.0)
+    kappa, baseline = torch.tensor([1.0, 3.0, 5.0]), torch.tensor([7.0, 0.0, 2.0])
+    assert torch.equal(algo.ood_threshold(kappa, baseline), torch.tensor([9.0, 2.0, 4.0]))
+    assert torch.equal(algo.ood_threshold(kappa), torch.tensor([3.0, 5.0, 7.0]))
+
+
+def test_data_epsilon_gives_the_actors_pairs_the_critic_at_the_data_action():
+    """With epsilon "data" the actor's pairs carry Q_c(s, a, kappa) at the batch's action
+    (aggregated like the actor's bound); the generated pairs, at decoded states, keep kappa."""
+    batch = make_batch()
+    algo = make_algo(epsilon="data", policy_ood=True, cost_aggregate="max")
+    algo.cost_critic = _OffsetCostCritic(OBS_DIM, offset=3.0)
+    pairs = algo._ood_pairs(batch)
+    n = len(batch)
+    assert len(pairs.kappa) == 2 * n  # generated, then the actor's
+    assert torch.equal(pairs.baseline[:n], batch.kappa)
+    expected = batch.kappa + 3.0 * batch.obs[:, 0] + batch.act.sum(1) + 1.0
+    torch.testing.assert_close(pairs.baseline[n:], expected)
+    assert torch.equal(make_algo(policy_ood=True)._ood_pairs(batch).baseline[n:], batch.kappa)
 
 
 def test_scalar_multiplier_does_not_wind_up_past_its_bound():
@@ -453,7 +491,8 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("multiplier_loss=log lambda_c", "scalar")] + \
     [("epsilon", "kappa"), ("epsilon", "30"), ("epsilon_margin", 10.0), ("cost_gamma", 1.0)] + \
     [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)] + \
-    [("actor_bound", v) for v in C.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")]
+    [("actor_bound", v) for v in C.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")] + \
+    [("epsilon", "data"), ("epsilon=data policy_ood", True)]
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)
@@ -502,7 +541,7 @@ def test_frozen_generator_stays_fixed_and_finetuned_one_learns():
 
 def test_config_rejects_bad_values():
     for changes, message in (({"ood_source": "vae"}, "ood_source must be one of"),
-                             ({"epsilon": "big"}, "epsilon must be 'kappa' or a number"),
+                             ({"epsilon": "big"}, "epsilon must be 'kappa', 'data' or a number"),
                              ({"epsilon_margin": float("nan")}, "epsilon_margin must be finite"),
                              ({"cost_gamma": 1.5}, "cost_gamma must be in"),
                              ({"lambda_c": "table"}, "lambda_c must be one of"),
@@ -657,19 +696,6 @@ def test_cost_targets_and_actor_take_the_configured_member_aggregate(aggregate):
         torch.manual_seed(7)
         _, cost_target = algo.targets(batch)
     assert torch.allclose(cost_target, batch.cost + 0.99 * algo._aggregate_cost(members))
-
-
-class _OffsetCostCritic(torch.nn.Module):
-    """A stand-in cost critic of 2 members: Q_c = kappa feature + offset * s_0 + sum(a), the
-    second member 1 higher; ``offset`` is a state-dependent bias shared by every action."""
-
-    def __init__(self, obs_dim, offset):
-        super().__init__()
-        self.obs_dim, self.offset = obs_dim, offset
-
-    def forward(self, xa, detach_params=False):
-        value = (xa[:, self.obs_dim] + self.offset * xa[:, 0] + xa[:, self.obs_dim + 1:].sum(1))
-        return torch.stack([value, value + 1.0])
 
 
 @pytest.mark.parametrize("aggregate, extra", [("min", 0.0), ("mean", 0.5), ("max", 1.0)])

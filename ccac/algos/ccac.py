@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -91,7 +91,7 @@ class CCACConfig(AlgoConfig):
     multiplier_hidden_dim: int = 512  # width of the hidden layers of the multiplier networks
     multiplier_hidden_layers: int = 2  # their number of hidden layers
     ood_source: str = "cvae"  # OOD pairs for Q_c: cvae | offline | both | none (SPEC 5.7)
-    epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: "kappa" or a number
+    epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: "kappa", "data", a number
     epsilon_margin: float = 0.0  # added to epsilon: > 0 puts flagged pairs past the actor's bound
     lambda_c: str = "network"  # the OOD multiplier: "network" of kappa, or one "scalar"
     reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
@@ -117,11 +117,11 @@ class CCACConfig(AlgoConfig):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
-        if self.epsilon != "kappa":
+        if self.epsilon not in ("kappa", "data"):
             try:
                 value = float(self.epsilon)
             except ValueError:
-                raise ValueError(f"epsilon must be 'kappa' or a number, got "
+                raise ValueError(f"epsilon must be 'kappa', 'data' or a number, got "
                                  f"{self.epsilon!r}") from None
             if not math.isfinite(value):
                 raise ValueError(f"epsilon must be finite, got {self.epsilon!r}")
@@ -147,8 +147,8 @@ class CCACConfig(AlgoConfig):
 
     @property
     def constant_epsilon(self) -> float | None:
-        """The constant threshold, or None for epsilon = kappa per sample."""
-        return None if self.epsilon == "kappa" else float(self.epsilon)
+        """The constant threshold, or None for a per-pair one (epsilon "kappa" or "data")."""
+        return None if self.epsilon in ("kappa", "data") else float(self.epsilon)
 
     @property
     def uses_generator(self) -> bool:
@@ -276,12 +276,15 @@ def expectile_loss(diff: torch.Tensor, tau: float) -> torch.Tensor:
 @dataclass
 class OODPairs:
     """Candidate pairs, each with the budget it may be OOD for: cost-critic input rows
-    ``[s~, kappa, a~]`` (N, in), those budgets ``kappa`` (N,), and ``flagged`` (N,) bool: the
-    pairs the constraint Q_c(s~, a~, kappa) >= epsilon applies to."""
+    ``[s~, kappa, a~]`` (N, in), those budgets ``kappa`` (N,), ``flagged`` (N,) bool: the
+    pairs the constraint Q_c(s~, a~, kappa) >= epsilon applies to, and ``baseline`` (N,): what
+    epsilon = "data" starts from, the cost critic at the data's own action at the pair's state
+    where the pair has one (the actor's pairs), else kappa."""
 
     inputs: torch.Tensor
     kappa: torch.Tensor
     flagged: torch.Tensor
+    baseline: torch.Tensor
 
 
 def offline_ood_pairs(batch: Batch, rng: torch.Generator | None,
@@ -295,7 +298,7 @@ def offline_ood_pairs(batch: Batch, rng: torch.Generator | None,
     partner = torch.randint(len(batch), (len(batch),), generator=rng, device=batch.kappa.device)
     feature = batch.kappa if kappa_feature is None else kappa_feature
     inputs = torch.cat([batch.obs[partner], feature[:, None], batch.act[partner]], dim=1)
-    return OODPairs(inputs, batch.kappa, batch.kappa[partner] > batch.kappa)
+    return OODPairs(inputs, batch.kappa, batch.kappa[partner] > batch.kappa, batch.kappa)
 
 
 def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None,
@@ -306,24 +309,26 @@ def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None,
     s, a = generator.sample(batch.kappa, rng)
     flagged = generator.is_ood(s, a, batch.kappa)
     feature = batch.kappa if kappa_feature is None else kappa_feature
-    return OODPairs(torch.cat([s, feature[:, None], a], dim=1), batch.kappa, flagged)
+    return OODPairs(torch.cat([s, feature[:, None], a], dim=1), batch.kappa, flagged, batch.kappa)
 
 
-def policy_ood_pairs(generator, actor, batch: Batch, kappa_feature: torch.Tensor) -> OODPairs:
+def policy_ood_pairs(generator, actor, batch: Batch, kappa_feature: torch.Tensor,
+                     baseline: torch.Tensor | None = None) -> OODPairs:
     """The actor's own action a~ ~ pi(s, kappa) at each batch state, flagged by the classifier
     h(s, a~ | kappa). The generated and offline pairs sit at other states than the ones the
-    actor acts in, so they need not cover the actions it would take; these do."""
+    actor acts in, so they need not cover the actions it would take; these do. ``baseline``:
+    Q_c at the batch's own action (default: kappa)."""
     x = torch.cat([batch.obs, kappa_feature[:, None]], dim=1)
     act = actor.sample(x)
     flagged = generator.is_ood(batch.obs, act, batch.kappa)
-    return OODPairs(torch.cat([x, act], dim=1), batch.kappa, flagged)
+    return OODPairs(torch.cat([x, act], dim=1), batch.kappa, flagged,
+                    batch.kappa if baseline is None else baseline)
 
 
 def concat_pairs(parts: list[OODPairs]) -> OODPairs:
     if len(parts) == 1:
         return parts[0]
-    return OODPairs(*(torch.cat([getattr(p, name) for p in parts])
-                      for name in ("inputs", "kappa", "flagged")))
+    return OODPairs(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OODPairs)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -470,7 +475,11 @@ class CCAC(Algorithm):
         if source in ("offline", "both"):
             parts.append(offline_ood_pairs(batch, self.rng, feature))
         if self.config.policy_ood:
-            parts.append(policy_ood_pairs(self.generator, self.actor, batch, feature))
+            baseline = None
+            if self.config.epsilon == "data":
+                x = torch.cat([batch.obs, feature[:, None]], dim=1)
+                baseline = self._aggregate_cost(self.cost_critic(torch.cat([x, batch.act], 1)))
+            parts.append(policy_ood_pairs(self.generator, self.actor, batch, feature, baseline))
         return concat_pairs(parts) if parts else None
 
     @torch.no_grad()
@@ -497,7 +506,7 @@ class CCAC(Algorithm):
             candidates = None if pairs is None else pairs.flagged.numel()
             if pairs is not None and self.gather_ood:
                 keep = pairs.flagged.nonzero().squeeze(1)
-                pairs = OODPairs(pairs.inputs[keep], pairs.kappa[keep], pairs.flagged[keep])
+                pairs = OODPairs(*(getattr(pairs, f.name)[keep] for f in fields(OODPairs)))
             mask = None if pairs is None or self.gather_ood else pairs.flagged
 
         losses = {}
@@ -515,7 +524,7 @@ class CCAC(Algorithm):
         else:
             q_all = self.cost_critic(torch.cat([xa, pairs.inputs]))
             q_cost, q_ood = q_all[:, :n], q_all[:, n:].min(0).values
-            epsilon = self.ood_threshold(pairs.kappa)
+            epsilon = self.ood_threshold(pairs.kappa, pairs.baseline)
             if c.multiplier_loss == "log":
                 log_lambda = self._multiplier(self.lambda_c, pairs.kappa, log=True)
                 lambda_ood = log_lambda.clamp(LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX).exp()
@@ -589,14 +598,23 @@ class CCAC(Algorithm):
             return batch.kappa
         return self._aggregate_cost(self.cost_critic(torch.cat([x, batch.act], dim=1)))
 
-    def ood_threshold(self, kappa: torch.Tensor) -> torch.Tensor | float:
+    def ood_threshold(self, kappa: torch.Tensor, baseline: torch.Tensor | None = None
+                      ) -> torch.Tensor | float:
         """epsilon of the OOD constraint Q_c(s~, a~, kappa) >= epsilon for pairs of budget kappa.
 
         With epsilon = kappa (the reference) a flagged pair is pushed exactly onto the actor's
         own bound Q_c <= kappa, so the actor is indifferent to it; ``epsilon_margin`` > 0 puts
-        it past that bound by a fixed number of cost units."""
+        it past that bound by a fixed number of cost units. epsilon = "data" starts from the
+        pairs' ``baseline`` instead (kappa where not given): for the actor's flagged actions,
+        the critic's value at the data's action at the same state, the bound the actor keeps
+        with ``actor_bound=data``. A margin past kappa stops separating anything once the push
+        has raised Q_c everywhere above kappa + margin; a margin past the data action's value
+        keeps the flagged actions costlier than what the data did there."""
         c = self.config
-        base = kappa if c.constant_epsilon is None else c.constant_epsilon
+        if c.epsilon == "data":
+            base = kappa if baseline is None else baseline
+        else:
+            base = kappa if c.constant_epsilon is None else c.constant_epsilon
         return base + c.epsilon_margin
 
     def _aggregate_cost(self, q_cost: torch.Tensor) -> torch.Tensor:
