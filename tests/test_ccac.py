@@ -492,7 +492,8 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("epsilon", "kappa"), ("epsilon", "30"), ("epsilon_margin", 10.0), ("cost_gamma", 1.0)] + \
     [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)] + \
     [("actor_bound", v) for v in C.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")] + \
-    [("epsilon", "data"), ("epsilon=data policy_ood", True)]
+    [("epsilon", "data"), ("epsilon=data policy_ood", True)] + \
+    [("cost_bootstrap", v) for v in C.COST_BOOTSTRAPS]
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)
@@ -546,6 +547,7 @@ def test_config_rejects_bad_values():
                              ({"cost_gamma": 1.5}, "cost_gamma must be in"),
                              ({"lambda_c": "table"}, "lambda_c must be one of"),
                              ({"actor_bound": "budget"}, "actor_bound must be one of"),
+                             ({"cost_bootstrap": "actor"}, "cost_bootstrap must be one of"),
                              ({"reward_critics": 0}, "reward_critics must be positive")):
         with pytest.raises(ValueError, match=message):
             CCACConfig(**changes)
@@ -863,3 +865,25 @@ def test_cost_target_uses_cost_gamma_and_reward_target_keeps_gamma(discount):
     alive = 1.0 - batch.done
     assert torch.allclose(cost_target, batch.cost + discount * alive * next_cost)
     assert torch.allclose(reward_target, 0.1 * batch.reward + 0.99 * alive * next_reward)
+
+
+def test_data_bootstrap_takes_the_cost_target_at_the_data_next_action_by_hand():
+    """cost_bootstrap=data: y_c = c + (1 - done) Q_c(s', a_data', kappa') with the stand-in
+    critic Q_c = kappa' + 2 s'_0 + sum(a') (max over its members adds 1); y_r keeps a' ~ pi."""
+    algo = make_algo(cost_bootstrap="data", cost_gamma=1.0, cost_aggregate="max")
+    algo.cost_critic_target = _OffsetCostCritic(OBS_DIM, offset=2.0)
+    batch = make_batch(done=torch.tensor([0.0, 1.0] * 16))
+    with torch.no_grad():
+        next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], 1)
+        torch.manual_seed(3)
+        next_reward = algo.reward_critic_target(
+            torch.cat([next_x, algo.actor.sample(next_x)], 1)).min(0).values
+        torch.manual_seed(3)
+        reward_target, cost_target = algo.targets(batch)
+    alive = 1.0 - batch.done
+    by_hand = (batch.next_kappa + 2.0 * batch.next_obs[:, 0] + batch.next_act.sum(1) + 1.0)
+    torch.testing.assert_close(cost_target, batch.cost + alive * by_hand)
+    torch.testing.assert_close(reward_target, 0.1 * batch.reward + 0.99 * alive * next_reward)
+    # the actor's next action does not enter y_c: another actor, the same target
+    torch.nn.init.constant_(algo.actor.mean.bias, 0.9)
+    assert torch.equal(algo.targets(batch)[1], cost_target)

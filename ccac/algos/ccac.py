@@ -69,6 +69,7 @@ COST_AGGREGATES = ("min", "mean", "max")
 CRITIC_OUTPUTS = ("softplus", "linear")
 MULTIPLIER_LOSSES = ("lambda", "log")
 ACTOR_BOUNDS = ("kappa", "data")
+COST_BOOTSTRAPS = ("policy", "data")
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,7 @@ class CCACConfig(AlgoConfig):
     policy_ood: bool = False  # also OOD: the actor's own a~ ~ pi(s, kappa) the classifier flags
     bc_weight: float = 0.0  # > 0: TD3+BC form, bc_weight * Eq. 8 / mean|Eq. 8| + ||a~ - a||^2
     actor_bound: str = "kappa"  # actor keeps Q_c(s, a~) <= kappa (Eq. 8) | <= Q_c(s, a_data)
+    cost_bootstrap: str = "policy"  # y_c's next action: a' ~ pi (Eq. 6) | the data's next action
 
     def __post_init__(self):
         super().__post_init__()
@@ -113,7 +115,8 @@ class CCACConfig(AlgoConfig):
                               ("cost_aggregate", COST_AGGREGATES),
                               ("critic_output", CRITIC_OUTPUTS),
                               ("multiplier_loss", MULTIPLIER_LOSSES),
-                              ("actor_bound", ACTOR_BOUNDS)):
+                              ("actor_bound", ACTOR_BOUNDS),
+                              ("cost_bootstrap", COST_BOOTSTRAPS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -485,11 +488,19 @@ class CCAC(Algorithm):
     @torch.no_grad()
     def targets(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(y_r, y_c): the Bellman targets, bootstrapped at (s', a' ~ pi(s', kappa'), kappa'),
-        the next budget being the cost-to-go after the step; y_r from V(s', kappa') with IQL."""
+        the next budget being the cost-to-go after the step; y_r from V(s', kappa') with IQL.
+
+        ``cost_bootstrap=data`` bootstraps y_c at the data's next action instead: Q_c then
+        evaluates the behaviour of the budget (SARSA, in-sample like IQL's V), and the OOD push
+        on the actor's flagged actions stays on those pairs. Bootstrapped at a' ~ pi, every
+        flagged a' lifts the target of the pair before it, and with cost_gamma 1 those lifts
+        add up along the episode: Q_c on the data keeps rising while training goes on."""
         c = self.config
         next_x = torch.cat([batch.next_obs, self.kappa_scale(batch.next_kappa)[:, None]], dim=1)
         next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
-        next_cost = self._aggregate_cost(self.cost_critic_target(next_xa))
+        cost_xa = (torch.cat([next_x, batch.next_act], dim=1) if c.cost_bootstrap == "data"
+                   else next_xa)
+        next_cost = self._aggregate_cost(self.cost_critic_target(cost_xa))
         if self.value is None:
             next_reward = self.reward_critic_target(next_xa).min(0).values
         else:

@@ -21,7 +21,9 @@ class Batch:
     """A minibatch; vectors are ``(B, dim)``, scalars ``(B,)``, all float32.
 
     ``done`` is 1.0 where the episode ended (terminal OR timeout, SPEC 5.2); ``kappa`` and
-    ``next_kappa`` are the cost-to-go labels before and after the step (SPEC 1).
+    ``next_kappa`` are the cost-to-go labels before and after the step (SPEC 1); ``next_act``
+    is the data's action at ``next_obs`` (the episode's next row; where the episode ended,
+    the row's own action, which a target masked by ``done`` never uses).
     """
 
     obs: torch.Tensor
@@ -29,6 +31,7 @@ class Batch:
     reward: torch.Tensor
     cost: torch.Tensor
     next_obs: torch.Tensor
+    next_act: torch.Tensor
     done: torch.Tensor
     kappa: torch.Tensor
     next_kappa: torch.Tensor
@@ -49,6 +52,7 @@ def random_batch(n: int, obs_dim: int, act_dim: int, generator: torch.Generator,
                  act=torch.rand(n, act_dim, generator=g) * 2 - 1,
                  reward=torch.rand(n, generator=g), cost=cost,
                  next_obs=torch.randn(n, obs_dim, generator=g),
+                 next_act=torch.rand(n, act_dim, generator=g) * 2 - 1,
                  done=(torch.rand(n, generator=g) < done_rate).float(),
                  kappa=kappa, next_kappa=(kappa - cost).clamp(min=0))
 
@@ -76,9 +80,12 @@ class TransitionSampler(_SeededSampler):
         if len(data) == 0:
             raise ValueError("cannot sample from an empty dataset")
         self.device = torch.device(device)
+        rows = np.arange(len(data))
+        continues = np.r_[data.episode[1:] == data.episode[:-1], False]
         arrays = {
             "obs": data.observations, "act": data.actions, "reward": data.rewards,
-            "cost": data.costs, "next_obs": data.next_observations, "done": data.dones,
+            "cost": data.costs, "next_obs": data.next_observations,
+            "next_act": data.actions[np.where(continues, rows + 1, rows)], "done": data.dones,
             "kappa": data.kappa, "next_kappa": data.next_kappa,
         }
         self.tensors = {name: torch.as_tensor(array, dtype=torch.float32).to(self.device)
