@@ -254,25 +254,28 @@ class MultiplierNet(nn.Module):
 
 
 class KappaScale(nn.Module):
-    """kappa as a network input: ``kappa * scale``. The constraints keep comparing Q_c with the
-    raw budget; only what the networks see is rescaled. A buffer, so a loaded policy feeds its
-    networks exactly as in training.
+    """kappa as a network input: ``kappa * scale``, or with ``log`` ``log(1 + kappa) * scale``.
+    The constraints keep comparing Q_c with the raw budget; only what the networks see is
+    rescaled. ``scale`` is a buffer, so a loaded policy feeds its networks exactly as in
+    training (``log`` comes from the algorithm's config).
 
     Why not raw kappa (the reference code): budgets of 0-200 next to observations of order 1
     dominate the first layer of every network, and the multiplier networks, whose only input it
     is, change by ~kappa^2 times more per Adam step, so lambda saturates within ~100 steps,
     before the critics have learnt anything."""
 
-    def __init__(self, scale: float = 1.0):
+    def __init__(self, scale: float = 1.0, log: bool = False):
         super().__init__()
+        self.log = log
         self.register_buffer("scale", torch.tensor(float(scale)))
 
     def set_from_max(self, kappa_max: float) -> None:
         """Map [0, kappa_max] onto [0, 1] (kappa_max below 1 is treated as 1)."""
-        self.scale.fill_(1.0 / max(1.0, float(kappa_max)))
+        kappa_max = max(1.0, float(kappa_max))
+        self.scale.fill_(1.0 / (math.log1p(kappa_max) if self.log else kappa_max))
 
     def forward(self, kappa: torch.Tensor) -> torch.Tensor:
-        return kappa * self.scale
+        return (torch.log1p(kappa) if self.log else kappa) * self.scale
 
 
 class ScalarMultiplier(nn.Module):

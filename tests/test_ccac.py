@@ -4,6 +4,7 @@ stage with a (tiny, real) generator file."""
 from __future__ import annotations
 
 import csv
+import math
 import json
 from dataclasses import fields, replace
 
@@ -887,3 +888,20 @@ def test_data_bootstrap_takes_the_cost_target_at_the_data_next_action_by_hand():
     # the actor's next action does not enter y_c: another actor, the same target
     torch.nn.init.constant_(algo.actor.mean.bias, 0.9)
     assert torch.equal(algo.targets(batch)[1], cost_target)
+
+
+def test_log_kappa_input_spreads_small_budgets_by_hand(make_dataset):
+    """kappa_input=log: the networks see log(1 + kappa) / log(1 + max kappa); the budgets a
+    rollout uses (a few units) no longer crowd into the first percent of the input's range."""
+    data = make_dataset([[1.0] * 8 + [0.0] * 2, [0.0] * 10])  # kappa labels 0..8
+    algo = make_algo(kappa_input="log")
+    algo.prepare_data(data)
+    kappa = torch.tensor([0.0, 2.0, 8.0])
+    torch.testing.assert_close(algo.kappa_scale(kappa),
+                               torch.tensor([0.0, math.log(3.0) / math.log(9.0), 1.0]))
+    assert torch.equal(algo._multiplier(algo.lambda_a, kappa),
+                       algo.lambda_a(torch.log1p(kappa) / math.log(9.0)))
+    # a loaded policy rebuilds the same feature from its config and the saved scale
+    clone = CCAC(algo.config, OBS_DIM, ACT_DIM, budget=5.0)
+    clone.kappa_scale.load_state_dict(algo.kappa_scale.state_dict())
+    torch.testing.assert_close(clone.kappa_scale(kappa), algo.kappa_scale(kappa))

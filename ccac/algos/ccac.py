@@ -64,7 +64,7 @@ GENERATED_SOURCES = ("cvae", "both")  # the sources that decode pairs with the C
 REWARD_CRITICS = ("bellman", "iql")
 GENERATOR_MODES = ("frozen", "finetune")
 LAMBDA_C_KINDS = ("network", "scalar")
-KAPPA_INPUTS = ("normalised", "raw")
+KAPPA_INPUTS = ("normalised", "log", "raw")
 COST_AGGREGATES = ("min", "mean", "max")
 CRITIC_OUTPUTS = ("softplus", "linear")
 MULTIPLIER_LOSSES = ("lambda", "log")
@@ -98,7 +98,7 @@ class CCACConfig(AlgoConfig):
     reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
     iql_tau: float = 0.7  # expectile of the IQL value regression
     generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
-    kappa_input: str = "raw"  # kappa as network input: raw (reference) | normalised (/ max kappa)
+    kappa_input: str = "raw"  # network input: raw (reference) | normalised (/ max) | log (log1p)
     cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference)|mean|max
     critic_output: str = "softplus"  # critics' output: softplus, Q >= 0 (reference) | linear
     multiplier_loss: str = "lambda"  # multipliers' loss on lambda (reference) | log (log lambda)
@@ -373,7 +373,8 @@ class CCAC(Algorithm):
         self.lambda_c = (MultiplierNet(multiplier_hidden) if c.lambda_c == "network"
                          else ScalarMultiplier()).to(self.device)
         self.lambda_a = MultiplierNet(multiplier_hidden).to(self.device)
-        self.kappa_scale = KappaScale().to(self.device)  # set from the data in prepare_data
+        # Set from the data in prepare_data.
+        self.kappa_scale = KappaScale(log=c.kappa_input == "log").to(self.device)
 
         self.nets = {"actor": self.actor, "reward_critic": self.reward_critic,
                      "cost_critic": self.cost_critic,
@@ -451,7 +452,7 @@ class CCAC(Algorithm):
             raise MissingGeneratorError(
                 f"ccac with {needs} needs a generator: give --generator G.pt (from `ccac "
                 "train-generator`), or set ood_source=offline or none and policy_ood=false")
-        if self.config.kappa_input == "normalised":
+        if self.config.kappa_input in ("normalised", "log"):
             self.kappa_scale.set_from_max(float(np.max(data.kappa, initial=0.0)))
         return data
 
