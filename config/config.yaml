@@ -25,7 +25,7 @@ methods:
     # than onto the actor's own bound kappa; and Q_c is undiscounted, like the budget it is
     # compared with. `overrides: {}` is the reference.
     overrides:
-      kappa_input: normalised
+      kappa_input: log
       critic_lr: 1.0e-4
       cost_aggregate: max
       multiplier_loss: log
@@ -33,6 +33,7 @@ methods:
       bc_weight: 0.75
       epsilon_margin: 10
       cost_gamma: 1.0
+      cost_bootstrap: data
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

@@ -18,7 +18,7 @@ methods:
     algo: ccac
     steps: 200000
     overrides:                # as in the default grid (config/config.yaml explains why)
-      kappa_input: normalised
+      kappa_input: log
       critic_lr: 1.0e-4
       cost_aggregate: max
       multiplier_loss: log
@@ -26,6 +26,7 @@ methods:
       bc_weight: 0.75
       epsilon_margin: 10
       cost_gamma: 1.0
+      cost_bootstrap: data
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -47,33 +48,33 @@ methods:
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
                 multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
-                cost_gamma: 1.0, ood_source: offline}
+                cost_gamma: 1.0, cost_bootstrap: data, ood_source: offline}
   ccac_both:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
                 multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
-                cost_gamma: 1.0, ood_source: both}
+                cost_gamma: 1.0, cost_bootstrap: data, ood_source: both}
   ccac_no_ood:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
                 multiplier_loss: log, policy_ood: false, bc_weight: 0.75, cost_gamma: 1.0,
-                ood_source: none}
+                cost_bootstrap: data, ood_source: none}
   ccac_iql:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: normalised, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
                 multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
-                cost_gamma: 1.0, reward_critic: iql}
+                cost_gamma: 1.0, cost_bootstrap: data, reward_critic: iql}
 
 data:
   seed: 0

@@ -17,6 +17,7 @@ methods:
       bc_weight: 0.75
       epsilon_margin: 10
       cost_gamma: 1.0
+      cost_bootstrap: data
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
