@@ -14,16 +14,18 @@ methods:
   ccac:
     algo: ccac
     steps: 4000               # the paper: 200000 (about 3.5 h per run on this CPU)
-    # Eight departures from the reference settings, each an option whose code default is the
-    # reference (config/README.md, "CCAC on our data"): the networks see kappa / max kappa
-    # instead of raw kappa; the critics learn at 1e-4 (the reference trainer's own default)
-    # instead of 1e-3; the cost critic's targets and the actor take the max over its members
-    # (pessimistic for a cost) instead of the min; the multipliers descend on log lambda,
-    # which cannot get stuck at lambda ~ 0; the actor's own actions that the classifier
-    # flags are OOD pairs too; the actor is pulled towards the data's actions (TD3+BC's
-    # form, which the paper does not have); flagged pairs are pushed to kappa + 10 rather
-    # than onto the actor's own bound kappa; and Q_c is undiscounted, like the budget it is
-    # compared with. `overrides: {}` is the reference.
+    # Nine departures from the reference settings, each an option whose code default is the
+    # reference (config/README.md, "CCAC on our data"): the networks see
+    # log(1 + kappa) / log(1 + max kappa) instead of raw kappa; the critics learn at 1e-4
+    # (the reference trainer's own default) instead of 1e-3; the cost critic's targets and
+    # the actor take the max over its members (pessimistic for a cost) instead of the min;
+    # the multipliers descend on log lambda, which cannot get stuck at lambda ~ 0; the
+    # actor's own actions that the classifier flags are OOD pairs too; the actor is pulled
+    # towards the data's actions (TD3+BC's form, which the paper does not have); flagged
+    # pairs are pushed to kappa + 10 rather than onto the actor's own bound kappa; Q_c is
+    # undiscounted, like the budget it is compared with; and the cost target bootstraps at
+    # the data's next action, not the actor's, so the push on flagged actions stays off the
+    # targets. `overrides: {}` is the reference.
     overrides:
       kappa_input: log
       critic_lr: 1.0e-4
