@@ -24,8 +24,8 @@ methods:
     # towards the data's actions (TD3+BC's form, which the paper does not have); flagged
     # pairs are pushed to kappa + 10 rather than onto the actor's own bound kappa; Q_c is
     # undiscounted, like the budget it is compared with; and the cost target bootstraps at
-    # the data's next action, not the actor's, so the push on flagged actions stays off the
-    # targets. `overrides: {}` is the reference.
+    # the data's next action, not the actor's (chosen on validation episodes; the README
+    # says what it does and does not explain). `overrides: {}` is the reference.
     overrides:
       kappa_input: log
       critic_lr: 1.0e-4

@@ -492,10 +492,10 @@ class CCAC(Algorithm):
         the next budget being the cost-to-go after the step; y_r from V(s', kappa') with IQL.
 
         ``cost_bootstrap=data`` bootstraps y_c at the data's next action instead: Q_c then
-        evaluates the behaviour of the budget (SARSA, in-sample like IQL's V), and the OOD push
-        on the actor's flagged actions stays on those pairs. Bootstrapped at a' ~ pi, every
-        flagged a' lifts the target of the pair before it, and with cost_gamma 1 those lifts
-        add up along the episode: Q_c on the data keeps rising while training goes on."""
+        evaluates the behaviour of the budget (SARSA, in-sample like IQL's V), and no target
+        reads the critic at an action the actor chose. (It does not stop the OOD push from
+        lifting Q_c on the data through the shared network: config/README.md has the
+        figures.)"""
         c = self.config
         next_x = torch.cat([batch.next_obs, self.kappa_scale(batch.next_kappa)[:, None]], dim=1)
         next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
