@@ -11,8 +11,9 @@ methods:
   ccac:
     algo: ccac
     steps: 50
-    overrides:                # the default grid's two options beyond the paper, on tiny data
+    overrides:                # the default grid's options beyond the paper, on tiny data
       batch_size: 64
+      kappa_input: log
       policy_ood: true
       bc_weight: 0.75
       epsilon_margin: 10
