@@ -6,12 +6,13 @@ the budget (pairs of trajectories that spent more than kappa), so the actor, whi
 Q_c(s, a, kappa) <= kappa, steers away from them. Where those OOD pairs come from is the
 ``ood_source`` option: decoded by a pre-trained CVAE and flagged by its classifier (the paper;
 ``ccac train-generator`` makes the file), taken from the batch itself, both, or neither.
-Four options go beyond the paper (all off by default): ``policy_ood`` adds the actor's own
-actions at the batch's states that the classifier flags, ``bc_weight`` pulls the actor
+Several options go beyond the paper (all off by default): ``policy_ood`` adds the actor's
+own actions at the batch's states that the classifier flags, ``bc_weight`` pulls the actor
 towards the batch's actions, ``epsilon_margin`` pushes flagged pairs past the actor's bound
-instead of onto it, and ``actor_bound=data`` measures the actor's Q_c against the critic's
-value at the batch's own action rather than against kappa (config/README.md, "CCAC on our
-data", says why).
+instead of onto it, ``cost_bootstrap=data`` bootstraps the cost target at the data's next
+action, and ``actor_bound=data`` / ``epsilon=data`` measure the actor's bound and the OOD
+push against the critic's value at the batch's own action rather than against kappa
+(config/README.md, "CCAC on our data", says which the default grid uses and why).
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
@@ -92,7 +93,7 @@ class CCACConfig(AlgoConfig):
     multiplier_hidden_dim: int = 512  # width of the hidden layers of the multiplier networks
     multiplier_hidden_layers: int = 2  # their number of hidden layers
     ood_source: str = "cvae"  # OOD pairs for Q_c: cvae | offline | both | none (SPEC 5.7)
-    epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: "kappa", "data", a number
+    epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: kappa | data | a number
     epsilon_margin: float = 0.0  # added to epsilon: > 0 puts flagged pairs past the actor's bound
     lambda_c: str = "network"  # the OOD multiplier: "network" of kappa, or one "scalar"
     reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
@@ -643,10 +644,11 @@ class CCAC(Algorithm):
 
     def _multiplier(self, net: nn.Module, kappa: torch.Tensor, log: bool = False
                     ) -> torch.Tensor:
-        """net(kappa) (``log``: its raw log lambda), evaluated once per distinct budget. Costs are mostly 0/1, so a batch's
-        cost-to-go labels are a few dozen integers: the 512-unit multiplier networks (a third
-        of an update's FLOPs otherwise) then run on those only. Gathering the values back makes
-        the gradient the sum over each budget's rows, the same as evaluating every row."""
+        """net(kappa) (``log``: its raw log lambda), evaluated once per distinct budget. Costs
+        are mostly 0/1, so a batch's cost-to-go labels are a few dozen integers: the 512-unit
+        multiplier networks (a third of an update's FLOPs otherwise) then run on those only.
+        Gathering the values back makes the gradient the sum over each budget's rows, the same
+        as evaluating every row."""
         fn = net.log_lambda if log else net
         if not self.dedupe_kappa:
             return fn(self.kappa_scale(kappa))
