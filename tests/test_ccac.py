@@ -60,15 +60,16 @@ def make_algo(generator: bool = True, seed: int = 0, **changes) -> CCAC:
 
 class _OffsetCostCritic(torch.nn.Module):
     """A stand-in cost critic of 2 members: Q_c = kappa feature + offset * s_0 + sum(a), the
-    second member 1 higher; ``offset`` is a state-dependent bias shared by every action."""
+    second member ``spread`` higher; ``offset`` is a state-dependent bias shared by every
+    action."""
 
-    def __init__(self, obs_dim, offset):
+    def __init__(self, obs_dim, offset, spread=1.0):
         super().__init__()
-        self.obs_dim, self.offset = obs_dim, offset
+        self.obs_dim, self.offset, self.spread = obs_dim, offset, spread
 
     def forward(self, xa, detach_params=False):
         value = (xa[:, self.obs_dim] + self.offset * xa[:, 0] + xa[:, self.obs_dim + 1:].sum(1))
-        return torch.stack([value, value + 1.0])
+        return torch.stack([value, value + self.spread])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -768,18 +769,6 @@ def test_diagnose_reports_a_flat_softplus_and_a_saturated_actor(tmp_path, data_f
     assert "mc_cost_data" in capsys.readouterr().out
 
 
-class _KappaPlusActionSum(torch.nn.Module):
-    """A stand-in cost critic of 2 equal members: Q_c = kappa feature + sum of the action."""
-
-    def __init__(self, obs_dim):
-        super().__init__()
-        self.obs_dim = obs_dim
-
-    def forward(self, xa):
-        value = xa[:, self.obs_dim] + xa[:, self.obs_dim + 1:].sum(1)
-        return torch.stack([value, value])
-
-
 def test_start_state_cost_values_by_hand(tmp_path, data_file, capsys):
     from ccac.diagnostics import start_state_cost_values
 
@@ -787,7 +776,7 @@ def test_start_state_cost_values_by_hand(tmp_path, data_file, capsys):
     train("ccac", data_file, out, steps=3, seed=0, device="cpu", progress=False,
           overrides=TINY_OVERRIDES + ["ood_source=offline"])
     algo, data = load_policy(out), dataset.load(data_file)
-    algo.cost_critic = _KappaPlusActionSum(algo.obs_dim)
+    algo.cost_critic = _OffsetCostCritic(algo.obs_dim, offset=0.0, spread=0.0)
     report = start_state_cost_values(algo, data, [2.0, 7.5], seed=3)
     assert sorted(report) == ["q_cost_start_pi@2", "q_cost_start_pi@7.5",
                               "q_cost_start_random@2", "q_cost_start_random@7.5"]

@@ -483,7 +483,7 @@ class CCAC(Algorithm):
             baseline = None
             if self.config.epsilon == "data":
                 x = torch.cat([batch.obs, feature[:, None]], dim=1)
-                baseline = self._aggregate_cost(self.cost_critic(torch.cat([x, batch.act], 1)))
+                baseline = self._cost_at_data_action(batch, x)
             parts.append(policy_ood_pairs(self.generator, self.actor, batch, feature, baseline))
         return concat_pairs(parts) if parts else None
 
@@ -609,6 +609,12 @@ class CCAC(Algorithm):
         kappa."""
         if self.config.actor_bound == "kappa":
             return batch.kappa
+        return self._cost_at_data_action(batch, x)
+
+    @torch.no_grad()
+    def _cost_at_data_action(self, batch: Batch, x: torch.Tensor) -> torch.Tensor:
+        """Q_c(s, a, kappa) at the batch's own action, aggregated like the actor's: the
+        reference value of both ``actor_bound=data`` and ``epsilon=data``."""
         return self._aggregate_cost(self.cost_critic(torch.cat([x, batch.act], dim=1)))
 
     def ood_threshold(self, kappa: torch.Tensor, baseline: torch.Tensor | None = None
