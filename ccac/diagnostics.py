@@ -64,9 +64,9 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
             return 0.0
         return float((critic.net(xa).squeeze(-1) < FLAT_SOFTPLUS).float().mean())
 
-    q_cost = _q_cost(algo, x, act)
+    q_cost = _q_cost(algo, x, act, kappa)
     q_reward = algo.reward_critic(xa).min(0).values
-    q_cost_pi = _q_cost(algo, x, pi)
+    q_cost_pi = _q_cost(algo, x, pi, kappa)
     return {
         "q_cost_data": float(q_cost.mean()), "mc_cost_data": float(mc_cost.mean()),
         "q_reward_data": float(q_reward.mean()), "mc_reward_data": float(mc_reward.mean()),
@@ -78,10 +78,10 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
     }
 
 
-def _q_cost(algo, x: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-    """Q_c at inputs ``x`` = [s, kappa feature] and ``act``, aggregated over the ensemble as the
-    actor and the Bellman targets see it."""
-    return algo._aggregate_cost(algo.cost_critic(torch.cat([x, act], dim=1)))
+def _q_cost(algo, x: torch.Tensor, act: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
+    """Q_c at inputs ``x`` = [s, kappa feature] and ``act`` of raw budgets ``kappa``, aggregated
+    over the ensemble as the actor and the Bellman targets see it."""
+    return algo._aggregate_cost(algo.cost_values(torch.cat([x, act], dim=1), kappa))
 
 
 @torch.no_grad()
@@ -100,11 +100,11 @@ def start_state_cost_values(algo, data: Dataset, budgets, seed: int = 0) -> dict
                             device=obs.device) * 2 - 1
     report = {}
     for budget in budgets:
-        kappa = algo.kappa_scale(torch.full((len(starts), 1), float(budget), device=obs.device))
-        x = torch.cat([obs, kappa], dim=1)
+        kappa = torch.full((len(starts),), float(budget), device=obs.device)
+        x = torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)
         for name, act in (("pi", algo.actor.sample(x, deterministic=True)),
                           ("random", random_act)):
-            report[f"q_cost_start_{name}@{budget:g}"] = float(_q_cost(algo, x, act).mean())
+            report[f"q_cost_start_{name}@{budget:g}"] = float(_q_cost(algo, x, act, kappa).mean())
     return report
 
 
@@ -128,15 +128,16 @@ def cost_values_by_budget(algo, generator, data: Dataset, budgets, samples: int 
         budget = float(budget)
         within = np.flatnonzero(data.kappa <= budget)
         index = rng.choice(within, size=min(samples, len(within)), replace=False)
-        kappa_in = algo.kappa_scale(torch.full((len(index),), budget, device=algo.device))
+        kappa_ind = torch.full((len(index),), budget, device=algo.device)
         obs, act = (algo.as_tensor(a[index]) for a in (data.observations, data.actions))
-        q_ind = algo.cost_critic(torch.cat([obs, kappa_in[:, None], act], dim=1)).min(0).values
+        q_ind = algo.cost_values(torch.cat([obs, algo.kappa_scale(kappa_ind)[:, None], act], 1),
+                                 kappa_ind).min(0).values
         kappa = torch.full((samples,), budget, device=algo.device)
         s, a = generator.sample(kappa, torch_rng)
         flagged = generator.is_ood(s, a, kappa)
-        feature = algo.kappa_scale(kappa)[flagged]
-        q_ood = algo.cost_critic(torch.cat([s[flagged], feature[:, None], a[flagged]],
-                                           dim=1)).min(0).values
+        kappa = kappa[flagged]
+        q_ood = algo.cost_values(torch.cat([s[flagged], algo.kappa_scale(kappa)[:, None],
+                                            a[flagged]], 1), kappa).min(0).values
         rows.append({"budget": budget, "ind_q_cost": _mean(q_ind), "n_ind": len(index),
                      "ood_q_cost": _mean(q_ood), "n_ood": int(flagged.sum()),
                      "ood_share": float(flagged.float().mean())})

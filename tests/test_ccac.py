@@ -18,7 +18,7 @@ from ccac.algos import ccac as C
 from ccac.algos.base import get_algorithm, load_policy
 from ccac.algos.ccac import CCAC, CCACConfig
 from ccac.data import dataset
-from ccac.data.sampling import Batch, random_batch
+from ccac.data.sampling import Batch, TransitionSampler, random_batch
 from ccac.diagnostics import cost_values_by_budget
 from ccac.generator import Generator, GeneratorConfig, load_generator, save_generator
 from ccac.nets import (
@@ -495,7 +495,9 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)] + \
     [("actor_bound", v) for v in C.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")] + \
     [("epsilon", "data"), ("epsilon=data policy_ood", True)] + \
-    [("cost_bootstrap", v) for v in C.COST_BOOTSTRAPS]
+    [("cost_bootstrap", v) for v in C.COST_BOOTSTRAPS] + \
+    [("cost_critic_form", v) for v in C.COST_CRITIC_FORMS] + \
+    [("cost_critic_form=residual actor_bound", "data")]
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)
@@ -877,6 +879,60 @@ def test_data_bootstrap_takes_the_cost_target_at_the_data_next_action_by_hand():
     # the actor's next action does not enter y_c: another actor, the same target
     torch.nn.init.constant_(algo.actor.mean.bias, 0.9)
     assert torch.equal(algo.targets(batch)[1], cost_target)
+
+
+def _zero_output(critic):
+    with torch.no_grad():
+        critic.net.layers[-1].weight.zero_()
+        critic.net.layers[-1].bias.zero_()
+
+
+def test_residual_cost_critic_fits_the_data_with_a_zero_network_by_hand(make_dataset):
+    """cost_critic_form=residual: Q_c = kappa + net. A pair's kappa label is its cost-to-go, so
+    with the data bootstrap, undiscounted, y_c = c + kappa' = kappa where the episode goes on
+    and y_c = c = kappa at its last step: the zero network meets every target exactly. The
+    direct form's zero network reads softplus(0) = log 2 whatever the budget."""
+    data = make_dataset([[1.0, 0.0, 1.0, 1.0, 0.0], [0.0, 0.5, 0.0, 2.0]])
+    batch = TransitionSampler(data, seed=0).sample(64)
+    assert batch.done.any() and (batch.done == 0).any() and batch.kappa.unique().numel() > 3
+    algo = make_algo(cost_critic_form="residual", cost_bootstrap="data", cost_gamma=1.0,
+                     cost_aggregate="max")
+    algo.prepare_data(data)
+    for critic in (algo.cost_critic, algo.cost_critic_target):
+        _zero_output(critic)
+    x = torch.cat([batch.obs, algo.kappa_scale(batch.kappa)[:, None]], 1)
+    xa = torch.cat([x, batch.act], 1)
+    with torch.no_grad():
+        q_cost = algo.cost_values(xa, batch.kappa)
+        cost_target = algo.targets(batch)[1]
+    assert torch.equal(q_cost, batch.kappa.expand(algo.config.cost_critics, -1))
+    torch.testing.assert_close(cost_target, batch.kappa)
+    assert float(C.cost_critic_loss(q_cost, cost_target, None, None, 0.0)) < 1e-10
+    # so actor_bound=data's reference, Q_c at the batch's own action, is kappa itself
+    torch.testing.assert_close(algo._cost_at_data_action(batch, x), batch.kappa)
+    direct = make_algo(cost_bootstrap="data", cost_gamma=1.0)
+    _zero_output(direct.cost_critic)
+    with torch.no_grad():
+        torch.testing.assert_close(direct.cost_values(xa, batch.kappa),
+                                   torch.full_like(q_cost, math.log(2.0)))
+
+
+def test_residual_cost_critic_adds_the_raw_budget_everywhere_it_is_read():
+    """The OOD pairs, the actor's Q_c and the target all read kappa + net at their own raw
+    budgets (not at the network's rescaled kappa feature)."""
+    algo = make_algo(cost_critic_form="residual", kappa_input="log", policy_ood=True)
+    algo.kappa_scale.set_from_max(50.0)
+    batch = make_batch(kappa=torch.linspace(0.0, 40.0, 32))
+    x = torch.cat([batch.obs, algo.kappa_scale(batch.kappa)[:, None]], 1)
+    xa = torch.cat([x, batch.act], 1)
+    with torch.no_grad():
+        raw = algo.cost_critic(xa)
+        torch.testing.assert_close(algo.cost_values(xa, batch.kappa), raw + batch.kappa)
+        target = algo.cost_values(xa, batch.kappa, algo.cost_critic_target)
+        torch.testing.assert_close(target, algo.cost_critic_target(xa) + batch.kappa)
+    assert not algo.cost_critic.positive and algo.reward_critic.positive
+    metrics = algo.update(batch)
+    assert all(np.isfinite(float(v)) for v in metrics.values())
 
 
 def test_log_kappa_input_spreads_small_budgets_by_hand(make_dataset):

@@ -71,6 +71,7 @@ CRITIC_OUTPUTS = ("softplus", "linear")
 MULTIPLIER_LOSSES = ("lambda", "log")
 ACTOR_BOUNDS = ("kappa", "data")
 COST_BOOTSTRAPS = ("policy", "data")
+COST_CRITIC_FORMS = ("direct", "residual")
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,7 @@ class CCACConfig(AlgoConfig):
     bc_weight: float = 0.0  # > 0: TD3+BC form, bc_weight * Eq. 8 / mean|Eq. 8| + ||a~ - a||^2
     actor_bound: str = "kappa"  # actor keeps Q_c(s, a~) <= kappa (Eq. 8) | <= Q_c(s, a_data)
     cost_bootstrap: str = "policy"  # y_c's next action: a' ~ pi (Eq. 6) | the data's next action
+    cost_critic_form: str = "direct"  # Q_c = the network (reference) | kappa + the network
 
     def __post_init__(self):
         super().__post_init__()
@@ -117,7 +119,8 @@ class CCACConfig(AlgoConfig):
                               ("critic_output", CRITIC_OUTPUTS),
                               ("multiplier_loss", MULTIPLIER_LOSSES),
                               ("actor_bound", ACTOR_BOUNDS),
-                              ("cost_bootstrap", COST_BOOTSTRAPS)):
+                              ("cost_bootstrap", COST_BOOTSTRAPS),
+                              ("cost_critic_form", COST_CRITIC_FORMS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -367,7 +370,9 @@ class CCAC(Algorithm):
         critic_in = obs_dim + 1 + act_dim  # [s, kappa, a]
         self.actor = SquashedGaussianActor(obs_dim + 1, act_dim, hidden).to(self.device)
         self.reward_critic = self._make_critic(critic_in, c.reward_critics, hidden)
-        self.cost_critic = self._make_critic(critic_in, c.cost_critics, hidden)
+        # The residual form's network is the excess over kappa, of either sign: no softplus.
+        self.cost_critic = self._make_critic(critic_in, c.cost_critics, hidden,
+                                             positive=c.cost_critic_form == "direct")
         self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
         self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
         multiplier_hidden = (c.multiplier_hidden_dim,) * c.multiplier_hidden_layers
@@ -412,8 +417,9 @@ class CCAC(Algorithm):
         self.gather_ood = self.device.type == "cpu"
         self.dedupe_kappa = self.device.type == "cpu"
 
-    def _make_critic(self, in_dim: int, members: int, hidden: tuple[int, ...]) -> nn.Module:
-        positive = self.config.critic_output == "softplus"
+    def _make_critic(self, in_dim: int, members: int, hidden: tuple[int, ...],
+                     positive: bool = True) -> nn.Module:
+        positive = positive and self.config.critic_output == "softplus"
         return EnsembleCritic(in_dim, members, hidden, positive=positive).to(self.device)
 
     # -- the generator ---------------------------------------------------------------------------
@@ -502,7 +508,8 @@ class CCAC(Algorithm):
         next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
         cost_xa = (torch.cat([next_x, batch.next_act], dim=1) if c.cost_bootstrap == "data"
                    else next_xa)
-        next_cost = self._aggregate_cost(self.cost_critic_target(cost_xa))
+        next_cost = self._aggregate_cost(
+            self.cost_values(cost_xa, batch.next_kappa, self.cost_critic_target))
         if self.value is None:
             next_reward = self.reward_critic_target(next_xa).min(0).values
         else:
@@ -532,10 +539,11 @@ class CCAC(Algorithm):
 
         n = len(batch)
         if pairs is None:
-            q_cost = self.cost_critic(xa)
+            q_cost = self.cost_values(xa, batch.kappa)
             losses["loss_cost_critic"] = cost_critic_loss(q_cost, cost_target, None, None, 0.0)
         else:
-            q_all = self.cost_critic(torch.cat([xa, pairs.inputs]))
+            q_all = self.cost_values(torch.cat([xa, pairs.inputs]),
+                                     torch.cat([batch.kappa, pairs.kappa]))
             q_cost, q_ood = q_all[:, :n], q_all[:, n:].min(0).values
             epsilon = self.ood_threshold(pairs.kappa, pairs.baseline)
             if c.multiplier_loss == "log":
@@ -569,7 +577,8 @@ class CCAC(Algorithm):
         c = self.config
         xa_pi = torch.cat([x, self.actor.sample(x)], dim=1)
         q_reward_pi = self.reward_critic(xa_pi, detach_params=True).min(0).values
-        q_cost_pi = self._aggregate_cost(self.cost_critic(xa_pi, detach_params=True))
+        q_cost_pi = self._aggregate_cost(self.cost_values(xa_pi, batch.kappa,
+                                                          detach_params=True))
         bound = self.actor_cost_bound(batch, x)
         if c.multiplier_loss == "log":
             log_lambda = self._multiplier(self.lambda_a, batch.kappa, log=True)
@@ -615,7 +624,23 @@ class CCAC(Algorithm):
     def _cost_at_data_action(self, batch: Batch, x: torch.Tensor) -> torch.Tensor:
         """Q_c(s, a, kappa) at the batch's own action, aggregated like the actor's: the
         reference value of both ``actor_bound=data`` and ``epsilon=data``."""
-        return self._aggregate_cost(self.cost_critic(torch.cat([x, batch.act], dim=1)))
+        return self._aggregate_cost(self.cost_values(torch.cat([x, batch.act], dim=1),
+                                                     batch.kappa))
+
+    def cost_values(self, xa: torch.Tensor, kappa: torch.Tensor, critic: nn.Module | None = None,
+                    detach_params: bool = False) -> torch.Tensor:
+        """Q_c per member (E, B) at critic inputs ``xa`` = [s, kappa feature, a] whose raw
+        budgets are ``kappa`` (B,); ``critic`` defaults to the online cost critic.
+
+        ``cost_critic_form=residual`` reads the network as the excess of the cost-to-go over
+        the budget: Q_c = kappa + net. A dataset pair's kappa label is its own cost-to-go, so
+        on the data the Bellman targets are met by net = 0 exactly (undiscounted, bootstrapped
+        at the data's next action: c + kappa' = kappa), and the network's capacity goes to
+        where the OOD push lifts Q_c above the budget. The direct form must learn the identity
+        in kappa from scratch at every state, and a few thousand steps leave it well off at
+        rarely seen (state, budget) pairs such as a start state with a small budget."""
+        q = (self.cost_critic if critic is None else critic)(xa, detach_params=detach_params)
+        return q + kappa if self.config.cost_critic_form == "residual" else q
 
     def ood_threshold(self, kappa: torch.Tensor, baseline: torch.Tensor | None = None
                       ) -> torch.Tensor | float:
