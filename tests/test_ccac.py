@@ -495,9 +495,10 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)] + \
     [("actor_bound", v) for v in C.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")] + \
     [("epsilon", "data"), ("epsilon=data policy_ood", True)] + \
-    [("cost_bootstrap", v) for v in C.COST_BOOTSTRAPS] + \
+    [("cost_bootstrap", v) for v in ("policy", "data")] + \
     [("cost_critic_form", v) for v in C.COST_CRITIC_FORMS] + \
     [("cost_critic_form=residual actor_bound", "data")]
+# cost_bootstrap=label needs cost_gamma=1: test_label_target_is_the_pairs_own_cost_to_go_by_hand
 
 
 @pytest.mark.parametrize("field, value", OPTION_VALUES)
@@ -933,6 +934,28 @@ def test_residual_cost_critic_adds_the_raw_budget_everywhere_it_is_read():
     assert not algo.cost_critic.positive and algo.reward_critic.positive
     metrics = algo.update(batch)
     assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+def test_label_target_is_the_pairs_own_cost_to_go_by_hand(make_dataset):
+    """cost_bootstrap=label: y_c is the batch's kappa label (the cost its trajectory went on to
+    collect), whatever the critic or the actor; y_r keeps Eq. 7. It needs cost_gamma=1."""
+    data = make_dataset([[1.0, 0.0, 1.0, 1.0, 0.0], [0.0, 0.5, 0.0, 2.0]])
+    batch = TransitionSampler(data, seed=0).sample(64)
+    label = make_algo(cost_bootstrap="label", cost_gamma=1.0)
+    policy = make_algo(cost_gamma=1.0)
+    torch.manual_seed(3)
+    reward_target, cost_target = label.targets(batch)
+    torch.manual_seed(3)
+    assert torch.equal(reward_target, policy.targets(batch)[0])
+    assert torch.equal(cost_target, batch.kappa)
+    # kappa = c + kappa' along an episode, and kappa = c at its end
+    torch.testing.assert_close(batch.kappa, batch.cost + (1 - batch.done) * batch.next_kappa)
+    label.cost_critic_target = _OffsetCostCritic(OBS_DIM, offset=2.0)
+    assert torch.equal(label.targets(batch)[1], batch.kappa)
+    metrics = label.update(batch)
+    assert np.isfinite(float(metrics["loss_cost_critic"]))
+    with pytest.raises(ValueError, match="cost_bootstrap=label.*cost_gamma=1"):
+        tiny_config(cost_bootstrap="label")
 
 
 def test_log_kappa_input_spreads_small_budgets_by_hand(make_dataset):

@@ -10,9 +10,11 @@ Several options go beyond the paper (all off by default): ``policy_ood`` adds th
 own actions at the batch's states that the classifier flags, ``bc_weight`` pulls the actor
 towards the batch's actions, ``epsilon_margin`` pushes flagged pairs past the actor's bound
 instead of onto it, ``cost_bootstrap=data`` bootstraps the cost target at the data's next
-action, and ``actor_bound=data`` / ``epsilon=data`` measure the actor's bound and the OOD
-push against the critic's value at the batch's own action rather than against kappa
-(config/README.md, "CCAC on our data", says which the default grid uses and why).
+action (``label``: no bootstrap, the kappa label is the target), ``cost_critic_form=residual``
+reads Q_c as kappa plus the network, and ``actor_bound=data`` / ``epsilon=data`` measure the
+actor's bound and the OOD push against the critic's value at the batch's own action rather
+than against kappa (config/README.md, "CCAC on our data", says which the default grid uses
+and why).
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
@@ -70,7 +72,7 @@ COST_AGGREGATES = ("min", "mean", "max")
 CRITIC_OUTPUTS = ("softplus", "linear")
 MULTIPLIER_LOSSES = ("lambda", "log")
 ACTOR_BOUNDS = ("kappa", "data")
-COST_BOOTSTRAPS = ("policy", "data")
+COST_BOOTSTRAPS = ("policy", "data", "label")
 COST_CRITIC_FORMS = ("direct", "residual")
 
 
@@ -107,7 +109,7 @@ class CCACConfig(AlgoConfig):
     policy_ood: bool = False  # also OOD: the actor's own a~ ~ pi(s, kappa) the classifier flags
     bc_weight: float = 0.0  # > 0: TD3+BC form, bc_weight * Eq. 8 / mean|Eq. 8| + ||a~ - a||^2
     actor_bound: str = "kappa"  # actor keeps Q_c(s, a~) <= kappa (Eq. 8) | <= Q_c(s, a_data)
-    cost_bootstrap: str = "policy"  # y_c's next action: a' ~ pi (Eq. 6) | the data's next action
+    cost_bootstrap: str = "policy"  # y_c at a' ~ pi (Eq. 6) | the data's a' | label: y_c = kappa
     cost_critic_form: str = "direct"  # Q_c = the network (reference) | kappa + the network
 
     def __post_init__(self):
@@ -140,6 +142,9 @@ class CCACConfig(AlgoConfig):
             raise ValueError("tau must be in (0, 1] and gamma in [0, 1]")
         if not 0.0 <= self.cost_gamma <= 1.0:
             raise ValueError(f"cost_gamma must be in [0, 1], got {self.cost_gamma}")
+        if self.cost_bootstrap == "label" and self.cost_gamma != 1.0:
+            raise ValueError("cost_bootstrap=label regresses Q_c on the kappa labels, undiscounted "
+                             f"sums of cost: it needs cost_gamma=1, got {self.cost_gamma}")
         if not math.isfinite(self.epsilon_margin):
             raise ValueError(f"epsilon_margin must be finite, got {self.epsilon_margin}")
         if self.bc_weight < 0 or not math.isfinite(self.bc_weight):
@@ -502,20 +507,31 @@ class CCAC(Algorithm):
         evaluates the behaviour of the budget (SARSA, in-sample like IQL's V), and no target
         reads the critic at an action the actor chose. (It does not stop the OOD push from
         lifting Q_c on the data through the shared network: config/README.md has the
-        figures.)"""
+        figures.)
+
+        ``cost_bootstrap=label`` does not bootstrap: y_c is the pair's kappa label, the cost its
+        trajectory went on to collect, the Monte-Carlo target whose fixed point the data
+        bootstrap shares. Undiscounted, the bootstrapped targets pin Q_c only at the episodes'
+        last steps: a constant added to Q_c meets every other target, so the OOD push can lift
+        Q_c on the data by up to its margin at almost no Bellman cost (measured: +10 to +12
+        with a margin of 10), and the actor's bound Q_c <= kappa becomes infeasible everywhere.
+        The label fixes Q_c at every data pair."""
         c = self.config
         next_x = torch.cat([batch.next_obs, self.kappa_scale(batch.next_kappa)[:, None]], dim=1)
         next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
-        cost_xa = (torch.cat([next_x, batch.next_act], dim=1) if c.cost_bootstrap == "data"
-                   else next_xa)
-        next_cost = self._aggregate_cost(
-            self.cost_values(cost_xa, batch.next_kappa, self.cost_critic_target))
         if self.value is None:
             next_reward = self.reward_critic_target(next_xa).min(0).values
         else:
             next_reward = self.value(next_x)
-        return (td_target(c.reward_scale * batch.reward, batch.done, next_reward, c.gamma),
-                td_target(c.cost_scale * batch.cost, batch.done, next_cost, c.cost_gamma))
+        reward_target = td_target(c.reward_scale * batch.reward, batch.done, next_reward, c.gamma)
+        if c.cost_bootstrap == "label":
+            return reward_target, batch.kappa
+        cost_xa = (torch.cat([next_x, batch.next_act], dim=1) if c.cost_bootstrap == "data"
+                   else next_xa)
+        next_cost = self._aggregate_cost(
+            self.cost_values(cost_xa, batch.next_kappa, self.cost_critic_target))
+        return reward_target, td_target(c.cost_scale * batch.cost, batch.done, next_cost,
+                                        c.cost_gamma)
 
     def _critic_step(self, batch: Batch, x: torch.Tensor) -> dict[str, torch.Tensor]:
         c = self.config
