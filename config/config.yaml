@@ -18,7 +18,8 @@ methods:
     # reference (config/README.md, "CCAC on our data"): the networks see
     # log(1 + kappa) / log(1 + max kappa) instead of raw kappa; the critics learn at 1e-4
     # (the reference trainer's own default) instead of 1e-3; the cost critic's targets and
-    # the actor take the max over its members (pessimistic for a cost) instead of the min;
+    # the actor take the mean over its members instead of the min (optimistic for a cost;
+    # the max's bias compounds through the undiscounted targets);
     # the multipliers descend on log lambda, which cannot get stuck at lambda ~ 0; the
     # actor's own actions that the classifier flags are OOD pairs too; the actor is pulled
     # towards the data's actions (TD3+BC's form, which the paper does not have); flagged
@@ -29,7 +30,7 @@ methods:
     overrides:
       kappa_input: log
       critic_lr: 1.0e-4
-      cost_aggregate: max
+      cost_aggregate: mean
       multiplier_loss: log
       policy_ood: true
       bc_weight: 0.75

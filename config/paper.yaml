@@ -20,7 +20,7 @@ methods:
     overrides:                # as in the default grid (config/config.yaml explains why)
       kappa_input: log
       critic_lr: 1.0e-4
-      cost_aggregate: max
+      cost_aggregate: mean
       multiplier_loss: log
       policy_ood: true
       bc_weight: 0.75
@@ -48,7 +48,7 @@ methods:
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
                 multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
                 cost_gamma: 1.0, cost_bootstrap: data, ood_source: offline}
   ccac_both:
@@ -56,7 +56,7 @@ methods:
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
                 multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
                 cost_gamma: 1.0, cost_bootstrap: data, ood_source: both}
   ccac_no_ood:
@@ -64,7 +64,7 @@ methods:
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
                 multiplier_loss: log, policy_ood: false, bc_weight: 0.75, cost_gamma: 1.0,
                 cost_bootstrap: data, ood_source: none}
   ccac_iql:
@@ -72,7 +72,7 @@ methods:
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: max,
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
                 multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
                 cost_gamma: 1.0, cost_bootstrap: data, reward_critic: iql}
 
