@@ -192,9 +192,11 @@ class LoopEnsembleCritic(nn.Module):
     timed against; same interface, ``(B, in) -> (E, B)``.
     """
 
-    def __init__(self, in_dim: int, members: int = 4, hidden: tuple[int, ...] = (256, 256)):
+    def __init__(self, in_dim: int, members: int = 4, hidden: tuple[int, ...] = (256, 256),
+                 positive: bool = True):
         super().__init__()
         self.members = members
+        self.positive = positive
         self.nets = nn.ModuleList(mlp(in_dim, 1, hidden) for _ in range(members))
 
     @classmethod
@@ -202,6 +204,7 @@ class LoopEnsembleCritic(nn.Module):
         loop = cls.__new__(cls)
         nn.Module.__init__(loop)
         loop.members = critic.members
+        loop.positive = critic.positive
         loop.nets = nn.ModuleList(critic.net.member(i) for i in range(critic.members))
         return loop
 
@@ -218,7 +221,8 @@ class LoopEnsembleCritic(nn.Module):
                 else:
                     h = module(h)
             outputs.append(h.squeeze(-1))
-        return nn.functional.softplus(torch.stack(outputs))
+        q = torch.stack(outputs)
+        return nn.functional.softplus(q) if self.positive else q
 
 
 LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX = -20.0, 5.0

@@ -93,6 +93,36 @@ def test_ensemble_forward_equals_each_member_alone():
     torch.testing.assert_close(LoopEnsembleCritic.from_ensemble(critic)(x), q)
 
 
+def test_loop_critic_matches_the_ensemble_with_a_linear_output_too():
+    torch.manual_seed(0)
+    critic = EnsembleCritic(10, members=3, hidden=(16,), positive=False)
+    x = torch.randn(20, 10)
+    loop = LoopEnsembleCritic.from_ensemble(critic)
+    assert not loop.positive
+    torch.testing.assert_close(loop(x), critic(x))
+    assert (critic(x) < 0).any()  # no softplus on either
+
+
+def test_benchmark_variants_train_with_every_cost_critic_form():
+    """benchmarks/update_speed.py's member-by-member CCAC builds and updates with each cost
+    critic form (its critic factory must keep up with CCAC's; the loop critic's values are
+    checked against the ensemble's above)."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "update_speed.py"
+    spec = importlib.util.spec_from_file_location("update_speed", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    for form in C.COST_CRITIC_FORMS:
+        config = tiny_config(cost_critic_form=form, ood_source="offline")
+        for cls in (bench.NaiveCCAC, bench.PlainCCAC):
+            algo = bench.build(cls, config, torch.device("cpu"), None)
+            assert isinstance(algo.cost_critic, LoopEnsembleCritic)
+            assert algo.cost_critic.positive == (form == "direct")
+            metrics = algo.update(make_batch(seed=2))
+            assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
+
+
 def test_detached_parameters_pass_gradients_to_the_input_only():
     torch.manual_seed(0)
     for critic in (EnsembleCritic(10, 3, (16,)), LoopEnsembleCritic(10, 3, (16,))):
