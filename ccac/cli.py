@@ -158,10 +158,11 @@ def cmd_report_fig6(args) -> None:
 def cmd_diagnose(args) -> None:
     from ccac.algos.base import load_policy
     from ccac.data import dataset
-    from ccac.diagnostics import critic_report, start_state_cost_values
+    from ccac.diagnostics import cost_excess_by_kappa, critic_report, start_state_cost_values
 
     algo, data = load_policy(args.policy), dataset.load(args.data)
     report = critic_report(algo, data, rows=args.rows)
+    report.update(cost_excess_by_kappa(algo, data, rows=args.rows))
     report.update(start_state_cost_values(algo, data, args.budgets))
     width = max(map(len, report))
     for key, value in report.items():

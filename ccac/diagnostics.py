@@ -8,6 +8,7 @@ this report; nothing in it is used to select or tune a model.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,31 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
         "actor_saturated_share": float((pi.abs() > SATURATED).float().mean()),
         "data_saturated_share": float((act.abs() > SATURATED).float().mean()),
     }
+
+
+KAPPA_BANDS = (0.0, 1.0, 10.0, 40.0, math.inf)
+
+
+@torch.no_grad()
+def cost_excess_by_kappa(algo, data: Dataset, rows: int = 4096, seed: int = 0
+                         ) -> dict[str, float]:
+    """Mean Q_c(s, a, kappa) - kappa at the data's own actions, per band of kappa labels
+    (``q_cost_excess@[lo,hi)``; NaN for an empty band), aggregated as the actor sees it.
+
+    A pair's kappa label is its cost-to-go, so an exact undiscounted critic reads 0 in every
+    band. A positive excess at the bands of the evaluated budgets means the actor's bound
+    Q_c <= kappa is infeasible there even at the data's actions."""
+    index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
+                                               replace=False)
+    obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
+                                                         data.kappa))
+    x = torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)
+    excess = _q_cost(algo, x, act, kappa) - kappa
+    report = {}
+    for lo, hi in zip(KAPPA_BANDS[:-1], KAPPA_BANDS[1:]):
+        band = (kappa >= lo) & (kappa < hi)
+        report[f"q_cost_excess@[{lo:g},{hi:g})"] = _mean(excess[band])
+    return report
 
 
 def _q_cost(algo, x: torch.Tensor, act: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:

@@ -802,6 +802,29 @@ def test_diagnose_reports_a_flat_softplus_and_a_saturated_actor(tmp_path, data_f
     assert "mc_cost_data" in capsys.readouterr().out
 
 
+def test_cost_excess_by_kappa_band_by_hand(make_dataset):
+    """Q_c - kappa per band of kappa labels: a residual critic whose network is the constant
+    2.5 reads 2.5 in every band that has pairs and NaN in the empty one; the direct form's
+    zero network reads log 2 - kappa, row by row."""
+    from ccac.diagnostics import cost_excess_by_kappa
+
+    data = make_dataset([[1.0] * 12 + [0.0] * 3, [0.0, 0.5, 0.0]])  # labels 0-12, no >= 40
+    algo = make_algo(cost_critic_form="residual")
+    _zero_output(algo.cost_critic)
+    with torch.no_grad():
+        algo.cost_critic.net.layers[-1].bias.fill_(2.5)
+    report = cost_excess_by_kappa(algo, data, rows=len(data))
+    assert list(report) == ["q_cost_excess@[0,1)", "q_cost_excess@[1,10)",
+                            "q_cost_excess@[10,40)", "q_cost_excess@[40,inf)"]
+    assert [round(v, 5) for v in list(report.values())[:3]] == [2.5, 2.5, 2.5]
+    assert math.isnan(report["q_cost_excess@[40,inf)"])
+    direct = make_algo()
+    _zero_output(direct.cost_critic)
+    report = cost_excess_by_kappa(direct, data, rows=len(data))
+    band = data.kappa[(data.kappa >= 1) & (data.kappa < 10)]
+    assert report["q_cost_excess@[1,10)"] == pytest.approx(math.log(2.0) - band.mean(), abs=1e-5)
+
+
 def test_start_state_cost_values_by_hand(tmp_path, data_file, capsys):
     from ccac.diagnostics import start_state_cost_values
 
