@@ -56,9 +56,7 @@ class FixedShareGenerator(Generator):
 class NaiveCCAC(CCAC):
     """CCAC with member-by-member critics; everything else identical."""
 
-    def _make_critic(self, in_dim, members, hidden, positive=True):
-        positive = positive and self.config.critic_output == "softplus"
-        return LoopEnsembleCritic(in_dim, members, hidden, positive=positive).to(self.device)
+    critic_class = LoopEnsembleCritic
 
 
 class PlainCCAC(NaiveCCAC):

@@ -50,13 +50,9 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
         if not hasattr(algo, name):
             raise ValueError(f"diagnose needs a CCAC policy (no {name!r} on {type(algo).__name__})")
     c = algo.config
-    index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
-                                               replace=False)
+    index, act, kappa, x = _data_rows(algo, data, rows, seed)
     mc_cost = discounted_to_go(data.costs, data.episode, c.cost_gamma)[index]
     mc_reward = discounted_to_go(data.rewards * c.reward_scale, data.episode, c.gamma)[index]
-    obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
-                                                         data.kappa))
-    x = torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)
     xa = torch.cat([x, act], dim=1)
     pi = algo.actor.sample(x, deterministic=True)
 
@@ -91,17 +87,23 @@ def cost_excess_by_kappa(algo, data: Dataset, rows: int = 4096, seed: int = 0
     A pair's kappa label is its cost-to-go, so an exact undiscounted critic reads 0 in every
     band. A positive excess at the bands of the evaluated budgets means the actor's bound
     Q_c <= kappa is infeasible there even at the data's actions."""
-    index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
-                                               replace=False)
-    obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
-                                                         data.kappa))
-    x = torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)
+    _, act, kappa, x = _data_rows(algo, data, rows, seed)
     excess = _q_cost(algo, x, act, kappa) - kappa
     report = {}
     for lo, hi in zip(KAPPA_BANDS[:-1], KAPPA_BANDS[1:]):
         band = (kappa >= lo) & (kappa < hi)
         report[f"q_cost_excess@[{lo:g},{hi:g})"] = _mean(excess[band])
     return report
+
+
+def _data_rows(algo, data: Dataset, rows: int, seed: int):
+    """``rows`` random transitions: their indices, actions, kappa labels and the networks'
+    input x = [s, kappa feature]."""
+    index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
+                                               replace=False)
+    obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
+                                                         data.kappa))
+    return index, act, kappa, torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)
 
 
 def _q_cost(algo, x: torch.Tensor, act: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:

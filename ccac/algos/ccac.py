@@ -364,6 +364,7 @@ def _adam(params, lr: float) -> torch.optim.Optimizer:
 class CCAC(Algorithm):
     name = "ccac"
     Config = CCACConfig
+    critic_class = EnsembleCritic  # (in, members, hidden, positive) -> (B, in) -> (E, B)
     default_steps = 200_000
     budget_adaptive = True
 
@@ -425,7 +426,7 @@ class CCAC(Algorithm):
     def _make_critic(self, in_dim: int, members: int, hidden: tuple[int, ...],
                      positive: bool = True) -> nn.Module:
         positive = positive and self.config.critic_output == "softplus"
-        return EnsembleCritic(in_dim, members, hidden, positive=positive).to(self.device)
+        return self.critic_class(in_dim, members, hidden, positive=positive).to(self.device)
 
     # -- the generator ---------------------------------------------------------------------------
     def attach_generator(self, generator, data: Dataset | None = None) -> None:
