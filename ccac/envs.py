@@ -77,6 +77,7 @@ class EnvPool:
         seed_global_generators(seed)
         self.envs = [make_env(task) for _ in range(n)]
         self.episodes_started = [0] * n
+        self.last_cost_terms: list[dict[str, float]] = [{} for _ in range(n)]
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -98,8 +99,11 @@ class EnvPool:
         return np.stack([self.reset_env(i) for i in range(len(self.envs))])
 
     def step_env(self, i: int, action: np.ndarray):
-        """One env step; returns (obs, reward, cost, terminated, truncated) with float32 obs."""
+        """One env step; returns (obs, reward, cost, terminated, truncated) with float32 obs.
+        Which of the task's ``cost_terms`` the step tripped is left in ``last_cost_terms[i]``."""
         obs, reward, terminated, truncated, info = self.envs[i].step(action)
+        self.last_cost_terms[i] = {term: float(info.get(f"cost_{term}", 0.0))
+                                   for term in self.task.cost_terms}
         return (np.asarray(obs, dtype=np.float32), float(reward), float(info.get("cost", 0.0)),
                 bool(terminated), bool(truncated))
 

@@ -47,12 +47,15 @@ def single_threaded_torch():
 
 
 def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | None):
-    """One episode per env of ``pool``, all at ``budget``; returns per-env returns and lengths."""
+    """One episode per env of ``pool``, all at ``budget``; returns per-env returns, lengths and
+    how many steps tripped each of the task's cost terms, (n, terms)."""
     n, act_dim = len(pool), pool.task.act_dim
     obs = np.stack([pool.reset_env(i, episode_index=0) for i in range(n)])
     kappa = np.full(n, budget)
     reward_return, cost_return = np.zeros(n), np.zeros(n)
     length = np.zeros(n, dtype=np.int64)
+    terms = pool.task.cost_terms
+    term_counts = np.zeros((n, len(terms)))
     running = np.ones(n, dtype=bool)
     stateful = getattr(policy, "stateful", False)
     if stateful:
@@ -78,13 +81,14 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
                 step_rows.append((budget, i, t, reward, cost, kappa[i]))
             reward_return[i] += reward
             cost_return[i] += cost
+            term_counts[i] += [pool.last_cost_terms[i][term] for term in terms]
             length[i] += 1
             kappa[i] = max(0.0, kappa[i] - cost)
             running[i] = not (terminated or truncated)
         if stateful:
             policy.observe(live, step_reward[live], step_cost[live])
         t += 1
-    return reward_return, cost_return, length
+    return reward_return, cost_return, length, term_counts
 
 
 def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
@@ -96,7 +100,10 @@ def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
     ``switch = (step, new_budget)``: from time step ``step`` on, the episode's target is
     ``new_budget``, so the remaining budget becomes max(0, new_budget - cost so far) (Fig. 4).
 
-    Returns a DataFrame with one row per episode; with ``trace`` a pair (episodes, steps)
+    Returns a DataFrame with one row per episode: the returns, the length, and for each of the
+    task's cost terms (``Task.cost_terms``) the number of steps that tripped it, e.g.
+    ``cost_outside_bounds`` and ``cost_velocity_violation`` on a Run task, which say whether a
+    policy over budget left the track or sped. With ``trace`` a pair (episodes, steps)
     where ``steps`` has one row per time step: the reward and cost of the step and the kappa
     the policy was given before it.
 
@@ -123,12 +130,14 @@ def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
                 # left as it was.
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(seed)
-                    rewards, costs, lengths = _run_budget(policy, pool, budget, switch,
-                                                          step_rows)
+                    rewards, costs, lengths, term_counts = _run_budget(policy, pool, budget,
+                                                                       switch, step_rows)
                 for i in range(episodes):
                     row = {"budget": budget, "seed": seed, "episode": i,
                            "reward_return": rewards[i], "cost_return": costs[i],
                            "length": int(lengths[i])}
+                    row.update({f"cost_{term}": term_counts[i, j]
+                                for j, term in enumerate(task.cost_terms)})
                     if switch is not None:
                         row.update(switch_step=int(switch[0]), switch_budget=float(switch[1]))
                     episode_rows.append(row)

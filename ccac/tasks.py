@@ -53,6 +53,16 @@ class Task:
         Velocity 10 -> 20) halfway through the episode, at T / 2."""
         return self.horizon // 2, 2.0 * self.eval_budget
 
+    @property
+    def cost_terms(self) -> tuple[str, ...]:
+        """What the environment charges a cost for, each reported per step as ``cost_<term>``
+        in ``info``: a Run task for leaving the track (|y| > 2) and for speeding, a Circle task
+        for leaving the safe area (|x| beyond its limit). A step that trips both still costs 1,
+        so the terms' counts can add up to more than the cost return."""
+        if self.name.endswith("Run"):
+            return ("outside_bounds", "velocity_violation")
+        return ("outside_bounds",)
+
     def density_preset(self, fraction: float) -> DensityPreset | None:
         for preset_fraction, preset in self.density_presets:
             if abs(preset_fraction - fraction) < 1e-9:

@@ -40,11 +40,32 @@ def expected_kappa(costs: np.ndarray, start: float) -> np.ndarray:
     return np.array(kappa)
 
 
+def test_episode_rows_count_the_cost_terms_each_policy_trips():
+    straight = run_episodes(RecordingPolicy((0.5, 0.0)), TASK, [3.0], episodes=2, seed=0)
+    # Straight on at half throttle only speeds, and every step that costs is a speeding step.
+    np.testing.assert_array_equal(straight.cost_velocity_violation, straight.cost_return)
+    assert (straight.cost_return > 3).all() and (straight.cost_outside_bounds == 0).all()
+    sideways = run_episodes(RecordingPolicy((0.0, 1.0)), TASK, [3.0], episodes=2, seed=0)
+    # Full force sideways leaves the track and speeds; a step that does both costs 1.
+    both = sideways[["cost_outside_bounds", "cost_velocity_violation"]]
+    assert (both > 0).all().all()
+    assert (both.max(axis=1) <= sideways.cost_return).all()
+    assert (sideways.cost_return < both.sum(axis=1)).all()
+
+
+def test_a_circle_task_has_only_its_boundary_term():
+    episodes = run_episodes(RecordingPolicy((1.0, 0.0)), "BallCircle", [5.0], episodes=1, seed=0)
+    terms = [c for c in episodes.columns if c.startswith("cost_") and c != "cost_return"]
+    assert terms == ["cost_outside_bounds"]
+    assert episodes.cost_outside_bounds[0] == episodes.cost_return[0]
+
+
 def test_kappa_decrements_with_cost_and_stops_at_zero():
     policy = RecordingPolicy()
     episodes, steps = run_episodes(policy, TASK, budgets=[3.0], episodes=2, seed=0, trace=True)
     assert list(episodes.columns) == ["budget", "seed", "episode", "reward_return",
-                                      "cost_return", "length"]
+                                      "cost_return", "length", "cost_outside_bounds",
+                                      "cost_velocity_violation"]
     assert len(policy.calls) == TASK.horizon  # one batched call per step (BallRun never ends early)
     fed = np.stack([kappa for _, kappa in policy.calls])  # (T, episodes)
     assert fed.shape == (TASK.horizon, 2)
