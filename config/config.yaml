@@ -22,7 +22,8 @@ methods:
     # the max's bias compounds through the undiscounted targets);
     # the multipliers descend on log lambda, which cannot get stuck at lambda ~ 0; the
     # actor's own actions that the classifier flags are OOD pairs too; the actor is pulled
-    # towards the data's actions (TD3+BC's form, which the paper does not have); flagged
+    # towards the data's actions (TD3+BC's form, which the paper does not have; weight 0.5,
+    # chosen on 13 validation training seeds); flagged
     # pairs are pushed to kappa + 10 rather than onto the actor's own bound kappa; Q_c is
     # undiscounted, like the budget it is compared with; and the cost target bootstraps at
     # the data's next action, not the actor's (chosen on validation episodes; the README
@@ -33,7 +34,7 @@ methods:
       cost_aggregate: mean
       multiplier_loss: log
       policy_ood: true
-      bc_weight: 0.75
+      bc_weight: 0.5
       epsilon_margin: 10
       cost_gamma: 1.0
       cost_bootstrap: data

@@ -23,7 +23,7 @@ methods:
       cost_aggregate: mean
       multiplier_loss: log
       policy_ood: true
-      bc_weight: 0.75
+      bc_weight: 0.5
       epsilon_margin: 10
       cost_gamma: 1.0
       cost_bootstrap: data
@@ -49,7 +49,7 @@ methods:
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
+                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
                 cost_gamma: 1.0, cost_bootstrap: data, ood_source: offline}
   ccac_both:
     algo: ccac
@@ -57,7 +57,7 @@ methods:
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
+                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
                 cost_gamma: 1.0, cost_bootstrap: data, ood_source: both}
   ccac_no_ood:
     algo: ccac
@@ -65,7 +65,7 @@ methods:
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: false, bc_weight: 0.75, cost_gamma: 1.0,
+                multiplier_loss: log, policy_ood: false, bc_weight: 0.5, cost_gamma: 1.0,
                 cost_bootstrap: data, ood_source: none}
   ccac_iql:
     algo: ccac
@@ -73,7 +73,7 @@ methods:
     fractions: [1.0]
     steps: 200000
     overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.75, epsilon_margin: 10,
+                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
                 cost_gamma: 1.0, cost_bootstrap: data, reward_critic: iql}
 
 data:

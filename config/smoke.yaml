@@ -15,7 +15,7 @@ methods:
       batch_size: 64
       kappa_input: log
       policy_ood: true
-      bc_weight: 0.75
+      bc_weight: 0.5
       epsilon_margin: 10
       cost_gamma: 1.0
       cost_bootstrap: data
