@@ -77,7 +77,7 @@ class EnvPool:
         seed_global_generators(seed)
         self.envs = [make_env(task) for _ in range(n)]
         self.episodes_started = [0] * n
-        self.last_cost_terms: list[dict[str, float]] = [{} for _ in range(n)]
+        self.last_info: list[dict] = [{} for _ in range(n)]
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -100,10 +100,10 @@ class EnvPool:
 
     def step_env(self, i: int, action: np.ndarray):
         """One env step; returns (obs, reward, cost, terminated, truncated) with float32 obs.
-        Which of the task's ``cost_terms`` the step tripped is left in ``last_cost_terms[i]``."""
+        The step's ``info`` (which of the task's ``cost_terms`` it tripped) is left in
+        ``last_info[i]``, so only the callers that read it pay for it."""
         obs, reward, terminated, truncated, info = self.envs[i].step(action)
-        self.last_cost_terms[i] = {term: float(info.get(f"cost_{term}", 0.0))
-                                   for term in self.task.cost_terms}
+        self.last_info[i] = info
         return (np.asarray(obs, dtype=np.float32), float(reward), float(info.get("cost", 0.0)),
                 bool(terminated), bool(truncated))
 

@@ -54,8 +54,8 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
     kappa = np.full(n, budget)
     reward_return, cost_return = np.zeros(n), np.zeros(n)
     length = np.zeros(n, dtype=np.int64)
-    terms = pool.task.cost_terms
-    term_counts = np.zeros((n, len(terms)))
+    term_keys = [f"cost_{term}" for term in pool.task.cost_terms]  # the env's info keys
+    term_counts = np.zeros((n, len(term_keys)))
     running = np.ones(n, dtype=bool)
     stateful = getattr(policy, "stateful", False)
     if stateful:
@@ -81,7 +81,7 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
                 step_rows.append((budget, i, t, reward, cost, kappa[i]))
             reward_return[i] += reward
             cost_return[i] += cost
-            term_counts[i] += [pool.last_cost_terms[i][term] for term in terms]
+            term_counts[i] += [pool.last_info[i].get(key, 0.0) for key in term_keys]
             length[i] += 1
             kappa[i] = max(0.0, kappa[i] - cost)
             running[i] = not (terminated or truncated)
