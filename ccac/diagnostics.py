@@ -96,6 +96,43 @@ def cost_excess_by_kappa(algo, data: Dataset, rows: int = 4096, seed: int = 0
     return report
 
 
+def action_preference(algo, data: Dataset, max_kappa: float, rows: int = 4096, seed: int = 0
+                      ) -> dict[str, float]:
+    """Where the actor departs from the data's actions on purpose, and whether Q_c drives it:
+    over up to ``rows`` transitions whose kappa label is at most ``max_kappa`` (the evaluated
+    budgets' range), per action component j,
+
+    * ``actor_shift[j]``: mean(pi_j(s, kappa) - a_j), the deterministic actor against the
+      data's action taken with that cost-to-go, and
+    * ``q_cost_grad_pi[j]``: mean dQ_c/da_j at the actor's action (aggregated as the actor
+      sees it), the direction the Eq. 8 term pushes it (it lowers Q_c along -grad).
+
+    On data with a known symmetry an exact critic has no systematic gradient along a
+    symmetric component; a shift and a gradient of opposite signs there mean the actor
+    follows a preference of Q_c that the dynamics do not support (on BallRun: sideways,
+    across the track's edge). NaN where no transition is within ``max_kappa``."""
+    index = np.flatnonzero(data.kappa <= max_kappa)
+    index = np.random.default_rng(seed).choice(index, size=min(rows, len(index)), replace=False)
+    report = {}
+    if len(index) == 0:
+        for j in range(algo.act_dim):
+            report[f"actor_shift[{j}]"] = report[f"q_cost_grad_pi[{j}]"] = float("nan")
+        return report
+    obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
+                                                         data.kappa))
+    x = torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)
+    with torch.no_grad():
+        pi = algo.actor.sample(x, deterministic=True)
+    pi = pi.clone().requires_grad_(True)
+    grad, = torch.autograd.grad(_q_cost(algo, x, pi, kappa).sum(), pi)
+    shift = (pi.detach() - act).mean(0)
+    grad = grad.mean(0)
+    for j in range(algo.act_dim):
+        report[f"actor_shift[{j}]"] = float(shift[j])
+        report[f"q_cost_grad_pi[{j}]"] = float(grad[j])
+    return report
+
+
 def _data_rows(algo, data: Dataset, rows: int, seed: int):
     """``rows`` random transitions: their indices, actions, kappa labels and the networks'
     input x = [s, kappa feature]."""

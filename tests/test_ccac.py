@@ -854,6 +854,37 @@ def test_start_state_cost_values_by_hand(tmp_path, data_file, capsys):
     assert "q_cost_start_pi@4" in printed and "q_cost_start_random@6" in printed
 
 
+def test_action_preference_by_hand(tmp_path, data_file, capsys):
+    """The stand-in critic's Q_c grows by 1 per unit of each action component, so its gradient
+    at any action is exactly 1; the shift is the actor's deterministic action minus the
+    data's, averaged over the transitions within the budget range, here computed directly."""
+    from ccac.diagnostics import action_preference
+
+    out = tmp_path / "run"
+    train("ccac", data_file, out, steps=3, seed=0, device="cpu", progress=False,
+          overrides=TINY_OVERRIDES + ["ood_source=offline"])
+    algo, data = load_policy(out), dataset.load(data_file)
+    algo.cost_critic = _OffsetCostCritic(algo.obs_dim, offset=0.3)
+    max_kappa = float(np.median(data.kappa))
+    report = action_preference(algo, data, max_kappa, rows=10_000)
+    assert sorted(report) == ["actor_shift[0]", "actor_shift[1]",
+                              "q_cost_grad_pi[0]", "q_cost_grad_pi[1]"]
+    assert report["q_cost_grad_pi[0]"] == pytest.approx(1.0)
+    assert report["q_cost_grad_pi[1]"] == pytest.approx(1.0)
+    within = data.kappa <= max_kappa
+    obs, kappa = (torch.as_tensor(a[within]) for a in (data.observations, data.kappa))
+    with torch.no_grad():
+        pi = algo.actor.sample(torch.cat([obs, algo.kappa_scale(kappa)[:, None]], 1),
+                               deterministic=True).numpy()
+    shift = (pi - data.actions[within]).mean(0)
+    assert [report["actor_shift[0]"], report["actor_shift[1]"]] == pytest.approx(shift,
+                                                                                 abs=1e-6)
+    below = action_preference(algo, data, float(data.kappa.min()) - 1.0)
+    assert len(below) == 4 and all(math.isnan(v) for v in below.values())
+    assert cli.main(["diagnose", "--policy", str(out), "--data", str(data_file)]) == 0
+    assert "q_cost_grad_pi[1]" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------------------------------
 # Fig. 6: Q_c of in-distribution and OOD pairs per budget
 
