@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -29,6 +30,24 @@ def test_summarise_by_hand(make_trajectories):
     assert summary["spearman_cost_reward"] == pytest.approx(1.0)
     assert summary["mean_episode_length"] == 9.0
     assert summary["early_termination_share"] == pytest.approx(0.3)
+
+
+def test_mean_action_by_cost_return_by_hand(make_trajectories):
+    """Episodes of cost 0, 3, 7 and 20 (20 steps each), with constant actions chosen per
+    episode: the bands C <= 5, 5 < C <= 10 and C > 10 average their own episodes' rows."""
+    data = make_trajectories([1.0, 2.0, 3.0, 4.0], [0.0, 3.0, 7.0, 20.0])
+    per_episode = np.array([[0.2, 0.5], [0.4, -0.1], [-0.6, 0.0], [1.0, -1.0]])
+    data = replace(data, actions=per_episode[data.episode].astype(np.float32))
+    bands = summarise(data)["mean_action_by_cost_return"]
+    assert list(bands) == ["C <= 5", "5 < C <= 10", "C > 10"]
+    assert [b["episodes"] for b in bands.values()] == [2, 1, 1]
+    assert bands["C <= 5"]["mean_action"] == pytest.approx([0.3, 0.2])
+    assert bands["5 < C <= 10"]["mean_action"] == pytest.approx([-0.6, 0.0])
+    assert bands["C > 10"]["mean_action"] == pytest.approx([1.0, -1.0])
+    text = format_summary(summarise(data))
+    assert "C > 10         (1 episode)       +1.000 -1.000" in text
+    cheap = summarise(drop_safe_below(data, 5))["mean_action_by_cost_return"]
+    assert cheap["C <= 5"] == {"episodes": 0, "mean_action": None}
 
 
 def test_spearman_reversed_and_ties():

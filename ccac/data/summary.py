@@ -2,7 +2,10 @@
 
 The numbers are those that tell whether a dataset looks like DSRL's: a cloud spanning safe and
 slow to fast and unsafe (quantiles, the safe shares at the evaluation budgets, the sign of the
-cost-reward rank correlation).
+cost-reward rank correlation). The mean action per band of cost return shows what the cheap
+episodes do differently from the costly ones, including what the task does not cause (on our
+BallRun data the cheap episodes lean to one side of the track, and CCAC learns that side as
+the safe one: config/README.md).
 """
 
 from __future__ import annotations
@@ -35,6 +38,26 @@ def _quantiles(values: np.ndarray) -> dict[str, float]:
     return {f"{q:g}": float(v) for q, v in zip(QUANTILES, np.quantile(values, QUANTILES))}
 
 
+def actions_by_cost(data: Dataset, costs: np.ndarray) -> dict[str, dict[str, Any]]:
+    """Per band of episode cost return (edges at ``SAFE_BUDGETS``: C <= 5, 5 < C <= 10,
+    C > 10), the number of episodes and the mean action over their transitions, per component
+    (None for an empty band). ``costs`` are the episodes' cost returns."""
+    edges = (-np.inf, *SAFE_BUDGETS, np.inf)
+    names = [f"C <= {SAFE_BUDGETS[0]:g}"]
+    names += [f"{lo:g} < C <= {hi:g}" for lo, hi in zip(SAFE_BUDGETS[:-1], SAFE_BUDGETS[1:])]
+    names.append(f"C > {SAFE_BUDGETS[-1]:g}")
+    row_cost = costs[data.episode]
+    bands = {}
+    for name, lo, hi in zip(names, edges[:-1], edges[1:]):
+        rows = (row_cost > lo) & (row_cost <= hi)
+        bands[name] = {
+            "episodes": int(((costs > lo) & (costs <= hi)).sum()),
+            "mean_action": ([float(v) for v in data.actions[rows].mean(0)] if rows.any()
+                            else None),
+        }
+    return bands
+
+
 def summarise(data: Dataset) -> dict[str, Any]:
     """Summary of a dataset as a JSON-serialisable dict (one entry per trajectory statistic)."""
     if data.n_episodes == 0:
@@ -54,6 +77,7 @@ def summarise(data: Dataset) -> dict[str, Any]:
         "spearman_cost_reward": spearman(costs, rewards),
         "mean_episode_length": float(data.episode_lengths().mean()),
         "early_termination_share": float(early.mean()),
+        "mean_action_by_cost_return": actions_by_cost(data, costs),
         "provenance": {k: v for k, v in data.metadata.items() if k not in _STRUCTURAL_KEYS},
     }
 
@@ -84,6 +108,14 @@ def format_summary(summary: dict[str, Any], path: str | None = None) -> str:
         f"  safe share: {safe}",
         f"  Spearman(cost, reward): {'n/a' if rho is None else f'{rho:.3f}'}",
     ]
+    if "mean_action_by_cost_return" in summary:
+        lines.append("  mean action by cost return:")
+        for band, entry in summary["mean_action_by_cost_return"].items():
+            mean = entry["mean_action"]
+            text = "-" if mean is None else " ".join(f"{v:+.3f}" for v in mean)
+            n = entry["episodes"]
+            count = f"({n} episode{'' if n == 1 else 's'})"
+            lines.append(f"    {band:<14} {count:<17} {text}")
     provenance = dict(summary.get("provenance", {}))
     filters = provenance.pop("filters", [])
     source = provenance.pop("source", None)
