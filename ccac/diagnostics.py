@@ -111,32 +111,27 @@ def action_preference(algo, data: Dataset, max_kappa: float, rows: int = 4096, s
     symmetric component; a shift and a gradient of opposite signs there mean the actor
     follows a preference of Q_c that the dynamics do not support (on BallRun: sideways,
     across the track's edge). NaN where no transition is within ``max_kappa``."""
-    index = np.flatnonzero(data.kappa <= max_kappa)
-    index = np.random.default_rng(seed).choice(index, size=min(rows, len(index)), replace=False)
+    within = np.flatnonzero(data.kappa <= max_kappa)
+    shift = grad = [float("nan")] * algo.act_dim
+    if len(within):
+        _, act, kappa, x = _data_rows(algo, data, rows, seed, among=within)
+        with torch.no_grad():
+            pi = algo.actor.sample(x, deterministic=True)
+        pi.requires_grad_(True)
+        grad, = torch.autograd.grad(_q_cost(algo, x, pi, kappa).sum(), pi)
+        shift, grad = (pi.detach() - act).mean(0).tolist(), grad.mean(0).tolist()
     report = {}
-    if len(index) == 0:
-        for j in range(algo.act_dim):
-            report[f"actor_shift[{j}]"] = report[f"q_cost_grad_pi[{j}]"] = float("nan")
-        return report
-    obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
-                                                         data.kappa))
-    x = torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)
-    with torch.no_grad():
-        pi = algo.actor.sample(x, deterministic=True)
-    pi = pi.clone().requires_grad_(True)
-    grad, = torch.autograd.grad(_q_cost(algo, x, pi, kappa).sum(), pi)
-    shift = (pi.detach() - act).mean(0)
-    grad = grad.mean(0)
     for j in range(algo.act_dim):
         report[f"actor_shift[{j}]"] = float(shift[j])
         report[f"q_cost_grad_pi[{j}]"] = float(grad[j])
     return report
 
 
-def _data_rows(algo, data: Dataset, rows: int, seed: int):
-    """``rows`` random transitions: their indices, actions, kappa labels and the networks'
-    input x = [s, kappa feature]."""
-    index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
+def _data_rows(algo, data: Dataset, rows: int, seed: int, among: np.ndarray | None = None):
+    """``rows`` random transitions (drawn from the indices ``among``, default all): their
+    indices, actions, kappa labels and the networks' input x = [s, kappa feature]."""
+    among = np.arange(len(data)) if among is None else among
+    index = np.random.default_rng(seed).choice(among, size=min(rows, len(among)),
                                                replace=False)
     obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
                                                          data.kappa))

@@ -108,14 +108,13 @@ def format_summary(summary: dict[str, Any], path: str | None = None) -> str:
         f"  safe share: {safe}",
         f"  Spearman(cost, reward): {'n/a' if rho is None else f'{rho:.3f}'}",
     ]
-    if "mean_action_by_cost_return" in summary:
-        lines.append("  mean action by cost return:")
-        for band, entry in summary["mean_action_by_cost_return"].items():
-            mean = entry["mean_action"]
-            text = "-" if mean is None else " ".join(f"{v:+.3f}" for v in mean)
-            n = entry["episodes"]
-            count = f"({n} episode{'' if n == 1 else 's'})"
-            lines.append(f"    {band:<14} {count:<17} {text}")
+    lines.append("  mean action by cost return:")
+    for band, entry in summary["mean_action_by_cost_return"].items():
+        mean = entry["mean_action"]
+        text = "-" if mean is None else " ".join(f"{v:+.3f}" for v in mean)
+        n = entry["episodes"]
+        count = f"({n} episode{'' if n == 1 else 's'})"
+        lines.append(f"    {band:<14} {count:<17} {text}")
     provenance = dict(summary.get("provenance", {}))
     filters = provenance.pop("filters", [])
     source = provenance.pop("source", None)
