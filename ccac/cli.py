@@ -42,6 +42,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
+    return value
+
+
 # ------------------------------------------------------------------------------------------------
 # handlers
 
@@ -104,6 +111,22 @@ def cmd_dataset_filter(args) -> None:
         data = filters.density_filter(data, args.fraction, seed=args.seed)
     dataset.save(data, args.out)
     print(f"wrote {args.out}: {data.n_episodes} episodes, {len(data)} transitions")
+
+
+def cmd_dataset_merge(args) -> None:
+    import numpy as np
+
+    from ccac.data import dataset, filters
+
+    if len(set(args.inputs)) != len(args.inputs):
+        raise CLIError("a dataset is listed more than once")
+    parts = [dataset.load(path) for path in args.inputs]
+    data = dataset.concatenate(parts, [Path(path).name for path in args.inputs])
+    if args.max_per_cell:
+        data = filters.final_grid_filter(data, args.max_per_cell, np.random.default_rng(args.seed))
+    dataset.save(data, args.out)
+    print(f"wrote {args.out}: {data.n_episodes} episodes, {len(data)} transitions "
+          f"from {len(parts)} datasets")
 
 
 def cmd_train(args) -> None:
@@ -294,6 +317,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="remove every trajectory whose cost return is below C")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=cmd_dataset_filter)
+
+    p = dsub.add_parser("merge", help="join datasets of one task (e.g. several collection "
+                        "runs), optionally thinned on DSRL's final 60 x 50 grid")
+    p.add_argument("inputs", nargs="+", help="datasets (.parquet), joined in this order")
+    p.add_argument("--out", required=True, help="output dataset (.parquet)")
+    p.add_argument("--max-per-cell", type=_non_negative_int, default=0, metavar="N",
+                   help="keep at most N trajectories per cell of the (cost, reward) grid; "
+                   "0 keeps every trajectory")
+    p.add_argument("--seed", type=int, default=0, help="seed of the grid's random choices")
+    p.set_defaults(handler=cmd_dataset_merge)
 
     p = sub.add_parser("train", help="train an offline policy")
     p.add_argument("--algo", required=True, help="algorithm, e.g. bc_safe")

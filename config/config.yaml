@@ -64,6 +64,8 @@ data:
     steps:                    # ~10-15 minutes per task on the 2-core CPU
       BallRun: 1000000
       BallCircle: 600000
+    runs: 1                   # learner runs per task, seeded seed + k, joined
+    max_per_cell: 0           # cap per cell of the final 60 x 50 grid; 0 keeps all
     threads: 1
     overrides: {}
 

@@ -85,6 +85,8 @@ data:
     steps:
       BallRun: 1000000
       BallCircle: 600000
+    runs: 1
+    max_per_cell: 0
     threads: 1
     overrides: {}
 

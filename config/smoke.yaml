@@ -59,6 +59,8 @@ data:
     default_steps: 3000
     steps:
       BallRun: 3000
+    runs: 2                   # two learner runs, joined: the merge stage runs too
+    max_per_cell: 0
     threads: 1
     overrides: {}
 

@@ -115,6 +115,39 @@ def test_select_episodes_renumbers_and_keeps_kappa(three_episodes):
         data.select_episodes(np.array([True, False]))
 
 
+def test_concatenate_joins_episodes_back_to_back(three_episodes, make_dataset):
+    first = three_episodes.with_metadata(source={"kind": "collect", "seed": 0})
+    second = make_dataset([[0.0, 4.0], [1.0]], seed=1).with_metadata(
+        source={"kind": "collect", "seed": 1}, filters=[{"filter": "test"}])
+    joined = dataset.concatenate([first, second], ["run0.parquet", "run1.parquet"])
+    dataset.validate(joined)
+    assert joined.n_episodes == 5 and len(joined) == 9
+    np.testing.assert_array_equal(joined.episode, [0, 0, 0, 1, 1, 2, 3, 3, 4])
+    np.testing.assert_array_equal(joined.step, [0, 1, 2, 0, 1, 0, 0, 1, 0])
+    # Each episode keeps its own cost-to-go: the second part's first episode starts at 4.
+    np.testing.assert_array_equal(joined.kappa, [3, 2, 2, 2, 1, 3, 4, 4, 1])
+    np.testing.assert_array_equal(joined.actions[6:], second.actions)
+    np.testing.assert_array_equal(joined.episode_returns()[1], [3, 2, 3, 4, 1])
+    assert joined.episode.dtype == np.int32
+    assert joined.metadata["source"] == {"kind": "concatenation", "parts": [
+        {"name": "run0.parquet", "source": {"kind": "collect", "seed": 0}},
+        {"name": "run1.parquet", "source": {"kind": "collect", "seed": 1},
+         "filters": [{"filter": "test"}]}]}
+    assert "filters" not in joined.metadata
+
+
+def test_concatenate_rejects_parts_that_do_not_match(three_episodes, make_dataset):
+    circle = make_dataset([[1.0]], task="BallCircle")
+    with pytest.raises(DatasetError, match=r"b.parquet: field 'metadata.task': is 'BallCircle', "
+                                           r"but a.parquet is 'BallRun'"):
+        dataset.concatenate([three_episodes, circle], ["a.parquet", "b.parquet"])
+    car = make_dataset([[1.0]], task="CarRun")
+    with pytest.raises(DatasetError, match="c.parquet: field 'metadata.task'"):
+        dataset.concatenate([three_episodes, car], ["a.parquet", "c.parquet"])
+    with pytest.raises(ValueError, match="one name per part"):
+        dataset.concatenate([three_episodes], ["a.parquet", "b.parquet"])
+
+
 # ---------------------------------------------------------------------------------------------
 # save / load
 
@@ -270,3 +303,36 @@ def test_failed_write_leaves_no_temp_file_and_keeps_old_file(three_episodes, tmp
         dataset.save(three_episodes.with_metadata(note="second"), path)
     assert [p.name for p in tmp_path.iterdir()] == ["out.parquet"]
     assert path.read_bytes() == before
+
+
+def test_cli_merge_joins_and_thins_on_the_grid(tmp_path, make_trajectories, capsys):
+    from ccac import cli
+
+    # Six trajectories in two cells of the 60 x 50 grid (cost 0..10, reward 0..100): four at
+    # (0, 0) and two at (10, 100); a cap of 1 per cell keeps one of each.
+    first, second = tmp_path / "run0.parquet", tmp_path / "run1.parquet"
+    dataset.save(make_trajectories([0, 0, 100], [0, 0, 10]), first)
+    dataset.save(make_trajectories([0, 0, 100], [0, 0, 10]), second)
+    out = tmp_path / "full.parquet"
+    assert cli.main(["dataset", "merge", str(first), str(second), "--out", str(out)]) == 0
+    assert "6 episodes" in capsys.readouterr().out
+    merged = dataset.load(out)
+    assert [part["name"] for part in merged.metadata["source"]["parts"]] == [
+        "run0.parquet", "run1.parquet"]
+
+    thinned = tmp_path / "thin.parquet"
+    assert cli.main(["dataset", "merge", str(first), str(second), "--out", str(thinned),
+                     "--max-per-cell", "1"]) == 0
+    rewards, costs = dataset.load(thinned).episode_returns()
+    assert sorted(zip(costs, rewards)) == [(0, 0), (10, 100)]
+    assert dataset.load(thinned).metadata["filters"][0]["max_per_cell"] == 1
+
+    # A part of another task: an error naming it, and no output.
+    other = tmp_path / "circle.parquet"
+    dataset.save(make_trajectories([1, 2], [0, 1], task="BallCircle"), other)
+    bad = tmp_path / "bad.parquet"
+    assert cli.main(["dataset", "merge", str(first), str(other), "--out", str(bad)]) == 2
+    assert "circle.parquet: field 'metadata.task'" in capsys.readouterr().err
+    assert not bad.exists()
+    assert cli.main(["dataset", "merge", str(first), str(first), "--out", str(bad)]) == 2
+    assert "more than once" in capsys.readouterr().err

@@ -13,10 +13,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import yaml
 
+from ccac.data import dataset
 from ccac.tasks import TASKS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,21 +90,29 @@ def test_dry_run_of_the_default_grid(tmp_path):
     n_tasks, n_seeds = len(config["tasks"]), len(config["seeds"])
     n_runs = n_tasks * n_seeds * len(config["methods"])
     n_generators = n_tasks * n_seeds  # one per CCAC run
+    n_collect = n_tasks * config["data"]["collect"]["runs"]
     adaptive = [m for m, entry in config["methods"].items()
                 if entry["algo"] in ("ccac", "cql_saute", "cdt")]
     n_switch = n_tasks * n_seeds * len(adaptive)
     assert job_counts(output) == {
-        "dataset_raw": n_tasks, "dataset_info": n_tasks, "train_generator": n_generators,
+        "dataset_collect_run": n_collect, "dataset_raw": n_tasks, "dataset_info": n_tasks,
+        "train_generator": n_generators,
         "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1,
         "fig3_budget_alignment": 1, "rollout_switch": n_switch, "fig4_budget_switch": 1,
         "fig6_cost_values": 1, "all": 1,
-        "total": 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 6,
+        "total": n_collect + 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 6,
     }
     # Fig. 4's protocol: BallRun's budget 5 is doubled at half its horizon of 100 steps.
     assert "--budgets 5 --switch 50:10" in output
     for task in config["tasks"]:
         steps = config["data"]["collect"]["steps"][task]
-        assert f"ccac collect --task {task} --steps {steps} --seed 0" in output
+        runs = [f"results/data/{task}/runs/run{k}.parquet"
+                for k in range(config["data"]["collect"]["runs"])]
+        for k, run in enumerate(runs):
+            assert (f"ccac collect --task {task} --steps {steps} --seed {k} --out {run}"
+                    in output)
+        assert (f"ccac dataset merge {' '.join(runs)} --out results/data/{task}/full.parquet "
+                f"--max-per-cell 0 --seed 0") in output
         for seed in config["seeds"]:
             assert f"results/rollouts/{task}/bc_safe/full-p1.0/seed{seed}.parquet" in output
             assert (f"--data results/data/{task}/full.parquet "
@@ -149,12 +159,13 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     assert job_counts(output) == {
-        "dataset_raw": 1, "dataset_filter": 3, "dataset_info": 4, "train_generator": 4,
+        "dataset_collect_run": 2, "dataset_raw": 1, "dataset_filter": 3, "dataset_info": 4,
+        "train_generator": 4,
         "train": 14, "rollout": 14, "table1": 1, "fig7_dataset_scatter": 1,
         "fig3_budget_alignment": 1, "rollout_switch": 5, "fig4_budget_switch": 1,
         "fig6_cost_values": 1, "table2": 1, "fig10_partial_budgets": 1, "table4_fig2": 1,
         "fig8_datasets": 1, "fig5_ood_source": 1, "table6": 1, "fig9_training_curves": 1,
-        "all": 1, "total": 58,
+        "all": 1, "total": 60,
     }
     # Fig. 3 takes the budget-adaptive methods only.
     fig3 = output[output.index("rule fig3_budget_alignment"):].split("\n\n")[0]
@@ -261,6 +272,8 @@ def test_dsrl_file_is_imported_instead_of_collected(tmp_path):
     assert f"input: {dsrl_file}" in output
     # BallCircle has no file there: it is collected
     assert "if [ -n '' ]; then ccac dataset import  results/data/BallCircle/full.parquet" in output
+    assert "ccac collect --task BallCircle" in output
+    assert "ccac collect --task BallRun" not in output
 
 
 # ---------------------------------------------------------------------------------------------
@@ -297,6 +310,12 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                  "rollouts/BallRun/ccac/partial-p1.0/seed0.parquet",
                  "runs/BallRun/ccac/full-p1.0/seed0/train_log.csv"]:
         assert (results / path).is_file(), path
+    # The dataset joins the two collection runs, seeded 0 and 1.
+    runs = [dataset.load(results / f"data/BallRun/runs/run{k}.parquet") for k in (0, 1)]
+    full = dataset.load(results / "data/BallRun/full.parquet")
+    assert full.n_episodes == sum(run.n_episodes for run in runs)
+    assert [part["source"]["seed"] for part in full.metadata["source"]["parts"]] == [0, 1]
+    np.testing.assert_array_equal(full.actions[len(runs[0]):], runs[1].actions)
     table = pd.read_csv(results / "tables/table1.csv").set_index(["task", "method"])
     for method in yaml.safe_load(SMOKE_CONFIG.read_text())["methods"]:
         row = table.loc[("BallRun", method)]

@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from ccac.data import dataset as ds
-from ccac.data.filters import grid_cells, grid_filter
+from ccac.data.filters import final_grid_filter, grid_cells
 from ccac.config import apply_overrides
 from ccac.envs import EnvPool
 from ccac.io import write_csv
@@ -192,15 +192,6 @@ class TrajectoryBuffer:
         return ds.Dataset.from_transitions(
             cat("observations"), cat("next_observations"), cat("actions"), cat("rewards"),
             cat("costs"), cat("terminals"), cat("timeouts"), metadata)
-
-
-def final_grid_filter(data: ds.Dataset, max_per_cell: int, rng: np.random.Generator) -> ds.Dataset:
-    """DSRL's offline pass: at most ``max_per_cell`` trajectories per cell of a 60 x 50 grid."""
-    rewards, costs = data.episode_returns()
-    keep = grid_filter(costs, rewards, cost_bins=60, reward_bins=50, max_npb=max_per_cell,
-                       min_npb=0, rng=rng)
-    return data.select_episodes(keep, {"filter": "collection-grid", "max_per_cell": max_per_cell,
-                                       "fraction_kept": float(keep.mean())})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -217,6 +217,40 @@ class Dataset:
         return replace(self, metadata={**self.metadata, **updates})
 
 
+def concatenate(parts: list[Dataset], names: list[str]) -> Dataset:
+    """The episodes of several datasets of one task, back to back, in the order given.
+
+    DSRL joined several online runs per task before its final grid filter (SPEC 3.2); this is
+    that join. ``names`` (one per part, usually its file) label the parts in errors and in the
+    provenance, which keeps every part's own ``source`` and ``filters``. The parts share a task,
+    hence its dimensions; ``save`` validates the result.
+    """
+    if not parts or len(parts) != len(names):
+        raise ValueError(f"need one name per part, got {len(parts)} parts and {len(names)} names")
+    first = parts[0]
+    for part, name in zip(parts[1:], names[1:]):
+        if part.task != first.task:
+            raise _fail(name, "metadata.task", f"is {part.task!r}, but {names[0]} is {first.task!r}")
+    offsets = np.cumsum([0] + [part.n_episodes for part in parts[:-1]])
+
+    def cat(attribute: str) -> np.ndarray:
+        return np.concatenate([getattr(part, attribute) for part in parts])
+
+    provenance = [{"name": name, **{key: part.metadata[key] for key in ("source", "filters")
+                                    if key in part.metadata}}
+                  for part, name in zip(parts, names)]
+    return Dataset(
+        observations=cat("observations"), next_observations=cat("next_observations"),
+        actions=cat("actions"), rewards=cat("rewards"), costs=cat("costs"),
+        terminals=cat("terminals"), timeouts=cat("timeouts"),
+        episode=np.concatenate([part.episode + offset for part, offset in zip(parts, offsets)])
+        .astype(np.int32),
+        step=cat("step"), kappa=cat("kappa"), next_kappa=cat("next_kappa"),
+        metadata={"task": first.task, "obs_dim": first.obs_dim, "act_dim": first.act_dim,
+                  "source": {"kind": "concatenation", "parts": provenance}},
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # Validation
 

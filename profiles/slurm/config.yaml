@@ -27,9 +27,12 @@ set-threads:
 # The training rules ask for one GPU each (`ccac train --device auto` takes CUDA when the job
 # has one). The paper's schedules (200k steps) take about 3.5 h per CCAC run on a CPU.
 set-resources:
-  dataset_raw:
+  dataset_collect_run:
     mem_mb: 4000
     runtime: 240
+  dataset_raw:
+    mem_mb: 8000
+    runtime: 30
   dataset_filter:
     mem_mb: 4000
     runtime: 30

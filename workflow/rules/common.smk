@@ -21,6 +21,7 @@ wildcard_constraints:
     filter="full|partial",
     fraction=r"[0-9]+\.[0-9]+",
     seed=r"[0-9]+",
+    run=r"[0-9]+",
     dataset=r"full|(?:full|partial)-p[0-9]+\.[0-9]+",
 
 
@@ -211,6 +212,14 @@ def dsrl_file(wildcards):
         return []
     path = Path(DSRL_DATASET_DIR).expanduser() / get_task(wildcards.task).dsrl_filename
     return [str(path)] if path.is_file() else []
+
+
+def collection_runs(wildcards):
+    """The task's collection runs, unless its DSRL file is there to import instead."""
+    if dsrl_file(wildcards):
+        return []
+    runs = range(int(config["data"]["collect"]["runs"]))
+    return [f"results/data/{wildcards.task}/runs/run{k}.parquet" for k in runs]
 
 
 def training_data(wildcards):

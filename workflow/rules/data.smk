@@ -2,28 +2,46 @@
 # variants the grid trains on, and a JSON summary of each (for the report).
 
 
-rule dataset_raw:
-    """The task's whole dataset: DSRL's file when $DSRL_DATASET_DIR holds it, else collected."""
-    input:
-        dsrl=dsrl_file,
+rule dataset_collect_run:
+    """One online learner run (SPEC 3.2); run k is seeded with the data seed + k."""
     output:
-        "results/data/{task}/full.parquet",
+        "results/data/{task}/runs/run{run}.parquet",
     log:
-        "results/logs/data/{task}/full.log",
+        "results/logs/data/{task}/runs/run{run}.log",
     params:
         steps=collect_steps,
-        seed=config["data"]["seed"],
+        seed=lambda wildcards: config["data"]["seed"] + int(wildcards.run),
         overrides=set_options(config["data"]["collect"].get("overrides")),
     threads: config["data"]["collect"]["threads"]
     conda:
         "../envs/ccac.yaml"
     shell:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
+        "ccac collect --task {wildcards.task} --steps {params.steps} --seed {params.seed} "
+        "--out {output:q} {params.overrides} --quiet > {log:q} 2>&1"
+
+
+rule dataset_raw:
+    """The task's whole dataset: DSRL's file when $DSRL_DATASET_DIR holds it, else the
+    collection runs joined (and thinned on DSRL's final grid when max_per_cell is set)."""
+    input:
+        dsrl=dsrl_file,
+        runs=collection_runs,
+    output:
+        "results/data/{task}/full.parquet",
+    log:
+        "results/logs/data/{task}/full.log",
+    params:
+        max_per_cell=config["data"]["collect"]["max_per_cell"],
+        seed=config["data"]["seed"],
+    conda:
+        "../envs/ccac.yaml"
+    shell:
         "if [ -n '{input.dsrl}' ]; then "
         "ccac dataset import {input.dsrl:q} {output:q} --task {wildcards.task}; "
         "else "
-        "ccac collect --task {wildcards.task} --steps {params.steps} --seed {params.seed} "
-        "--out {output:q} {params.overrides} --quiet; "
+        "ccac dataset merge {input.runs:q} --out {output:q} "
+        "--max-per-cell {params.max_per_cell} --seed {params.seed}; "
         "fi > {log:q} 2>&1"
 
 

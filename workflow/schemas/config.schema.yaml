@@ -120,6 +120,20 @@ properties:
             description: Per-task environment steps of `ccac collect`.
             $ref: "#/$defs/per_task_positive_int"
             default: {}
+          runs:
+            description: >-
+              Online learner runs per task, each seeded with seed + k and joined into the
+              task's dataset (DSRL joined several; one run's drift can line up with its cost
+              schedule).
+            $ref: "#/$defs/positive_int"
+            default: 1
+          max_per_cell:
+            description: >-
+              Cap per cell of DSRL's final 60 x 50 (cost, reward) grid over the joined runs;
+              0 keeps every trajectory.
+            type: integer
+            minimum: 0
+            default: 0
           threads:
             description: Threads of a collection job.
             $ref: "#/$defs/positive_int"
