@@ -179,16 +179,21 @@ def cmd_report_fig6(args) -> None:
 
 
 def cmd_diagnose(args) -> None:
-    from ccac.algos.base import load_policy
+    from ccac.algos.base import load_policy, read_run_config, run_file
     from ccac.data import dataset
-    from ccac.diagnostics import (action_preference, cost_excess_by_kappa, critic_report,
-                                  start_state_cost_values)
+    from ccac.diagnostics import (action_preference, classifier_preference,
+                                  cost_excess_by_kappa, critic_report, start_state_cost_values)
+    from ccac.generator import load_generator
 
     algo, data = load_policy(args.policy), dataset.load(args.data)
     report = critic_report(algo, data, rows=args.rows)
     report.update(cost_excess_by_kappa(algo, data, rows=args.rows))
     report.update(start_state_cost_values(algo, data, args.budgets))
     report.update(action_preference(algo, data, max(args.budgets), rows=args.rows))
+    generator = run_file(read_run_config(args.policy), "generator")
+    if generator is not None:
+        report.update(classifier_preference(load_generator(generator, algo.device), data,
+                                            args.budgets, rows=args.rows))
     width = max(map(len, report))
     for key, value in report.items():
         print(f"{key:<{width}}  {value:.4g}")
@@ -360,12 +365,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("diagnose", help="health of a trained CCAC policy's critics and actor "
                        "on its dataset (no rollouts): Q against the data's discounted returns, "
                        "softplus saturation, saturated actions, Q_c at start states per budget, "
-                       "the actor's systematic shift from the data's actions and Q_c's pull")
+                       "the actor's systematic shift from the data's actions, Q_c's pull and "
+                       "(with the run's generator) the OOD classifier's")
     p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
     p.add_argument("--data", required=True, help="its training dataset (.parquet)")
     p.add_argument("--rows", type=_positive_int, default=4096, help="transitions to sample")
     p.add_argument("--budgets", type=_budgets, default=[3.0, 5.0, 7.0, 9.0],
-                   help="budgets of the start-state Q_c report (comma-separated)")
+                   help="budgets of the start-state Q_c and classifier reports "
+                   "(comma-separated)")
     p.set_defaults(handler=cmd_diagnose)
 
     p = sub.add_parser("settings", help="list the settings of an algorithm (or of the "

@@ -127,6 +127,32 @@ def action_preference(algo, data: Dataset, max_kappa: float, rows: int = 4096, s
     return report
 
 
+def classifier_preference(generator, data: Dataset, budgets, rows: int = 4096, seed: int = 0
+                          ) -> dict[str, float]:
+    """Which way the OOD classifier's score moves with each action component:
+    ``classifier_grad@b[j]`` = mean dh(s, a | b)/da_j over up to ``rows`` transitions of the
+    data, for each budget b.
+
+    The classifier learns what tells a pair over budget b from one within it. Where the data's
+    cheap and costly episodes differ along a component that does not cause the cost, it learns
+    that difference anyway, and the OOD push hands it to Q_c (on BallRun's collected data:
+    a lean to one side of the track, dh/da_lat < 0 on every generator). Compare the sign with
+    ``q_cost_grad_pi[j]``."""
+    obs, act = (torch.as_tensor(a, device=generator.state_min.device) for a in
+                (data.observations, data.actions))
+    index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
+                                               replace=False)
+    obs, act = obs[index], act[index].clone().requires_grad_(True)
+    report = {}
+    for budget in budgets:
+        score = generator.classifier(obs, act, torch.full((len(obs),), float(budget),
+                                                          device=obs.device))
+        grad, = torch.autograd.grad(score.sum(), act)
+        for j, value in enumerate(grad.mean(0).tolist()):
+            report[f"classifier_grad@{budget:g}[{j}]"] = value
+    return report
+
+
 def _data_rows(algo, data: Dataset, rows: int, seed: int, among: np.ndarray | None = None):
     """``rows`` random transitions (drawn from the indices ``among``, default all): their
     indices, actions, kappa labels and the networks' input x = [s, kappa feature]."""

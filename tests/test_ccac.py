@@ -885,6 +885,41 @@ def test_action_preference_by_hand(tmp_path, data_file, capsys):
     assert "q_cost_grad_pi[1]" in capsys.readouterr().out
 
 
+def test_classifier_preference_by_hand(tmp_path, data_file, generator_file, capsys):
+    """A stand-in classifier whose logit is 0.5 a_0 - a_1 + 0.1 kappa_bar: its score's action
+    gradient is h (1 - h) times those weights, averaged here over every transition."""
+    from ccac.diagnostics import classifier_preference
+
+    data, generator = dataset.load(data_file), load_generator(generator_file)
+    linear = torch.nn.Linear(data.obs_dim + data.act_dim + 1, 1)
+    with torch.no_grad():
+        linear.weight.zero_()
+        linear.weight[0, data.obs_dim:] = torch.tensor([0.5, -1.0, 0.1])
+        linear.bias.zero_()
+    generator.classifier.net = linear
+    report = classifier_preference(generator, data, [0.0, 4.0], rows=10_000)
+    assert sorted(report) == ["classifier_grad@0[0]", "classifier_grad@0[1]",
+                              "classifier_grad@4[0]", "classifier_grad@4[1]"]
+    for budget in (0.0, 4.0):
+        h = 1 / (1 + np.exp(-(0.5 * data.actions[:, 0] - data.actions[:, 1] + 0.1 * budget)))
+        slope = (h * (1 - h)).mean()
+        assert report[f"classifier_grad@{budget:g}[0]"] == pytest.approx(0.5 * slope, rel=1e-5)
+        assert report[f"classifier_grad@{budget:g}[1]"] == pytest.approx(-slope, rel=1e-5)
+    # `ccac diagnose` adds these lines for a run trained with a generator, and only then.
+    out = tmp_path / "run"
+    train("ccac", data_file, out, steps=3, seed=0, device="cpu", progress=False,
+          overrides=TINY_OVERRIDES, generator=str(generator_file))
+    assert cli.main(["diagnose", "--policy", str(out), "--data", str(data_file),
+                     "--budgets", "2,4"]) == 0
+    printed = capsys.readouterr().out
+    assert "classifier_grad@2[0]" in printed and "classifier_grad@4[1]" in printed
+    plain = tmp_path / "plain"
+    train("ccac", data_file, plain, steps=3, seed=0, device="cpu", progress=False,
+          overrides=TINY_OVERRIDES + ["ood_source=offline"])
+    assert cli.main(["diagnose", "--policy", str(plain), "--data", str(data_file)]) == 0
+    assert "classifier_grad" not in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------------------------------
 # Fig. 6: Q_c of in-distribution and OOD pairs per budget
 
