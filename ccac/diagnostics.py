@@ -138,11 +138,11 @@ def classifier_preference(generator, data: Dataset, budgets, rows: int = 4096, s
     that difference anyway, and the OOD push hands it to Q_c (on BallRun's collected data:
     a lean to one side of the track, dh/da_lat < 0 on every generator). Compare the sign with
     ``q_cost_grad_pi[j]``."""
-    obs, act = (torch.as_tensor(a, device=generator.state_min.device) for a in
-                (data.observations, data.actions))
     index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
                                                replace=False)
-    obs, act = obs[index], act[index].clone().requires_grad_(True)
+    device = generator.state_min.device
+    obs = torch.as_tensor(data.observations[index], device=device)
+    act = torch.as_tensor(data.actions[index], device=device).requires_grad_(True)
     report = {}
     for budget in budgets:
         score = generator.classifier(obs, act, torch.full((len(obs),), float(budget),
