@@ -4,7 +4,7 @@
 #
 #   bash tests/slurm/smoke-grid.sh [WORKDIR]      # outputs under WORKDIR/results/
 #
-# Not part of .ci/run: it needs root, and installing Slurm plus the grid's 58 jobs (41 of them
+# Not part of .ci/run: it needs root, and installing Slurm plus the grid's 60 jobs (43 of them
 # Slurm jobs, each waiting for the executor's status checks) take about 8 minutes. The
 # profile is used from a copy scaled to this machine (one thread per job, no GPU); the rest
 # of it (keep-going, memory and runtime per rule) is as written.
