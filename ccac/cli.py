@@ -114,8 +114,6 @@ def cmd_dataset_filter(args) -> None:
 
 
 def cmd_dataset_merge(args) -> None:
-    import numpy as np
-
     from ccac.data import dataset, filters
 
     if len(set(args.inputs)) != len(args.inputs):
@@ -123,7 +121,7 @@ def cmd_dataset_merge(args) -> None:
     parts = [dataset.load(path) for path in args.inputs]
     data = dataset.concatenate(parts, [Path(path).name for path in args.inputs])
     if args.max_per_cell:
-        data = filters.final_grid_filter(data, args.max_per_cell, np.random.default_rng(args.seed))
+        data = filters.final_grid_filter(data, args.max_per_cell, args.seed)
     dataset.save(data, args.out)
     print(f"wrote {args.out}: {data.n_episodes} episodes, {len(data)} transitions "
           f"from {len(parts)} datasets")

@@ -138,27 +138,29 @@ def classifier_preference(generator, data: Dataset, budgets, rows: int = 4096, s
     that difference anyway, and the OOD push hands it to Q_c (on BallRun's collected data:
     a lean to one side of the track, dh/da_lat < 0 on every generator). Compare the sign with
     ``q_cost_grad_pi[j]``."""
-    index = np.random.default_rng(seed).choice(len(data), size=min(rows, len(data)),
-                                               replace=False)
+    index = _sample_rows(np.arange(len(data)), rows, seed)
     device = generator.state_min.device
     obs = torch.as_tensor(data.observations[index], device=device)
     act = torch.as_tensor(data.actions[index], device=device).requires_grad_(True)
     report = {}
     for budget in budgets:
         score = generator.classifier(obs, act, torch.full((len(obs),), float(budget),
-                                                          device=obs.device))
+                                                          device=device))
         grad, = torch.autograd.grad(score.sum(), act)
         for j, value in enumerate(grad.mean(0).tolist()):
             report[f"classifier_grad@{budget:g}[{j}]"] = value
     return report
 
 
+def _sample_rows(among: np.ndarray, rows: int, seed: int) -> np.ndarray:
+    """Up to ``rows`` distinct indices drawn from ``among``, seeded."""
+    return np.random.default_rng(seed).choice(among, size=min(rows, len(among)), replace=False)
+
+
 def _data_rows(algo, data: Dataset, rows: int, seed: int, among: np.ndarray | None = None):
     """``rows`` random transitions (drawn from the indices ``among``, default all): their
     indices, actions, kappa labels and the networks' input x = [s, kappa feature]."""
-    among = np.arange(len(data)) if among is None else among
-    index = np.random.default_rng(seed).choice(among, size=min(rows, len(among)),
-                                               replace=False)
+    index = _sample_rows(np.arange(len(data)) if among is None else among, rows, seed)
     obs, act, kappa = (algo.as_tensor(a[index]) for a in (data.observations, data.actions,
                                                          data.kappa))
     return index, act, kappa, torch.cat([obs, algo.kappa_scale(kappa)[:, None]], dim=1)

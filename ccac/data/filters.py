@@ -112,8 +112,10 @@ def grid_filter(cost_returns, reward_returns, cost_bins: int, reward_bins: int, 
     return _select_from_cells(cells, max_npb, min_npb, np.random.default_rng(rng))
 
 
-def final_grid_filter(data: Dataset, max_per_cell: int, rng: np.random.Generator) -> Dataset:
-    """DSRL's offline pass: at most ``max_per_cell`` trajectories per cell of a 60 x 50 grid."""
+def final_grid_filter(data: Dataset, max_per_cell: int,
+                      rng: np.random.Generator | int | None) -> Dataset:
+    """DSRL's offline pass: at most ``max_per_cell`` trajectories per cell of a 60 x 50 grid
+    (``rng`` as in :func:`grid_filter`: a generator or a seed)."""
     rewards, costs = data.episode_returns()
     keep = grid_filter(costs, rewards, cost_bins=60, reward_bins=50, max_npb=max_per_cell,
                        min_npb=0, rng=rng)
