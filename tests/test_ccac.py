@@ -527,7 +527,8 @@ OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("epsilon", "data"), ("epsilon=data policy_ood", True)] + \
     [("cost_bootstrap", v) for v in ("policy", "data")] + \
     [("cost_critic_form", v) for v in C.COST_CRITIC_FORMS] + \
-    [("cost_critic_form=residual actor_bound", "data")]
+    [("cost_critic_form=residual actor_bound", "data")] + \
+    [("kappa_relabel", 1.0), ("cost_bootstrap=data kappa_relabel", 0.5)]
 # cost_bootstrap=label needs cost_gamma=1: test_label_target_is_the_pairs_own_cost_to_go_by_hand
 
 
@@ -583,7 +584,12 @@ def test_config_rejects_bad_values():
                              ({"lambda_c": "table"}, "lambda_c must be one of"),
                              ({"actor_bound": "budget"}, "actor_bound must be one of"),
                              ({"cost_bootstrap": "actor"}, "cost_bootstrap must be one of"),
-                             ({"reward_critics": 0}, "reward_critics must be positive")):
+                             ({"reward_critics": 0}, "reward_critics must be positive"),
+                             ({"kappa_relabel": 1.5}, "kappa_relabel must be in"),
+                             ({"kappa_relabel": 0.5, "ood_source": "offline"},
+                              "kappa labels to stay labels"),
+                             ({"kappa_relabel": 0.5, "cost_bootstrap": "label",
+                               "cost_gamma": 1.0}, "kappa labels to stay labels")):
         with pytest.raises(ValueError, match=message):
             CCACConfig(**changes)
 
@@ -1092,3 +1098,50 @@ def test_log_kappa_input_spreads_small_budgets_by_hand(make_dataset):
     clone = CCAC(algo.config, OBS_DIM, ACT_DIM, budget=5.0)
     clone.kappa_scale.load_state_dict(algo.kappa_scale.state_dict())
     torch.testing.assert_close(clone.kappa_scale(kappa), algo.kappa_scale(kappa))
+
+
+def test_relabelled_rows_take_a_partners_budget_and_spend_it_by_hand():
+    # Labels 10 / 4 / 0 are each row's cost-to-go; costs 1 / 0 / 0.
+    batch = Batch(obs=torch.zeros(3, 2), act=torch.zeros(3, 1),
+                  reward=torch.zeros(3), cost=torch.tensor([1.0, 0.0, 0.0]),
+                  next_obs=torch.zeros(3, 2), next_act=torch.zeros(3, 1), done=torch.zeros(3),
+                  kappa=torch.tensor([10.0, 4.0, 0.0]), next_kappa=torch.tensor([9.0, 4.0, 0.0]))
+    same = C.relabel_budgets(batch, 0.0, torch.Generator().manual_seed(0))
+    assert torch.equal(same.kappa, batch.kappa) and torch.equal(same.next_kappa, batch.next_kappa)
+    rng = torch.Generator().manual_seed(3)
+    partner = torch.randint(3, (3,), generator=rng)
+    rng.manual_seed(3)
+    out = C.relabel_budgets(batch, 1.0, rng)
+    labels = torch.tensor([10.0, 4.0, 0.0])
+    assert torch.equal(out.kappa, labels[partner])
+    # The budget left after the step, as in a rollout: max(0, kappa - c).
+    expected_next = torch.clamp(labels[partner] - torch.tensor([1.0, 0.0, 0.0]), min=0.0)
+    assert torch.equal(out.next_kappa, expected_next)
+    assert torch.equal(out.obs, batch.obs) and torch.equal(out.cost, batch.cost)
+    # A share of one half swaps some rows and leaves the others on their own labels.
+    big = make_batch(n=4000, seed=1)
+    half = C.relabel_budgets(big, 0.5, torch.Generator().manual_seed(0))
+    moved = (half.next_kappa != big.next_kappa) | (half.kappa != big.kappa)
+    kept = ~moved
+    assert torch.equal(half.next_kappa[kept], big.next_kappa[kept])
+    assert 0.3 < moved.float().mean() < 0.5  # half swapped, minus partners with an equal label
+
+
+def test_relabelled_cost_target_bootstraps_at_the_budget_left():
+    algo = make_algo(kappa_relabel=1.0, cost_gamma=1.0)
+    batch = make_batch(seed=2)
+    calls = []
+    original = algo.cost_values
+
+    def spy(xa, kappa, critic=None, **kw):
+        calls.append(kappa.clone())
+        return original(xa, kappa, critic, **kw)
+
+    algo.cost_values = spy
+    state = algo.rng.get_state()
+    algo.update(batch)
+    algo.rng.set_state(state)
+    relabelled = C.relabel_budgets(batch, 1.0, algo.rng)
+    # The first read is the target critic at the next budgets of the relabelled batch.
+    assert torch.equal(calls[0], relabelled.next_kappa)
+    assert not torch.equal(calls[0], batch.next_kappa)

@@ -13,8 +13,8 @@ instead of onto it, ``cost_bootstrap=data`` bootstraps the cost target at the da
 action (``label``: no bootstrap, the kappa label is the target), ``cost_critic_form=residual``
 reads Q_c as kappa plus the network, and ``actor_bound=data`` / ``epsilon=data`` measure the
 actor's bound and the OOD push against the critic's value at the batch's own action rather
-than against kappa (config/README.md, "CCAC on our data", says which the default grid uses
-and why).
+than against kappa, and ``kappa_relabel`` trains a share of the rows at other rows' budgets
+(config/README.md, "CCAC on our data", says which the default grid uses and why).
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -111,6 +111,7 @@ class CCACConfig(AlgoConfig):
     actor_bound: str = "kappa"  # actor keeps Q_c(s, a~) <= kappa (Eq. 8) | <= Q_c(s, a_data)
     cost_bootstrap: str = "policy"  # y_c at a' ~ pi (Eq. 6) | the data's a' | label: y_c = kappa
     cost_critic_form: str = "direct"  # Q_c = the network (reference) | kappa + the network
+    kappa_relabel: float = 0.0  # share of rows trained at another row's budget (0: own label)
 
     def __post_init__(self):
         super().__post_init__()
@@ -154,6 +155,13 @@ class CCACConfig(AlgoConfig):
             # in raw cost units: every constraint would compare different quantities.
             raise ValueError(f"cost_scale must be 1 (kappa is in raw cost units), got "
                              f"{self.cost_scale}")
+        if not 0.0 <= self.kappa_relabel <= 1.0:
+            raise ValueError(f"kappa_relabel must be in [0, 1], got {self.kappa_relabel}")
+        if self.kappa_relabel > 0 and (self.ood_source in ("offline", "both")
+                                       or self.cost_bootstrap == "label"):
+            # Both read batch.kappa as the pair's own cost-to-go, which a relabelled row lacks.
+            raise ValueError("kappa_relabel > 0 needs kappa labels to stay labels: not with "
+                             "ood_source=offline or both, nor with cost_bootstrap=label")
         if not 0.0 < self.iql_tau < 1.0:
             raise ValueError(f"iql_tau must be in (0, 1), got {self.iql_tau}")
 
@@ -337,6 +345,23 @@ def policy_ood_pairs(generator, actor, batch: Batch, kappa_feature: torch.Tensor
                     batch.kappa if baseline is None else baseline)
 
 
+def relabel_budgets(batch: Batch, share: float, rng: torch.Generator | None) -> Batch:
+    """The batch with a random ``share`` of its rows given another row's kappa label as their
+    budget, and the budget left after the step, max(0, budget - cost), as next_kappa.
+
+    On its own label a row's budget is exactly what its trajectory went on to spend, so every
+    (s, a) is seen with one budget, tied to the behaviour that collected it. At another budget
+    the Bellman target c + Q(s', a' ~ pi(s', kappa'), kappa') is the actor's continuation under
+    that budget, the way a rollout spends it (SPEC 5.4). Partners' labels keep the budgets'
+    distribution the data's."""
+    n = len(batch)
+    partner = torch.randint(n, (n,), generator=rng, device=batch.kappa.device)
+    swap = torch.rand(n, generator=rng, device=batch.kappa.device) < share
+    kappa = torch.where(swap, batch.kappa[partner], batch.kappa)
+    next_kappa = torch.where(swap, (kappa - batch.cost).clamp(min=0.0), batch.next_kappa)
+    return replace(batch, kappa=kappa, next_kappa=next_kappa)
+
+
 def concat_pairs(parts: list[OODPairs]) -> OODPairs:
     if len(parts) == 1:
         return parts[0]
@@ -476,6 +501,8 @@ class CCAC(Algorithm):
             # The reference code's order: generator first, then the policy's networks.
             metrics.update({f"generator_{k}": v
                             for k, v in self.generator_trainer.update(batch, self.rng).items()})
+        if self.config.kappa_relabel > 0:
+            batch = relabel_budgets(batch, self.config.kappa_relabel, self.rng)
         x = torch.cat([batch.obs, self.kappa_scale(batch.kappa)[:, None]], dim=1)  # [s, kappa]
         metrics.update(self._critic_step(batch, x))
         metrics.update(self._actor_step(batch, x))
