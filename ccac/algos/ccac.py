@@ -17,8 +17,8 @@ than against kappa, and ``kappa_relabel`` trains a share of the rows at other ro
 (config/README.md, "CCAC on our data", says which the default grid uses and why).
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
-then the algorithm, whose ``update`` is one step in the order of SPEC 5.2:
-reward critic, cost critic (+ lambda_c), actor (+ lambda_a), Polyak averaging.
+the budget relabelling, then the algorithm, whose ``update`` is one step in the order of
+SPEC 5.2: reward critic, cost critic (+ lambda_c), actor (+ lambda_a), Polyak averaging.
 
 Implementation choices that do not change the maths (why each is safe):
 
@@ -345,6 +345,16 @@ def policy_ood_pairs(generator, actor, batch: Batch, kappa_feature: torch.Tensor
                     batch.kappa if baseline is None else baseline)
 
 
+def concat_pairs(parts: list[OODPairs]) -> OODPairs:
+    if len(parts) == 1:
+        return parts[0]
+    return OODPairs(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OODPairs)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Budgets
+
+
 def relabel_budgets(batch: Batch, share: float, rng: torch.Generator | None) -> Batch:
     """The batch with a random ``share`` of its rows given another row's kappa label as their
     budget, and the budget left after the step, max(0, budget - cost), as next_kappa.
@@ -360,12 +370,6 @@ def relabel_budgets(batch: Batch, share: float, rng: torch.Generator | None) -> 
     kappa = torch.where(swap, batch.kappa[partner], batch.kappa)
     next_kappa = torch.where(swap, (kappa - batch.cost).clamp(min=0.0), batch.next_kappa)
     return replace(batch, kappa=kappa, next_kappa=next_kappa)
-
-
-def concat_pairs(parts: list[OODPairs]) -> OODPairs:
-    if len(parts) == 1:
-        return parts[0]
-    return OODPairs(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OODPairs)))
 
 
 # ---------------------------------------------------------------------------------------------
