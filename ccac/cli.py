@@ -35,18 +35,18 @@ def _switch(text: str) -> tuple[int, float]:
         raise argparse.ArgumentTypeError(f"--switch takes STEP:BUDGET, e.g. 50:10, got {text!r}")
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
+def _int_at_least(minimum: int, kind: str):
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {text}")
+        return value
+    parse.__name__ = f"{kind} integer"  # argparse's "invalid <name> value" for non-integers
+    return parse
 
 
-def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
-    return value
+_positive_int = _int_at_least(1, "positive")
+_non_negative_int = _int_at_least(0, "non-negative")
 
 
 # ------------------------------------------------------------------------------------------------

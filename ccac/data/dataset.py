@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -198,23 +198,16 @@ class Dataset:
         metadata = json.loads(json.dumps(self.metadata))
         if note is not None:
             metadata.setdefault("filters", []).append(note)
-        return Dataset(
-            observations=self.observations[rows],
-            next_observations=self.next_observations[rows],
-            actions=self.actions[rows],
-            rewards=self.rewards[rows],
-            costs=self.costs[rows],
-            terminals=self.terminals[rows],
-            timeouts=self.timeouts[rows],
-            episode=kept_ids[self.episode[rows]].astype(np.int32),
-            step=self.step[rows],
-            kappa=self.kappa[rows],
-            next_kappa=self.next_kappa[rows],
-            metadata=metadata,
-        )
+        arrays = {name: getattr(self, name)[rows] for name in ARRAY_FIELDS}
+        arrays["episode"] = kept_ids[arrays["episode"]].astype(np.int32)
+        return Dataset(**arrays, metadata=metadata)
 
     def with_metadata(self, **updates: Any) -> "Dataset":
         return replace(self, metadata={**self.metadata, **updates})
+
+
+# The per-transition arrays, in the dataclass's order (every field but metadata).
+ARRAY_FIELDS = tuple(f.name for f in fields(Dataset) if f.name != "metadata")
 
 
 def concatenate(parts: list[Dataset], names: list[str]) -> Dataset:
@@ -232,23 +225,17 @@ def concatenate(parts: list[Dataset], names: list[str]) -> Dataset:
         if part.task != first.task:
             raise _fail(name, "metadata.task", f"is {part.task!r}, but {names[0]} is {first.task!r}")
     offsets = np.cumsum([0] + [part.n_episodes for part in parts[:-1]])
-
-    def cat(attribute: str) -> np.ndarray:
-        return np.concatenate([getattr(part, attribute) for part in parts])
-
+    arrays = {name: np.concatenate([getattr(part, name) for part in parts])
+              for name in ARRAY_FIELDS if name != "episode"}
+    arrays["episode"] = np.concatenate([part.episode + offset
+                                        for part, offset in zip(parts, offsets)]).astype(np.int32)
     provenance = [{"name": name, **{key: part.metadata[key] for key in ("source", "filters")
                                     if key in part.metadata}}
                   for part, name in zip(parts, names)]
-    return Dataset(
-        observations=cat("observations"), next_observations=cat("next_observations"),
-        actions=cat("actions"), rewards=cat("rewards"), costs=cat("costs"),
-        terminals=cat("terminals"), timeouts=cat("timeouts"),
-        episode=np.concatenate([part.episode + offset for part, offset in zip(parts, offsets)])
-        .astype(np.int32),
-        step=cat("step"), kappa=cat("kappa"), next_kappa=cat("next_kappa"),
-        metadata={"task": first.task, "obs_dim": first.obs_dim, "act_dim": first.act_dim,
-                  "source": {"kind": "concatenation", "parts": provenance}},
-    )
+    return Dataset(**arrays,
+                   metadata={"task": first.task, "obs_dim": first.obs_dim,
+                             "act_dim": first.act_dim,
+                             "source": {"kind": "concatenation", "parts": provenance}})
 
 
 # ---------------------------------------------------------------------------------------------
