@@ -1,4 +1,5 @@
-"""Milliseconds per CCAC update at the reference sizes: batched critic ensembles vs a loop.
+"""Milliseconds per CCAC step at the reference sizes: the policy update, the reference recipe's
+two phases, and the batched critic ensembles against a loop.
 
 Reference sizes: BallRun (obs 7, act 2), batch 512, 4 + 4 critics of 256 x 256, actor 256 x 256,
 multipliers 512 x 512, and a generator of the reference sizes (CVAE 512 x 512 with a 64-d latent,
@@ -7,21 +8,34 @@ untrained classifier flags an arbitrary share of pairs, and on a CPU the flagged
 extra rows of the cost critic, so the fresh generator's classifier is still evaluated but its
 verdict replaced by a random one with --flag-share (default 0.5).
 
+The first table is the policy update alone (generator frozen), in three implementations:
+
     chosen   ccac.algos.ccac.CCAC as it trains
     naive    the same update with each critic ensemble evaluated one member at a time
              (ccac.nets.LoopEnsembleCritic): the ratio is what batching the ensemble buys
     plain    naive, and also no gathering of flagged OOD rows, no once-per-budget multiplier
              evaluation and torch's default (unfused) Adam: the straightforward implementation
 
-For each, with 1 and 2 CPU threads: wall ms per update (median of --repeats blocks of --steps
-updates), CPU ms per update (process time, all threads together; with 1 thread on a busy
-machine it is the steadier figure), the matmul FLOPs of one update (forward and backward,
+The second is the reference recipe (SPEC 5.3, 5.6: the generator pre-trained for M steps, then
+fine-tuned one step per policy step for N steps):
+
+    pretrain   one generator pre-training step (ccac.generator.GeneratorTrainer.update)
+    recipe     one policy-phase step: the policy update plus the generator's fine-tuning step
+               (CCAC with its default generator_mode=finetune)
+
+with the hours of M = N = 200000 steps at that speed, next to the authors' code as measured on
+this machine at 2 threads (~36 ms per pre-training step, ~128 ms per policy-phase step: ~9 h),
+and the floor set by the matmuls alone: the step's FLOPs at the GEMM rate of this CPU
+(--gemm, a 512 x 512 x 512 matmul, the shape of the generator's hidden layers).
+
+For each, with 1 and 2 CPU threads: wall ms per step (median of --repeats blocks of --steps
+steps), CPU ms per step (process time, all threads together; with 1 thread on a busy
+machine it is the steadier figure), the matmul FLOPs of one step (forward and backward,
 counted by torch.utils.flop_counter.FlopCounterMode) and the GFLOP/s achieved (FLOPs / wall
 time). On a machine with CUDA the same is timed on the GPU, naming the card.
-The issue's target: chosen <= 40 ms with 2 threads (the public reference code takes ~128 ms).
 
 Usage: python benchmarks/update_speed.py [--steps 20] [--repeats 5] [--threads 1,2]
-       [--ood-source cvae] [--generator G.pt] [--batch 512]    (~1 min on 2 cores)
+       [--ood-source cvae] [--generator G.pt] [--batch 512]    (~3 min on 2 cores)
 """
 
 from __future__ import annotations
@@ -37,7 +51,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from ccac.algos.ccac import CCAC, CCACConfig
 from ccac.data.sampling import Batch, random_batch
-from ccac.generator import Generator, load_generator
+from ccac.generator import Generator, GeneratorTrainer, load_generator
 from ccac.nets import LoopEnsembleCritic
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
@@ -88,14 +102,31 @@ def build(cls, config: CCACConfig, device: torch.device, generator_path: str | N
     torch.manual_seed(0)
     algo = cls(config, OBS_DIM, ACT_DIM, budget=5.0, device=device)
     if config.uses_generator:
-        if generator_path:
-            generator = load_generator(generator_path, device)
-        else:
-            generator = FixedShareGenerator(OBS_DIM, ACT_DIM, -3 * torch.ones(OBS_DIM),
-                                            3 * torch.ones(OBS_DIM))
-            generator.share = share
-        algo.attach_generator(generator)
+        algo.attach_generator(make_generator(device, generator_path, share))
     return algo
+
+
+def make_generator(device: torch.device, generator_path: str | None, share: float = 0.5
+                   ) -> Generator:
+    if generator_path:
+        # Trainable: the recipe fine-tunes it; a frozen policy update freezes it on attach.
+        return load_generator(generator_path, device, trainable=True)
+    torch.manual_seed(1)
+    generator = FixedShareGenerator(OBS_DIM, ACT_DIM, -3 * torch.ones(OBS_DIM),
+                                    3 * torch.ones(OBS_DIM)).to(device)
+    generator.share = share
+    return generator
+
+
+class PretrainStep:
+    """One generator pre-training step, as ``ccac train-generator`` takes it."""
+
+    def __init__(self, device: torch.device, generator_path: str | None):
+        self.trainer = GeneratorTrainer(make_generator(device, generator_path))
+        self.rng = torch.Generator(device=device).manual_seed(0)
+
+    def update(self, batch: Batch) -> None:
+        self.trainer.update(batch, self.rng)
 
 
 def count_flops(algo, batch: Batch) -> int:
@@ -122,6 +153,26 @@ def time_updates(algo, batches: list[Batch], steps: int, repeats: int, device: t
     return statistics.median(walls), statistics.median(cpus)
 
 
+def gemm_rate(device: torch.device, size: int = 512, repeats: int = 50) -> float:
+    """GFLOP/s of a size^3 float32 matmul: what the hardware gives the largest layers."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    for _ in range(5):
+        a @ b
+    sync()
+    started = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    sync()
+    return 2 * size ** 3 * repeats / (time.perf_counter() - started) / 1e9
+
+
+def row(label: str, name: str, wall: float, cpu_ms: float, flops: int, device) -> None:
+    cpu_text = f"{cpu_ms:>9.1f}" if device.type == "cpu" else f"{'':>9}"
+    print(f"{label:<24}{name:<10}{wall:>9.2f}{cpu_text}{flops / 1e9:>9.2f}"
+          f"{flops / wall / 1e6:>9.1f}")
+
+
 def report(device: torch.device, label: str, variants: dict, config: CCACConfig, args,
            results: dict, steps: int) -> None:
     batches = synthetic_batches(8, args.batch, device)
@@ -131,12 +182,36 @@ def report(device: torch.device, label: str, variants: dict, config: CCACConfig,
         wall, cpu_ms = time_updates(build(cls, config, device, args.generator, args.flag_share),
                                     batches, steps, args.repeats, device)
         results[(label, name)] = wall
-        cpu_text = f"{cpu_ms:>9.1f}" if device.type == "cpu" else f"{'':>9}"
-        print(f"{label:<24}{name:<9}{wall:>9.2f}{cpu_text}{flops / 1e9:>9.2f}"
-              f"{flops / wall / 1e6:>9.1f}")
+        row(label, name, wall, cpu_ms, flops, device)
     chosen = results[(label, "chosen")]
     print(f"{'':<24}" + ", ".join(f"{name} / chosen = {results[(label, name)] / chosen:.2f}"
                                   for name in variants if name != "chosen"))
+
+
+# The authors' code on this machine at 2 threads (SPEC 5.5): ms per pre-training step and per
+# policy-phase step (its policy update plus its generator step).
+REFERENCE_MS = {"pretrain": 36.0, "recipe": 128.0}
+RECIPE_STEPS = 200_000  # M and N of the reference schedule
+
+
+def report_recipe(device: torch.device, label: str, args, steps: int) -> None:
+    batches = synthetic_batches(8, args.batch, device)
+    config = CCACConfig(batch_size=args.batch, ood_source=args.ood_source)
+    assert config.generator_mode == "finetune"
+    walls, flops = {}, {}
+    for name, make in (("pretrain", lambda: PretrainStep(device, args.generator)),
+                       ("recipe", lambda: build(CCAC, config, device, args.generator,
+                                                args.flag_share))):
+        flops[name] = count_flops(make(), batches[0])
+        walls[name], cpu_ms = time_updates(make(), batches, steps, args.repeats, device)
+        row(label, name, walls[name], cpu_ms, flops[name], device)
+    hours = RECIPE_STEPS * (walls["pretrain"] + walls["recipe"]) / 3.6e6
+    reference = RECIPE_STEPS * sum(REFERENCE_MS.values()) / 3.6e6
+    rate = gemm_rate(device)
+    floor = RECIPE_STEPS * (flops["pretrain"] + flops["recipe"]) / rate / 1e9 / 3600
+    print(f"{'':<24}200k + 200k steps: {hours:.1f} h (the authors' code at 2 threads: "
+          f"{reference:.1f} h, {reference / hours:.2f}x this); a 512^3 matmul runs at "
+          f"{rate:.0f} GFLOP/s, so the FLOPs alone take {floor:.1f} h")
 
 
 def main() -> None:
@@ -153,22 +228,33 @@ def main() -> None:
     parser.add_argument("--no-cuda", action="store_true", help="skip the GPU even if present")
     args = parser.parse_args()
 
-    config = CCACConfig(batch_size=args.batch, ood_source=args.ood_source)
-    print(f"CCAC update, obs {OBS_DIM} act {ACT_DIM}, batch {args.batch}, "
+    config = CCACConfig(batch_size=args.batch, ood_source=args.ood_source,
+                        generator_mode="frozen")
+    print(f"CCAC, obs {OBS_DIM} act {ACT_DIM}, batch {args.batch}, "
           f"ood_source={args.ood_source}, flagged share "
           f"{'from the G.pt' if args.generator else args.flag_share}, "
           f"torch {torch.__version__}, {os.cpu_count()} CPUs visible")
-    print(f"{'device':<24}{'variant':<9}{'wall ms':>9}{'CPU ms':>9}{'GFLOP':>9}{'GFLOP/s':>9}")
+    header = f"{'device':<24}{'step':<10}{'wall ms':>9}{'CPU ms':>9}{'GFLOP':>9}{'GFLOP/s':>9}"
     variants = {"chosen": CCAC, "naive": NaiveCCAC, "plain": PlainCCAC}
-    results: dict = {}
-    for threads in [int(t) for t in args.threads.split(",")]:
-        torch.set_num_threads(threads)
-        report(torch.device("cpu"), f"CPU, {threads} thread(s)", variants, config, args, results,
-               args.steps)
+    devices = [(torch.device("cpu"), f"CPU, {t} thread(s)", t, args.steps)
+               for t in (int(t) for t in args.threads.split(","))]
     if torch.cuda.is_available() and not args.no_cuda:
         gpu = torch.device("cuda")
-        report(gpu, torch.cuda.get_device_name(gpu)[:23], variants, config, args, results,
-               args.steps * 5)
+        devices.append((gpu, torch.cuda.get_device_name(gpu)[:23], None, args.steps * 5))
+
+    print("\nThe policy update (generator frozen)")
+    print(header)
+    results: dict = {}
+    for device, label, threads, steps in devices:
+        if threads:
+            torch.set_num_threads(threads)
+        report(device, label, variants, config, args, results, steps)
+    print("\nThe reference recipe: generator pre-training, then policy steps that fine-tune it")
+    print(header)
+    for device, label, threads, steps in devices:
+        if threads:
+            torch.set_num_threads(threads)
+        report_recipe(device, label, args, steps)
 
 
 if __name__ == "__main__":

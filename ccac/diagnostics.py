@@ -264,3 +264,38 @@ def cost_values_of_runs(run_dirs, budgets, samples: int = 4096, seed: int = 0):
             rows.append({"task": run["task"], "method": method, "run_seed": run["seed"],
                          **row})
     return pd.DataFrame(rows)
+
+
+@torch.no_grad()
+def evaluation_metrics(algo, data: Dataset, budgets, rows: int = 2048, samples: int = 1024,
+                       seed: int = 0) -> dict[float, dict[str, float]]:
+    """What a CCAC training curve records beside each periodic evaluation, per budget b:
+
+    * ``lambda_c``, ``lambda_a``: the multipliers at kappa = b;
+    * ``q_cost_start_pi``: Q_c at the data's start states at the actor's action (above b: the
+      actor's bound cannot be met there);
+    * with a generator (the one being trained, if it is fine-tuned): ``ood_share``, the share
+      of ``samples`` pairs decoded for b that the classifier flags, their mean Q_c
+      ``ood_q_cost`` (the OOD term asks >= b) and ``ind_q_cost``, Q_c of data pairs within b
+      (the quantities of Fig. 6);
+    * the same at every budget: Q_c and Q_r at the data's actions against the returns the data
+      collected from there, discounted as each critic is (``critic_report``).
+
+    Draws only from its own seeded generators: the training streams are left as they were."""
+    common = critic_report(algo, data, rows=rows, seed=seed)
+    report = {}
+    for budget in budgets:
+        budget = float(budget)
+        kappa = torch.full((1,), budget, device=algo.device)
+        feature = algo.kappa_scale(kappa)
+        report[budget] = {"lambda_c": float(algo.lambda_c(feature)[0]),
+                          "lambda_a": float(algo.lambda_a(feature)[0]),
+                          "q_cost_start_pi": start_state_cost_values(
+                              algo, data, [budget], seed)[f"q_cost_start_pi@{budget:g}"]}
+    if getattr(algo, "generator", None) is not None:
+        for row in cost_values_by_budget(algo, algo.generator, data, budgets, samples, seed):
+            report[row["budget"]].update({key: row[key] for key in
+                                          ("ood_share", "ood_q_cost", "ind_q_cost")})
+    for values in report.values():
+        values.update(common)
+    return report

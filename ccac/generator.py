@@ -39,7 +39,7 @@ from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
 from ccac.io import atomic_path, write_csv, write_text
-from ccac.nets import mlp
+from ccac.nets import clamp_straight_through, fused_adam, mlp
 
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
@@ -126,9 +126,15 @@ class CVAE(nn.Module):
         return mean, log_std.clamp(self.log_std_min, self.log_std_max)
 
     def decode(self, z, kappa) -> torch.Tensor:
-        """``[s, a]`` of shape ``(B, obs_dim + act_dim)``, inside the state and action bounds."""
+        """``[s, a]`` of shape ``(B, obs_dim + act_dim)``, inside the state and action bounds.
+
+        The clamp passes the gradient straight through, as the reference's in-place clamp
+        does: a reconstruction outside the box is still pulled towards its target (a plain
+        clamp gives it no gradient, so a decoder output that overshoots stays there)."""
         sa = self.decoder(torch.cat([z, _column(kappa, z.shape[0], z)], dim=1))
-        return torch.clamp(sa, self.sa_low, self.sa_high)
+        if not torch.is_grad_enabled():
+            return sa.clamp(self.sa_low, self.sa_high)
+        return clamp_straight_through(sa, self.sa_low, self.sa_high)
 
     def forward(self, s, a, kappa, rng: torch.Generator | None = None):
         """Reconstruction through a reparameterised z ~ q: (recon ``[s, a]``, mean, log-std)."""
@@ -289,9 +295,9 @@ class GeneratorTrainer:
             raise ValueError("the generator is frozen; load it with trainable=True to train it")
         self.generator = generator
         self.config = generator.config if config is None else config
-        self.cvae_optim = torch.optim.Adam(generator.cvae.parameters(), lr=self.config.cvae_lr)
-        self.classifier_optim = torch.optim.Adam(generator.classifier.parameters(),
-                                                 lr=self.config.classifier_lr)
+        self.cvae_optim = fused_adam(generator.cvae.parameters(), self.config.cvae_lr)
+        self.classifier_optim = fused_adam(generator.classifier.parameters(),
+                                           self.config.classifier_lr)
         self.optimizers = {"cvae": self.cvae_optim, "classifier": self.classifier_optim}
 
     def update(self, batch: Batch, rng: torch.Generator | None = None

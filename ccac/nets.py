@@ -228,15 +228,18 @@ class LoopEnsembleCritic(nn.Module):
 LOG_MULTIPLIER_MIN, LOG_MULTIPLIER_MAX = -20.0, 5.0
 
 
-def clamp_straight_through(x: torch.Tensor, low: float, high: float) -> torch.Tensor:
-    """The clamped value with the gradient of the identity.
+def clamp_straight_through(x: torch.Tensor, low: float | torch.Tensor,
+                           high: float | torch.Tensor) -> torch.Tensor:
+    """The clamped value with the gradient of the identity; ``low``/``high`` are numbers or
+    tensors broadcast against ``x`` (per-column bounds).
 
-    The reference code clamps the multiplier's log in place on ``.data``, which is this: a
-    saturated multiplier still receives its loss's gradient, so once the constraint holds it can
-    come down again (a plain clamp would leave it stuck at exp(5), pulled back only by the
-    L2 term)."""
-    return x + (x.clamp(low, high) - x).detach()
-
+    The reference code clamps in place on ``.data`` (the multipliers' log lambda, the CVAE
+    decoder's output), which is this: a saturated multiplier still receives its loss's
+    gradient, so once the constraint holds it can come down again (a plain clamp would leave it
+    stuck at exp(5), pulled back only by the L2 term), and a decoder output outside the box
+    is still pulled towards its target. ``x - x.detach()`` is exactly 0, so the value is the
+    clamped one to the last bit (``x + (clamp(x) - x).detach()`` may round off the bound)."""
+    return (x - x.detach()) + x.clamp(low, high).detach()
 
 
 class MultiplierNet(nn.Module):
@@ -352,6 +355,16 @@ class LogScalar(nn.Module):
 
     def forward(self) -> torch.Tensor:
         return self.log_value.exp()
+
+
+def fused_adam(params, lr: float) -> torch.optim.Optimizer:
+    """Adam in torch's fused kernel: the same algorithm in one pass over each tensor, about 3x
+    faster than the default per-tensor loop on a CPU (torch >= 2.4; older versions lack it)."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr)
 
 
 @torch.no_grad()

@@ -104,12 +104,19 @@ class PeriodicEvaluation:
     """Rollouts during training, for training curves (Fig. 9) only: the saved model is always
     the final one, never the one that did best here.
 
+    Each row is one budget at one step: the mean returns, both normalisations (the paper's
+    against ``data``, the training dataset: NaN at a budget no trajectory of it satisfies, as
+    under the partial filter) and, for an algorithm with ``evaluation_metrics(data, budgets)``
+    (CCAC), what it reports of its critics and multipliers at that budget, from the dataset.
+
     The envs re-seed numpy's and python's global generators, so their states are restored
     afterwards: a run with evaluation draws the same batches as one without.
     """
 
-    def __init__(self, task, budgets, episodes: int, seed: int):
+    def __init__(self, task, budgets, episodes: int, seed: int, data=None):
         self.task, self.budgets, self.episodes, self.seed = task, list(budgets), episodes, seed
+        self.data = data
+        self.returns = None if data is None else data.episode_returns()
         self.pool = None
 
     def __call__(self, agent, step: int) -> list[dict]:
@@ -126,13 +133,25 @@ class PeriodicEvaluation:
         finally:
             np.random.set_state(saved[0])
             random.setstate(saved[1])
+        extras = {}
+        if self.data is not None and hasattr(agent, "evaluation_metrics"):
+            extras = agent.evaluation_metrics(self.data, self.budgets)
         rows = []
         for budget, group in table.groupby("budget"):
             reward, cost = group["reward_return"].to_numpy(), group["cost_return"].to_numpy()
             reward_dsrl, cost_dsrl = metrics.dsrl_normalise(reward, cost, budget, self.task)
+            reward_paper = cost_paper = float("nan")
+            if self.returns is not None:
+                try:
+                    low, high = metrics.paper_reference(*self.returns, budget)
+                    reward_paper, cost_paper = (float(v.mean()) for v in metrics.paper_normalise(
+                        reward, cost, budget, low, high))
+                except ValueError:  # no trajectory within the budget, or an empty range
+                    pass
             rows.append({"step": step, "budget": budget, "reward_return": reward.mean(),
-                         "cost_return": cost.mean(), "reward_norm_dsrl": reward_dsrl.mean(),
-                         "cost_norm_dsrl": cost_dsrl.mean()})
+                         "cost_return": cost.mean(), "reward_norm": reward_paper,
+                         "cost_norm": cost_paper, "reward_norm_dsrl": reward_dsrl.mean(),
+                         "cost_norm_dsrl": cost_dsrl.mean(), **extras.get(float(budget), {})})
         return rows
 
     def close(self) -> None:
@@ -246,7 +265,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     evaluate = None
     if eval_every:
         evaluate = PeriodicEvaluation(task, eval_budgets or [budget], eval_episodes,
-                                      seed=EVAL_SEED_OFFSET + seed)
+                                      seed=EVAL_SEED_OFFSET + seed, data=data)
 
     started = time.perf_counter()
     bar = tqdm(total=steps, initial=start_step, disable=not progress, desc=cls.name,

@@ -15,7 +15,7 @@ import torch
 
 from ccac import cli
 from ccac.algos import ccac as C
-from ccac.algos.base import get_algorithm, load_policy
+from ccac.algos.base import AlgoConfig, Algorithm, get_algorithm, load_policy
 from ccac.algos.ccac import CCAC, CCACConfig
 from ccac.data import dataset
 from ccac.data.sampling import Batch, TransitionSampler, random_batch
@@ -147,6 +147,94 @@ def test_multiplier_networks_are_positive_and_clamped():
     assert net.net[-1].bias.grad.abs().sum() > 0
     scalar = ScalarMultiplier()
     torch.testing.assert_close(scalar(kappa), torch.ones(3))
+
+
+class _TwoParameters(Algorithm):
+    """Two scalar parameters p and q, each with a loss of its own, stepped in turns through
+    ``Algorithm.step``: with ``shared`` in one Adam whose gradients are zeroed, not dropped
+    (the reference's multiplier optimiser), else with one Adam each."""
+
+    name, Config, default_steps = "two_parameters", AlgoConfig, 1
+
+    def __init__(self, shared: bool, lr: float = 0.1):
+        super().__init__(AlgoConfig(), 1, 1, 0.0)
+        self.p, self.q = torch.nn.Parameter(torch.zeros(())), torch.nn.Parameter(torch.zeros(()))
+        if shared:
+            both = torch.optim.Adam([self.p, self.q], lr=lr)
+            self.optimizers = {"p": both, "q": both}
+            self.grads_zeroed_not_dropped = frozenset({"p", "q"})
+        else:
+            self.optimizers = {"p": torch.optim.Adam([self.p], lr=lr),
+                               "q": torch.optim.Adam([self.q], lr=lr)}
+
+    def turns(self, n: int, grad_p: float = 2.0, grad_q: float = 3.0) -> None:
+        for _ in range(n):
+            self.step("p", grad_p * self.p)  # d/dp = grad_p; q is not in this loss
+            self.step("q", grad_q * self.q)
+
+    def update(self, batch):
+        raise NotImplementedError
+
+    def act(self, obs, kappa):
+        raise NotImplementedError
+
+
+def test_shared_optimiser_moves_the_other_parameter_by_momentum_by_hand():
+    lr, b1, b2, eps = 0.1, 0.9, 0.999, 1e-8
+    shared, separate = _TwoParameters(shared=True, lr=lr), _TwoParameters(shared=False, lr=lr)
+    shared.turns(1)
+    separate.turns(1)
+    # Turn 1, p's loss (gradient 2): Adam's first step is lr * sign(g); q has no gradient yet,
+    # so the shared Adam skips it, as torch 1.13's did on the reference's first step.
+    # Turn 2, q's loss (gradient 3): q takes its first step; in the shared Adam p's gradient
+    # is now a zero tensor, so p takes a second, momentum-only step:
+    m, v = b1 * (1 - b1) * 2.0, b2 * (1 - b2) * 4.0  # p's moments after a 2 and then a 0
+    p_second = lr * (m / (1 - b1 ** 2)) / (math.sqrt(v / (1 - b2 ** 2)) + eps)
+    assert p_second == pytest.approx(0.0670, abs=1e-4)  # 0.9474 / 1.4139 * 0.1
+    assert shared.p.item() == pytest.approx(-lr - p_second, rel=1e-6)
+    assert shared.q.item() == pytest.approx(-lr, rel=1e-6)
+    assert separate.p.item() == pytest.approx(-lr, rel=1e-6)  # one step, none on q's turn
+    assert separate.q.item() == pytest.approx(-lr, rel=1e-6)
+
+
+def test_shared_optimiser_moves_a_steadily_pushed_parameter_about_1_4_times_as_far():
+    # Under a constant gradient a parameter with its own Adam moves lr per step. Sharing, it
+    # is stepped twice per turn pair (gradient g, then 0): its first moment settles at
+    # 0.1 / 0.19 g and 0.09 / 0.19 g, its second at about g^2 / 2, so a pair of steps moves
+    # (0.526 + 0.474) / sqrt(0.5) = sqrt(2) lr.
+    shared, separate = _TwoParameters(shared=True, lr=1e-3), _TwoParameters(shared=False, lr=1e-3)
+    shared.turns(3000)
+    separate.turns(3000)
+    assert separate.p.item() == pytest.approx(-3.0, rel=1e-3)
+    assert shared.p.item() / separate.p.item() == pytest.approx(math.sqrt(2), rel=0.03)
+
+
+def test_ccac_shared_multiplier_optimiser_steps_lambda_a_on_lambda_cs_turn():
+    shared, separate = make_algo(), make_algo(multiplier_optimizer="separate")
+    assert CCACConfig().multiplier_optimizer == "shared"  # the reference's, the default
+    assert "multipliers" in shared.optimizers and "lambda_a" not in shared.optimizers
+    assert {"lambda_c", "lambda_a"} <= separate.optimizers.keys()
+    batch = make_batch()
+    for algo in (shared, separate):
+        algo.update(batch)
+        x = torch.cat([batch.obs, algo.kappa_scale(batch.kappa)[:, None]], dim=1)
+        before = [p.detach().clone() for p in algo.lambda_a.parameters()]
+        algo._critic_step(batch, x)  # lambda_c's turn: lambda_a has no loss in this pass
+        after = list(algo.lambda_a.parameters())
+        if algo is separate:
+            assert all(torch.equal(b, a) for b, a in zip(before, after))
+            continue
+        optimizer = algo.optimizers["multipliers"]
+        lr, (b1, b2), eps = (optimizer.defaults[k] for k in ("lr", "betas", "eps"))
+        for b, param in zip(before, after):
+            state = optimizer.state[param]
+            t = float(state["step"])
+            assert t == 2  # its own step on the actor's turn, and this one
+            # This step's moments are the first step's times beta: undo them for the check.
+            m, v = state["exp_avg"] / b1, state["exp_avg_sq"] / b2
+            step = lr * (b1 * m / (1 - b1 ** t)) / ((b2 * v / (1 - b2 ** t)).sqrt() + eps)
+            torch.testing.assert_close(param.detach(), b - step, rtol=1e-5, atol=1e-8)
+            assert not torch.equal(param.detach(), b)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -503,11 +591,11 @@ def test_gathered_and_masked_ood_rows_give_the_same_update(ood_source):
 def test_no_flagged_pair_leaves_lambda_c_to_its_l2_and_the_critic_to_bellman():
     algo = make_algo(ood_source="offline")
     batch = make_batch(kappa=torch.full((32,), 3.0), next_kappa=torch.full((32,), 3.0))
+    params = [p.detach().clone() for p in algo.lambda_c.parameters()]
     metrics = algo.update(batch)  # all budgets equal: no partner has a larger kappa
     assert float(metrics["ood_share"]) == 0.0 and float(metrics["ood_q_cost"]) == 0.0
-    params = list(algo.lambda_c.parameters())
     assert float(metrics["loss_lambda_c"]) == pytest.approx(
-        float(C.l2_penalty([p.detach() for p in params], 0.01)), rel=1e-3)
+        float(C.l2_penalty(params, 0.01)), rel=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1128,7 +1216,8 @@ def test_relabelled_rows_take_a_partners_budget_and_spend_it_by_hand():
 
 
 def test_relabelled_cost_target_bootstraps_at_the_budget_left():
-    algo = make_algo(kappa_relabel=1.0, cost_gamma=1.0)
+    # Frozen: a fine-tuning step would draw from algo.rng before the relabelling does.
+    algo = make_algo(kappa_relabel=1.0, cost_gamma=1.0, generator_mode="frozen")
     batch = make_batch(seed=2)
     calls = []
     original = algo.cost_values

@@ -102,6 +102,30 @@ def test_sample_shapes_and_bounds():
     assert torch.equal(s, s2)
 
 
+def test_decoder_clamp_passes_the_gradient_straight_through():
+    """The reference clamps the decoded pair in place, so the gradient of the reconstruction
+    loss reaches the decoder even where its output is outside the box: d loss / d output is
+    that of the clamped value, as if the clamp were the identity. A plain clamp gives 0 there."""
+    generator = tiny_generator()
+    cvae = generator.cvae
+    with torch.no_grad():
+        cvae.decoder[-1].weight.zero_()
+        # Raw outputs: state dims 5 (above the box's 2), action dims -4 (below -1).
+        cvae.decoder[-1].bias.copy_(torch.tensor([5.0] * OBS_DIM + [-4.0] * ACT_DIM))
+    z, kappa = torch.zeros(3, SMALL.latent_dim), torch.tensor([0.0, 1.0, 2.0])
+    target = torch.zeros(3, OBS_DIM + ACT_DIM)
+    sa = cvae.decode(z, kappa)
+    # The value is the clamp's to the last bit.
+    assert torch.equal(sa, torch.tensor([[2.0] * OBS_DIM + [-1.0] * ACT_DIM] * 3))
+    ((sa - target) ** 2).sum().backward()
+    # The bias sees every row's 2 (clamped - target): 3 rows x 2 x 2 = 12 for the states,
+    # 3 x 2 x -1 = -6 for the actions; the plain clamp would give exactly 0.
+    torch.testing.assert_close(cvae.decoder[-1].bias.grad,
+                               torch.tensor([12.0] * OBS_DIM + [-6.0] * ACT_DIM))
+    with torch.no_grad():  # sampling, without a graph, gives the same values
+        assert torch.equal(cvae.decode(z, kappa), sa.detach())
+
+
 def test_sample_clips_latent_and_uses_each_kappa():
     generator = tiny_generator()
     seen = {}

@@ -54,6 +54,9 @@ class Algorithm(ABC):
     # episodes, act(obs, kappa, env_ids) with the envs' ids, and observe(env_ids, rewards,
     # costs) after each step.
     stateful: ClassVar[bool] = False
+    # Optimisers whose gradients ``step`` zeroes instead of dropping (set_to_none=False), so
+    # Adam also moves, by its momentum, parameters that the pass's loss does not involve.
+    grads_zeroed_not_dropped: frozenset[str] = frozenset()
 
     def __init__(self, config: AlgoConfig, obs_dim: int, act_dim: int, budget: float,
                  device: str | torch.device = "cpu"):
@@ -108,6 +111,8 @@ class Algorithm(ABC):
         for name, opt in self.optimizers.items():
             if "optimizers" in state:
                 opt.load_state_dict(state["optimizers"][name])
+                if name in self.grads_zeroed_not_dropped:
+                    _restore_zeroed_grads(opt)
         self.load_extra_state(state.get("extra", {}))
 
     # -- helpers for subclasses --------------------------------------------------------------------
@@ -116,15 +121,27 @@ class Algorithm(ABC):
         registered, such as an optional network's, are skipped). Several optimisers share a
         pass when their losses involve disjoint parameters and detach every cross term."""
         names = (names,) if isinstance(names, str) else names
-        optimizers = [self.optimizers[name] for name in names if name in self.optimizers]
-        for optimizer in optimizers:
-            optimizer.zero_grad(set_to_none=True)
+        names = [name for name in names if name in self.optimizers]
+        optimizers = [self.optimizers[name] for name in names]
+        for name, optimizer in zip(names, optimizers):
+            optimizer.zero_grad(set_to_none=name not in self.grads_zeroed_not_dropped)
         loss.backward()
         for optimizer in optimizers:
             optimizer.step()
 
     def as_tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(array, dtype=np.float32), device=self.device)
+
+
+def _restore_zeroed_grads(optimizer: torch.optim.Optimizer) -> None:
+    """Give every parameter the optimiser has stepped a zero gradient, as it has in the run
+    that saved the state: there each gradient, once made, is only ever zeroed, so Adam steps
+    the parameter in every later pass. Without this a resumed run would skip those steps until
+    the parameter's own loss came round again, and part from the unbroken run."""
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            if param.grad is None and optimizer.state.get(param):
+                param.grad = torch.zeros_like(param)
 
 
 def get_algorithm(name: str) -> type[Algorithm]:

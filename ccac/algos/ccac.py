@@ -59,13 +59,15 @@ from ccac.nets import (
     MultiplierNet,
     ScalarMultiplier,
     SquashedGaussianActor,
+    fused_adam,
     mlp,
 )
 
 OOD_SOURCES = ("cvae", "offline", "both", "none")
 GENERATED_SOURCES = ("cvae", "both")  # the sources that decode pairs with the CVAE
 REWARD_CRITICS = ("bellman", "iql")
-GENERATOR_MODES = ("frozen", "finetune")
+GENERATOR_MODES = ("finetune", "frozen")
+MULTIPLIER_OPTIMIZERS = ("shared", "separate")
 LAMBDA_C_KINDS = ("network", "scalar")
 KAPPA_INPUTS = ("normalised", "log", "raw")
 COST_AGGREGATES = ("min", "mean", "max")
@@ -87,7 +89,8 @@ class CCACConfig(AlgoConfig):
     cost_scale: float = 1.0  # costs likewise; kappa labels stay in raw cost units
     actor_lr: float = 1e-4  # Adam learning rate of the actor
     critic_lr: float = 1e-3  # Adam learning rate of Q_r, Q_c (and V with reward_critic=iql)
-    multiplier_lr: float = 1e-4  # Adam learning rate of lambda_c and lambda_a (one Adam each)
+    multiplier_lr: float = 1e-4  # Adam learning rate of lambda_c and lambda_a
+    multiplier_optimizer: str = "shared"  # one Adam for both multipliers (reference) | separate
     multiplier_l2: float = 0.01  # coefficient of sum ||theta||^2 added to each multiplier loss
     hidden_dim: int = 256  # width of the hidden layers of actor, critics and V
     hidden_layers: int = 2  # their number of hidden layers
@@ -101,7 +104,8 @@ class CCACConfig(AlgoConfig):
     lambda_c: str = "network"  # the OOD multiplier: "network" of kappa, or one "scalar"
     reward_critic: str = "bellman"  # bellman (Eq. 7) | iql (expectile V, Table 6)
     iql_tau: float = 0.7  # expectile of the IQL value regression
-    generator_mode: str = "frozen"  # frozen (paper) | finetune (reference code: keeps training)
+    generator_mode: str = "finetune"  # finetune: one generator step per policy step (reference
+    # code; Algorithm 1 line 14) | frozen: the pre-trained generator as it is
     kappa_input: str = "raw"  # network input: raw (reference) | normalised (/ max) | log (log1p)
     cost_aggregate: str = "min"  # Q_c over members for targets and actor: min (reference)|mean|max
     critic_output: str = "softplus"  # critics' output: softplus, Q >= 0 (reference) | linear
@@ -117,6 +121,7 @@ class CCACConfig(AlgoConfig):
         super().__post_init__()
         for name, allowed in (("ood_source", OOD_SOURCES), ("reward_critic", REWARD_CRITICS),
                               ("generator_mode", GENERATOR_MODES),
+                              ("multiplier_optimizer", MULTIPLIER_OPTIMIZERS),
                               ("lambda_c", LAMBDA_C_KINDS), ("kappa_input", KAPPA_INPUTS),
                               ("cost_aggregate", COST_AGGREGATES),
                               ("critic_output", CRITIC_OUTPUTS),
@@ -380,16 +385,6 @@ class MissingGeneratorError(ValueError):
     """The configured OOD source needs a generator file and none was given."""
 
 
-def _adam(params, lr: float) -> torch.optim.Optimizer:
-    # The fused kernel is the same algorithm in one pass over each tensor: about 3x faster
-    # than the default per-tensor loop on a CPU (torch >= 2.4; older versions lack it).
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, lr=lr)
-
-
 class CCAC(Algorithm):
     name = "ccac"
     Config = CCACConfig
@@ -423,18 +418,30 @@ class CCAC(Algorithm):
                      "cost_critic_target": self.cost_critic_target,
                      "lambda_c": self.lambda_c, "lambda_a": self.lambda_a,
                      "kappa_scale": self.kappa_scale}
-        self.optimizers = {"actor": _adam(self.actor.parameters(), c.actor_lr),
-                           "reward_critic": _adam(self.reward_critic.parameters(), c.critic_lr),
-                           "cost_critic": _adam(self.cost_critic.parameters(), c.critic_lr),
-                           "lambda_c": _adam(self.lambda_c.parameters(), c.multiplier_lr),
-                           "lambda_a": _adam(self.lambda_a.parameters(), c.multiplier_lr)}
+        self.optimizers = {"actor": fused_adam(self.actor.parameters(), c.actor_lr),
+                           "reward_critic": fused_adam(self.reward_critic.parameters(),
+                                                       c.critic_lr),
+                           "cost_critic": fused_adam(self.cost_critic.parameters(), c.critic_lr)}
+        if c.multiplier_optimizer == "shared":
+            # The reference's one Adam over both multipliers. Its gradients are zeroed, not
+            # dropped, before each pass: the multiplier whose loss is not in the pass still
+            # takes Adam's momentum step (about 1.4x the movement of its own Adam under a
+            # steady gradient), as torch < 2.0's zero_grad() did in the reference.
+            self.optimizers["multipliers"] = fused_adam(
+                [*self.lambda_c.parameters(), *self.lambda_a.parameters()], c.multiplier_lr)
+            self.grads_zeroed_not_dropped = frozenset({"multipliers"})
+            self._multiplier_optimizers = ("multipliers", "multipliers")
+        else:
+            self.optimizers["lambda_c"] = fused_adam(self.lambda_c.parameters(), c.multiplier_lr)
+            self.optimizers["lambda_a"] = fused_adam(self.lambda_a.parameters(), c.multiplier_lr)
+            self._multiplier_optimizers = ("lambda_c", "lambda_a")
         self.value = None
         if c.reward_critic == "iql":
             # V(s, kappa) >= 0 like the critics it summarises; (B, obs + 1) -> (B,).
             self.value = nn.Sequential(mlp(obs_dim + 1, 1, hidden), nn.Softplus(),
                                        nn.Flatten(0)).to(self.device)
             self.nets["value"] = self.value
-            self.optimizers["value"] = _adam(self.value.parameters(), c.critic_lr)
+            self.optimizers["value"] = fused_adam(self.value.parameters(), c.critic_lr)
 
         self._lambda_c_params = list(self.lambda_c.parameters())
         self._lambda_a_params = list(self.lambda_a.parameters())
@@ -605,7 +612,9 @@ class CCAC(Algorithm):
                     lambda_ood, q_ood, epsilon, mask, self._lambda_c_params, c.multiplier_l2)
             losses["loss_cost_critic"] = cost_critic_loss(q_cost, cost_target, q_ood, lambda_ood,
                                                           epsilon, mask)
-        self.step(("value", "reward_critic", "cost_critic", "lambda_c"), sum(losses.values()))
+        # Without OOD pairs lambda_c has no loss, and the reference then steps no multiplier.
+        multiplier = () if pairs is None else (self._multiplier_optimizers[0],)
+        self.step(("value", "reward_critic", "cost_critic", *multiplier), sum(losses.values()))
 
         metrics = {name: loss.detach() for name, loss in losses.items()}
         with torch.no_grad():
@@ -640,7 +649,7 @@ class CCAC(Algorithm):
         loss_actor = actor_loss(q_reward_pi, q_cost_pi, lambda_a, bound,
                                 bc_weight=c.bc_weight, act_pi=xa_pi[:, -self.act_dim:],
                                 act_data=batch.act)
-        self.step(("actor", "lambda_a"), loss_actor + loss_lambda_a)
+        self.step(("actor", self._multiplier_optimizers[1]), loss_actor + loss_lambda_a)
         return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
                 "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
                 "actor_bound": bound.mean(), "lambda_a": lambda_a.detach().mean()}
@@ -733,6 +742,11 @@ class CCAC(Algorithm):
             return fn(self.kappa_scale(kappa))
         values, inverse = torch.unique(kappa, return_inverse=True)
         return fn(self.kappa_scale(values))[inverse]
+
+    def evaluation_metrics(self, data: Dataset, budgets) -> dict[float, dict[str, float]]:
+        """Training-curve figures per budget, from the dataset (ccac.diagnostics)."""
+        from ccac.diagnostics import evaluation_metrics
+        return evaluation_metrics(self, data, budgets)
 
     # -- acting and state --------------------------------------------------------------------------
     @torch.no_grad()

@@ -195,6 +195,8 @@ def train_options():
                       ("eval_every", "--eval-every"), ("eval_episodes", "--eval-episodes")):
         if train.get(key) is not None:
             options.append(f"{flag} {int(train[key])}")
+    if train.get("eval_budgets"):
+        options.append("--eval-budgets " + ",".join(f"{float(b):g}" for b in train["eval_budgets"]))
     return " ".join(options)
 
 

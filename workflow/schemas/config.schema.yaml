@@ -186,6 +186,15 @@ properties:
         type: [integer, "null"]
         minimum: 1
         default: null
+      eval_budgets:
+        description: >
+          Budgets of each periodic evaluation (`ccac train --eval-budgets`; null = the run's
+          training budget, the task's evaluation budget unless the method sets one).
+        type: [array, "null"]
+        items: {type: number, minimum: 0}
+        minItems: 1
+        uniqueItems: true
+        default: null
 
   rollout:
     type: object
