@@ -44,6 +44,8 @@ localrules:
     fig5_ood_source,
     table6,
     fig9_training_curves,
+    ccac_convergence,
+    convergence,
 
 
 include: "workflow/rules/common.smk"

@@ -177,21 +177,20 @@ def cmd_report_fig6(args) -> None:
 
 
 def cmd_diagnose(args) -> None:
-    from ccac.algos.base import load_policy, read_run_config, run_file
+    from ccac.algos.base import load_policy
     from ccac.data import dataset
     from ccac.diagnostics import (action_preference, classifier_preference,
-                                  cost_excess_by_kappa, critic_report, start_state_cost_values)
-    from ccac.generator import load_generator
+                                  cost_excess_by_kappa, critic_report, run_generator,
+                                  start_state_cost_values)
 
     algo, data = load_policy(args.policy), dataset.load(args.data)
     report = critic_report(algo, data, rows=args.rows)
     report.update(cost_excess_by_kappa(algo, data, rows=args.rows))
     report.update(start_state_cost_values(algo, data, args.budgets))
     report.update(action_preference(algo, data, max(args.budgets), rows=args.rows))
-    generator = run_file(read_run_config(args.policy), "generator")
+    generator = run_generator(args.policy, algo.device)
     if generator is not None:
-        report.update(classifier_preference(load_generator(generator, algo.device), data,
-                                            args.budgets, rows=args.rows))
+        report.update(classifier_preference(generator, data, args.budgets, rows=args.rows))
     width = max(map(len, report))
     for key, value in report.items():
         print(f"{key:<{width}}  {value:.4g}")
@@ -262,6 +261,18 @@ def cmd_report_fig9(args) -> None:
     from ccac.report.tables import training_curves
 
     _write_figure(training_curves(args.runs), args.table_out, args.out, plot_training_curves)
+
+
+def cmd_report_convergence(args) -> None:
+    from ccac.io import write_text
+    from ccac.report.figures import plot_ccac_convergence
+    from ccac.report.tables import ccac_curves, convergence_check, render_convergence_markdown
+
+    curves = ccac_curves(args.runs)
+    check = convergence_check(curves)
+    _write_figure(curves, args.table_out, args.out, plot_ccac_convergence)
+    write_text(args.check_out, render_convergence_markdown(check) + "\n")
+    print(render_convergence_markdown(check))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -457,6 +468,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="figure files (.png and/or .pdf)")
     p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
     p.set_defaults(handler=cmd_report_fig9)
+
+    p = rsub.add_parser("convergence", help="CCAC's training curves with its multipliers, OOD "
+                        "share and critics on the data, and whether the critics have converged")
+    p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
+                   help="CCAC run directories of `ccac train --eval-every K`, laid out as "
+                   ".../<task>/<method>/<dataset>/seed<S>")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+    p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
+    p.add_argument("--check-out", required=True, metavar="MD",
+                   help="the convergence rule's verdict per window (Markdown)")
+    p.set_defaults(handler=cmd_report_convergence)
 
     p = rsub.add_parser("fig3", help="Fig. 3: reward and cost returns against the evaluation "
                         "budget for budget-adaptive methods, with the line cost = budget")

@@ -232,6 +232,27 @@ def cost_values_by_budget(algo, generator, data: Dataset, budgets, samples: int 
     return rows
 
 
+def run_generator(run_dir, device: str | torch.device = "cpu"):
+    """The generator a CCAC run finished training with, frozen: the pre-trained file its
+    config.json names, with the weights its policy.pt carries when the run fine-tuned it
+    (``generator_mode=finetune``, the reference recipe); None for a run without one."""
+    from ccac.algos.base import read_run_config, run_file
+    from ccac.generator import GeneratorError, load_generator
+
+    path = run_file(read_run_config(run_dir), "generator")
+    if path is None:
+        return None
+    generator = load_generator(path, device)
+    nets = torch.load(Path(run_dir) / "policy.pt", map_location="cpu", weights_only=True)["nets"]
+    if "generator" in nets:
+        try:
+            generator.load_state_dict(nets["generator"])
+        except RuntimeError as err:
+            raise GeneratorError(f"{run_dir}/policy.pt: its fine-tuned generator does not fit "
+                                 f"{path} ({str(err).splitlines()[0]})") from None
+    return generator
+
+
 def _mean(values: torch.Tensor) -> float:
     return float(values.mean()) if values.numel() else float("nan")
 
@@ -244,7 +265,6 @@ def cost_values_of_runs(run_dirs, budgets, samples: int = 4096, seed: int = 0):
 
     from ccac.algos.base import load_policy, read_run_config, run_file
     from ccac.data import dataset
-    from ccac.generator import load_generator
 
     rows = []
     for run_dir in run_dirs:
@@ -252,14 +272,13 @@ def cost_values_of_runs(run_dirs, budgets, samples: int = 4096, seed: int = 0):
         if run["algorithm"] != "ccac":
             raise ValueError(f"{run_dir}: Fig. 6 needs CCAC runs, this one is "
                              f"{run['algorithm']}")
-        generator = run_file(run, "generator")
-        if generator is None:
+        if run_file(run, "generator") is None:
             raise ValueError(f"{run_dir}: trained without a generator (ood_source "
                              f"{run['config'].get('ood_source')}): no OOD pairs to evaluate")
         algo = load_policy(run_dir)
         data = dataset.load(run_file(run, "data"))
         method = Path(run_dir).parts[-3] if len(Path(run_dir).parts) >= 4 else "ccac"
-        for row in cost_values_by_budget(algo, load_generator(generator, algo.device), data,
+        for row in cost_values_by_budget(algo, run_generator(run_dir, algo.device), data,
                                          budgets, samples=samples, seed=seed):
             rows.append({"task": run["task"], "method": method, "run_seed": run["seed"],
                          **row})

@@ -744,6 +744,24 @@ def generator_file(tmp_path, data_file):
     return path
 
 
+@pytest.mark.parametrize("mode", C.GENERATOR_MODES)
+def test_diagnostics_read_the_generator_the_run_finished_with(tmp_path, data_file,
+                                                              generator_file, mode):
+    from ccac.diagnostics import run_generator
+    out = tmp_path / mode
+    algo = train("ccac", data_file, out, steps=5, overrides=TINY_OVERRIDES +
+                 [f"generator_mode={mode}"], device="cpu", progress=False,
+                 generator=str(generator_file))
+    generator = run_generator(out)
+    pretrained = load_generator(generator_file).state_dict()
+    trained = algo.generator.state_dict()
+    for key, value in generator.state_dict().items():
+        assert torch.equal(value, trained[key].cpu()), key
+    changed = any(not torch.equal(v, pretrained[k]) for k, v in generator.state_dict().items())
+    assert changed == (mode == "finetune")
+    assert not any(p.requires_grad for p in generator.parameters())
+
+
 def test_train_ccac_writes_run_dir_and_loads_without_generator(tmp_path, data_file,
                                                                generator_file):
     out = tmp_path / "run"

@@ -377,3 +377,62 @@ def test_training_curves_by_hand(tmp_path):
     bare.mkdir()
     with pytest.raises(FileNotFoundError, match="--eval-every"):
         training_curves([bare])
+
+
+def _ccac_eval_log(run, steps, budgets, q_cost, q_reward, cost):
+    """An eval_log.csv of a CCAC run: ``q_cost``/``q_reward`` per step, ``cost(budget, i)``."""
+    rows = []
+    for i, step in enumerate(steps):
+        for budget in budgets:
+            rows.append({"step": step, "budget": budget, "reward_return": 1.0,
+                         "cost_return": cost(budget, i), "reward_norm": 0.5,
+                         "cost_norm": cost(budget, i) / budget, "lambda_c": 1.0,
+                         "lambda_a": 2.0, "ood_share": 0.3, "q_cost_data": q_cost[i],
+                         "mc_cost_data": 12.0, "q_reward_data": q_reward[i],
+                         "mc_reward_data": 6.0, "q_cost_start_pi": 4.0})
+    run.mkdir(parents=True)
+    pd.DataFrame(rows).to_csv(run / "eval_log.csv", index=False)
+    return run
+
+
+def test_convergence_rule_by_hand(tmp_path):
+    from ccac.report.figures import plot_ccac_convergence
+    from ccac.report.tables import ccac_curves, convergence_check, render_convergence_markdown
+
+    steps = list(range(0, 22500, 2500))  # 9 points, 0 .. 20000
+    # Q_c rises 10 -> 20 until step 10000, then holds within +-1%; Q_r holds at 5.
+    q_cost = [10.0, 12.5, 15.0, 17.5, 20.0, 20.2, 19.8, 20.1, 20.0]
+    q_reward = [5.0] * 9
+    # Budget 3: noise around 2 (no trend); budget 9: +2 per point until 10000, then flat.
+    noise = [0.3, -0.3, 0.2, -0.2, 0.3, -0.3, 0.2, -0.2, 0.1]
+    runs = [_ccac_eval_log(tmp_path / "BallRun" / "ccac" / "full-p1.0" / "seed0", steps,
+                           (3.0, 9.0), q_cost, q_reward,
+                           lambda b, i: 2.0 + noise[i] if b == 3.0 else 2.0 * min(i, 4))]
+    # A second run whose critics hold but whose cost keeps rising by 1 per point at budget 3.
+    runs.append(_ccac_eval_log(tmp_path / "BallCircle" / "ccac" / "full-p1.0" / "seed0",
+                               steps, (3.0,), [20.0] * 9, q_reward, lambda b, i: float(i)))
+    curves = ccac_curves(runs)
+    check = convergence_check(curves).set_index(["task", "start"])
+    # Windows of 10000 steps: starts 0 .. 10000.
+    assert check.loc["BallRun"].index.tolist() == [0, 2500, 5000, 7500, 10000]
+    # From 10000: Q_c's range is 0.4 / 20.02 = 2%, budget 9's line is flat, budget 3 is noise.
+    assert check.loc[("BallRun", 10000), "converged"]
+    assert check.loc[("BallRun", 10000), "q_cost_range"] == pytest.approx(0.4 / 20.02)
+    assert check.loc[("BallRun", 10000), "cost_trend"] == 0.0
+    # From 5000 Q_c moves 15 -> 20.2 (> 10%): not converged, whatever the cost does.
+    assert not check.loc[("BallRun", 5000), "converged"]
+    # BallCircle: critics flat, but the cost rises by 4 across every window, an exact line
+    # (standard error 0), against an allowance of max(1, 0.2 x 3) = 1: a trend of 4.
+    assert check.loc["BallCircle", "cost_trend"].tolist() == pytest.approx([4.0] * 5)
+    assert not check.loc["BallCircle", "converged"].any()
+    text = render_convergence_markdown(check.reset_index())
+    assert "BallRun / ccac: converged from step 10000" in text
+    assert "BallCircle / ccac: not converged within the curve" in text
+    plot_ccac_convergence(curves, tmp_path / "convergence.png")
+    assert (tmp_path / "convergence.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="no column 'reward_norm', 'cost_norm', 'lambda_c'"):
+        bare = tmp_path / "BallRun" / "bc_safe" / "full-p1.0" / "seed0"
+        bare.mkdir(parents=True)
+        pd.DataFrame({"step": [1], "budget": [5.0], "reward_return": [1.0],
+                      "cost_return": [0.0]}).to_csv(bare / "eval_log.csv", index=False)
+        ccac_curves([bare])

@@ -222,3 +222,48 @@ def plot_training_curves(curves, out: str | os.PathLike) -> None:
                            label=f"budget {budget:g}")
         _finish_row(row, task, ("reward return", "cost return"), "training step")
     _save(fig, out)
+
+
+def plot_ccac_convergence(curves, out: str | os.PathLike) -> None:
+    """CCAC's training curves with what they rest on, one row of five panels per task and
+    method: the evaluated cost (budgets dashed) and the paper's normalised reward at each
+    budget; the multipliers lambda_a (solid) and lambda_c (dotted) at each budget; the share of
+    pairs decoded for each budget that the classifier flags; and Q_c and Q_r on the data
+    against the returns the data collected from there (dashed).
+
+    ``curves`` is :func:`ccac.report.tables.ccac_curves`' table."""
+    if len(curves) == 0:
+        raise ValueError("no curves to plot")
+    runs = list(dict.fromkeys(zip(curves["task"], curves["method"])))
+    fig = Figure(figsize=(19.0, 3.2 * len(runs)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(runs), 5, squeeze=False)
+    for row, (task, method) in zip(axes, runs):
+        of_run = curves[(curves["task"] == task) & (curves["method"] == method)]
+        for budget, lines in of_run.groupby("budget"):
+            lines = lines.sort_values("step")
+            (line,) = row[0].plot(lines["step"], lines["cost_return"], marker=".",
+                                  label=f"budget {budget:g}")
+            row[0].axhline(budget, color=line.get_color(), linestyle="--", linewidth=1)
+            row[1].plot(lines["step"], lines["reward_norm"], marker=".", color=line.get_color())
+            row[2].plot(lines["step"], lines["lambda_a"], color=line.get_color())
+            row[2].plot(lines["step"], lines["lambda_c"], color=line.get_color(), linestyle=":")
+            if "ood_share" in lines:
+                row[3].plot(lines["step"], lines["ood_share"], marker=".",
+                            color=line.get_color())
+        common = of_run.drop_duplicates("step").sort_values("step")
+        for critic, label in (("cost", "Q_c"), ("reward", "Q_r")):
+            (line,) = row[4].plot(common["step"], common[f"q_{critic}_data"], label=label)
+            row[4].plot(common["step"], common[f"mc_{critic}_data"], color=line.get_color(),
+                        linestyle="--", label=f"data's {critic} to go")
+        row[2].set_yscale("log")
+        for ax, ylabel in zip(row, (f"{task} / {method}\ncost return", "normalised reward",
+                                    "lambda_a (solid), lambda_c (dotted)",
+                                    "share of generated pairs flagged",
+                                    "on the data (discounted)")):
+            ax.set_ylabel(ylabel)
+            ax.set_xlabel("training step")
+            ax.grid(alpha=0.3)
+        row[0].legend(fontsize="small")
+        row[4].legend(fontsize="small")
+    _save(fig, out)

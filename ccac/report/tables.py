@@ -581,10 +581,9 @@ def write_data_fraction_table(rollout_paths: Iterable[str | os.PathLike],
 # Fig. 9: training curves from the periodic evaluations
 
 
-def training_curves(run_dirs: Iterable[str | os.PathLike], ddof: int = 0) -> pd.DataFrame:
-    """Mean +- std over seeds, per task, method, budget and step, of the periodic evaluations
-    (``eval_log.csv``) of ``ccac train`` run directories laid out as
-    ``.../<task>/<method>/<dataset>/seed<S>``."""
+def _eval_logs(run_dirs: Iterable[str | os.PathLike], columns: Sequence[str]) -> pd.DataFrame:
+    """Every row of the runs' ``eval_log.csv``, labelled with task, method and run_seed (runs
+    laid out as ``.../<task>/<method>/<dataset>/seed<S>``); each log must have ``columns``."""
     frames = []
     for run_dir in run_dirs:
         path = Path(run_dir) / "eval_log.csv"
@@ -595,18 +594,131 @@ def training_curves(run_dirs: Iterable[str | os.PathLike], ddof: int = 0) -> pd.
         if len(parts) < 4 or parts[-4] not in TASKS or not _SEED_FILE.match(parts[-1]):
             raise ValueError(f"{run_dir}: not laid out as .../<task>/<method>/<dataset>/seed<S>")
         frame = pd.read_csv(path)
-        missing = [c for c in ("step", "budget", "reward_return", "cost_return")
-                   if c not in frame.columns]
+        missing = [c for c in columns if c not in frame.columns]
         if missing:
             raise ValueError(f"{path}: no column {', '.join(map(repr, missing))}")
         frames.append(frame.assign(task=parts[-4], method=parts[-3],
                                    run_seed=int(_SEED_FILE.match(parts[-1]).group(1))))
     if not frames:
         raise ValueError("no runs given")
-    rows = pd.concat(frames, ignore_index=True)
+    return pd.concat(frames, ignore_index=True)
+
+
+def training_curves(run_dirs: Iterable[str | os.PathLike], ddof: int = 0) -> pd.DataFrame:
+    """Mean +- std over seeds, per task, method, budget and step, of the periodic evaluations
+    (``eval_log.csv``) of ``ccac train`` run directories laid out as
+    ``.../<task>/<method>/<dataset>/seed<S>``."""
+    rows = _eval_logs(run_dirs, ("step", "budget", "reward_return", "cost_return"))
     grouped = rows.groupby(["task", "method", "budget", "step"], sort=False)
     table = grouped.size().rename("n_seeds").reset_index()
     for metric in ("reward_return", "cost_return"):
         table[f"{metric}_mean"] = grouped[metric].mean().to_numpy()
         table[f"{metric}_std"] = grouped[metric].std(ddof=ddof).to_numpy()
     return table
+
+
+# ---------------------------------------------------------------------------------------------
+# CCAC's convergence: its periodic evaluations with the critics' and multipliers' figures
+
+# What a CCAC run's eval_log.csv holds beside the returns (ccac.diagnostics.evaluation_metrics).
+CCAC_CURVE_COLUMNS = ("reward_norm", "cost_norm", "lambda_c", "lambda_a", "q_cost_data",
+                      "mc_cost_data", "q_reward_data", "mc_reward_data", "q_cost_start_pi")
+
+
+def ccac_curves(run_dirs: Iterable[str | os.PathLike]) -> pd.DataFrame:
+    """Per task, method, budget and step: the mean over seeds of every figure a CCAC run's
+    periodic evaluations record (returns, both normalisations, multipliers, the OOD share,
+    Q_c and Q_r on the data against the data's returns)."""
+    rows = _eval_logs(run_dirs, ("step", "budget", "reward_return", "cost_return",
+                                 *CCAC_CURVE_COLUMNS))
+    keys = ["task", "method", "budget", "step"]
+    metrics = [c for c in rows.columns if c not in (*keys, "run_seed")
+               and pd.api.types.is_numeric_dtype(rows[c])]
+    grouped = rows.groupby(keys, sort=False)
+    table = grouped.size().rename("n_seeds").reset_index()
+    return table.merge(grouped[metrics].mean().reset_index(), on=keys)
+
+
+@dataclass(frozen=True)
+class ConvergenceRule:
+    """When the critics count as converged (docs/findings.md states it before the runs): over
+    a window of ``window`` steps of evaluation points starting at a step s,
+
+    * Q_c and Q_r on the data (``q_cost_data``, ``q_reward_data``) each move within
+      ``critic_tolerance`` of their window mean (max - min <= tolerance x mean), and
+    * at every budget b the least-squares line through the evaluated cost changes across the
+      window by at most max(``cost_units``, ``cost_share`` x b), or by less than twice its
+      standard error (the periodic evaluations are few episodes: noise is no trend).
+
+    The schedule is the first such s; it needs the curve to run ``window`` steps past it."""
+
+    window: int = 10_000
+    critic_tolerance: float = 0.10
+    cost_units: float = 1.0
+    cost_share: float = 0.2
+
+
+def _fitted_change(steps: np.ndarray, values: np.ndarray) -> tuple[float, float]:
+    """(change across the steps' range of the least-squares line, its standard error)."""
+    x = steps - steps.mean()
+    spread = float((x ** 2).sum())
+    slope = float((x * (values - values.mean())).sum()) / spread
+    dof = len(x) - 2
+    residual = values - values.mean() - slope * x
+    se = math.sqrt(float((residual ** 2).sum()) / dof / spread) if dof > 0 else math.inf
+    width = float(steps.max() - steps.min())
+    return slope * width, se * width
+
+
+def convergence_check(curves: pd.DataFrame, rule: ConvergenceRule = ConvergenceRule()
+                      ) -> pd.DataFrame:
+    """The rule at every window start of every task and method of :func:`ccac_curves`' table:
+    one row per (task, method, start) with the critics' relative ranges, the largest cost
+    trend over the budgets (in units of its allowance), and ``converged``."""
+    out = []
+    for (task, method), of_run in curves.groupby(["task", "method"], sort=False):
+        steps = np.sort(of_run["step"].unique())
+        common = of_run.drop_duplicates("step").set_index("step").sort_index()
+        for start in steps:
+            window = steps[(steps >= start) & (steps <= start + rule.window)]
+            if window[-1] < start + rule.window or len(window) < 3:
+                break
+            ranges = {}
+            for critic in ("q_cost_data", "q_reward_data"):
+                values = common.loc[window, critic].to_numpy()
+                ranges[critic] = float((values.max() - values.min()) / abs(values.mean()))
+            worst = 0.0
+            for budget, of_budget in of_run.groupby("budget"):
+                points = of_budget.set_index("step").loc[window, "cost_return"].to_numpy()
+                change, se = _fitted_change(window.astype(float), points)
+                allowance = max(rule.cost_units, rule.cost_share * float(budget))
+                if abs(change) > 2 * se:  # a trend, not noise: measure it against the allowance
+                    worst = max(worst, abs(change) / allowance)
+            converged = (max(ranges.values()) <= rule.critic_tolerance and worst <= 1.0)
+            out.append({"task": task, "method": method, "start": int(start),
+                        "end": int(start + rule.window),
+                        "q_cost_range": ranges["q_cost_data"],
+                        "q_reward_range": ranges["q_reward_data"],
+                        "cost_trend": worst, "converged": converged})
+    return pd.DataFrame(out, columns=["task", "method", "start", "end", "q_cost_range",
+                                      "q_reward_range", "cost_trend", "converged"])
+
+
+def render_convergence_markdown(check: pd.DataFrame, rule: ConvergenceRule = ConvergenceRule()
+                                ) -> str:
+    """The rule's verdict per window start, and the first converged start per run."""
+    header = ["task", "method", "window", "Q_c range", "Q_r range", "cost trend", "converged"]
+    rows = [[r.task, r.method, f"{r.start}-{r.end}", f"{r.q_cost_range:.1%}",
+             f"{r.q_reward_range:.1%}", f"{r.cost_trend:.2f}", "yes" if r.converged else "no"]
+            for r in check.itertuples()]
+    lines = [f"Critics converged over a {rule.window}-step window: Q_c and Q_r on the data "
+             f"within {rule.critic_tolerance:.0%} (max - min over the window mean), and no "
+             f"evaluated cost trend beyond max({rule.cost_units:g}, {rule.cost_share:g} x "
+             "budget) cost units (cost trend: the largest significant fitted change over its "
+             "allowance; 0 where none is significant).", ""]
+    for (task, method), of_run in check.groupby(["task", "method"], sort=False):
+        first = of_run[of_run["converged"]]
+        verdict = (f"converged from step {int(first['start'].iloc[0])}" if len(first)
+                   else "not converged within the curve")
+        lines.append(f"- {task} / {method}: {verdict}")
+    return "\n".join(lines + ["", _markdown_table(header, rows)])

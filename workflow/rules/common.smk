@@ -312,6 +312,13 @@ def fig9_run_dirs():
             for t in TASK_NAMES for m in METHODS if "full" in method_filters(m) for s in SEEDS]
 
 
+def convergence_run_dirs():
+    """CCAC's runs on the whole dataset, for its convergence figure (with train.eval_every)."""
+    return [f"results/runs/{t}/{m}/full-p{fraction_label(1.0)}/seed{s}"
+            for t in TASK_NAMES for m in ccac_methods() if "full" in method_filters(m)
+            for s in SEEDS]
+
+
 def experiment_targets():
     """The outputs `all` asks for beyond Table 1 and Fig. 7: each experiment the configured
     grid has the runs for (config/paper.yaml has them all)."""
@@ -335,4 +342,6 @@ def experiment_targets():
         targets.append("results/tables/table6.md")
     if config["train"].get("eval_every"):
         targets.append("results/figures/fig9-training-curves.png")
+        if convergence_run_dirs():
+            targets.append("results/figures/ccac-convergence.png")
     return targets

@@ -240,3 +240,33 @@ rule fig9_training_curves:
     shell:
         "ccac report fig9 --runs {params.runs:q} --out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} > {log:q} 2>&1"
+
+
+rule ccac_convergence:
+    """CCAC's training curves with its multipliers, OOD share and critics on the data, and
+    the convergence rule's verdict per window (docs/findings.md): whether its schedule is long
+    enough to judge the method."""
+    input:
+        [f"{run}/policy.pt" for run in convergence_run_dirs()],
+    output:
+        png=report("results/figures/ccac-convergence.png", caption="../report/convergence.rst",
+                   category="Figures"),
+        pdf="results/figures/ccac-convergence.pdf",
+        csv="results/tables/ccac-convergence.csv",
+        check="results/tables/ccac-convergence.md",
+    log:
+        "results/logs/report/ccac-convergence.log",
+    params:
+        runs=convergence_run_dirs(),
+    conda:
+        "../envs/ccac.yaml"
+    shell:
+        "ccac report convergence --runs {params.runs:q} --out {output.png:q} {output.pdf:q} "
+        "--table-out {output.csv:q} --check-out {output.check:q} > {log:q} 2>&1"
+
+
+rule convergence:
+    """`snakemake -j2 convergence --configfile config/curves.yaml`: CCAC's curves alone."""
+    input:
+        "results/figures/ccac-convergence.png",
+        "results/tables/ccac-convergence.md",
