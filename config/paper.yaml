@@ -1,10 +1,10 @@
 # The paper's full grid (SPEC 7): the eight Bullet-Safety-Gym tasks x 3 seeds x 4 data fractions
 # x {whole data, partial data} x every method, at the reference step counts. Far beyond a
 # laptop: about 3-4 h per CCAC run on a 2-core CPU, so run it on a cluster or a GPU box.
-#   snakemake -n all --configfile config/paper.yaml          # list the jobs
-# Self-contained: every key is set here. A --configfile is merged over config/config.yaml, so
-# a mapping given here (e.g. a method's overrides) adds to the default's keys; every method's
-# overrides are therefore spelled out.
+#   snakemake -n all --configfile config/paper.yaml --replace-workflow-config   # list the jobs
+# Self-contained: every key is set here. Give --replace-workflow-config: without it the file is
+# merged over config/config.yaml, whose extra entries (the default grid's `ccac_tuned`) would
+# join this grid.
 # Not expressible per task yet: the reference trains CCAC for 100k steps on CarRun and 300k on
 # DroneCircle, with batch 1024 on CarRun; this grid uses 200k and 512 everywhere.
 
@@ -14,19 +14,10 @@ fractions: [1.0, 0.75, 0.5, 0.25]
 filters: [full, partial]
 
 methods:
-  ccac:
-    algo: ccac
+  ccac:                       # the reference recipe (every setting at its default; the
+    algo: ccac                # generator pre-trained, then fine-tuned beside the policy)
     steps: 200000
-    overrides:                # as in the default grid (config/config.yaml explains why)
-      kappa_input: log
-      critic_lr: 1.0e-4
-      cost_aggregate: mean
-      multiplier_loss: log
-      policy_ood: true
-      bc_weight: 0.5
-      epsilon_margin: 10
-      cost_gamma: 1.0
-      cost_bootstrap: data
+    overrides: {}
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -41,40 +32,33 @@ methods:
     algo: cdt
     steps: 100000
     overrides: {batch_size: 2048, embed_dim: 128, layers: 3, heads: 8}
-  # Fig. 5's OOD-source ablation and Table 6's IQL reward critic: CCAC variants on the whole
-  # dataset (the default CCAC settings above, one option changed).
+  # Fig. 5's OOD-source ablation and Table 6's IQL reward critic: the reference recipe with
+  # one setting changed, on the whole dataset. (The default grid's `ccac_tuned`, chosen at
+  # 4000 steps, is not part of the paper's grid.)
   ccac_offline:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
-                cost_gamma: 1.0, cost_bootstrap: data, ood_source: offline}
+    overrides: {ood_source: offline}
   ccac_both:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
-                cost_gamma: 1.0, cost_bootstrap: data, ood_source: both}
+    overrides: {ood_source: both}
   ccac_no_ood:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: false, bc_weight: 0.5, cost_gamma: 1.0,
-                cost_bootstrap: data, ood_source: none}
+    overrides: {ood_source: none}
   ccac_iql:
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 200000
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
-                cost_gamma: 1.0, cost_bootstrap: data, reward_critic: iql}
+    overrides: {reward_critic: iql}
 
 data:
   seed: 0

@@ -8,17 +8,18 @@ fractions: [1.0, 0.5]       # 0.5 for Table 4 / Fig. 2 (CCAC and BC-safe only, s
 filters: [full, partial]
 
 methods:
-  ccac:
-    algo: ccac
+  ccac:                       # the reference recipe: every setting at its default, the
+    algo: ccac                # generator fine-tuned beside the policy
     steps: 50
-    overrides:                # the default grid's options beyond the paper, on tiny data
-      batch_size: 64
-      kappa_input: log
-      policy_ood: true
-      bc_weight: 0.5
-      epsilon_margin: 10
-      cost_gamma: 1.0
-      cost_bootstrap: data
+    overrides: {}
+  ccac_tuned:                 # the default grid's nine departures, generator frozen
+    algo: ccac
+    filters: [full]
+    fractions: [1.0]
+    steps: 50
+    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
+                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
+                cost_gamma: 1.0, cost_bootstrap: data, generator_mode: frozen}
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -42,13 +43,13 @@ methods:
     filters: [full]
     fractions: [1.0]
     steps: 50
-    overrides: {batch_size: 64, ood_source: none}
+    overrides: {ood_source: none}
   ccac_iql:                   # Table 6: CCAC with an IQL reward critic
     algo: ccac
     filters: [full]
     fractions: [1.0]
     steps: 50
-    overrides: {batch_size: 64, reward_critic: iql}
+    overrides: {reward_critic: iql}
 
 data:
   seed: 0
@@ -66,8 +67,7 @@ data:
 
 generator:                  # CCAC's CVAE + OOD classifier, one per task, dataset and seed
   steps: 50
-  overrides:
-    batch_size: 64
+  overrides: {}
 
 train:
   device: cpu

@@ -604,6 +604,8 @@ def test_no_flagged_pair_leaves_lambda_c_to_its_l2_and_the_critic_to_bellman():
 OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
     [("reward_critic", v) for v in C.REWARD_CRITICS] + \
     [("generator_mode", v) for v in C.GENERATOR_MODES] + \
+    [("multiplier_optimizer", v) for v in C.MULTIPLIER_OPTIMIZERS] + \
+    [("multiplier_loss=log multiplier_optimizer", "shared")] + \
     [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("kappa_input", v) for v in C.KAPPA_INPUTS] + \
     [("cost_aggregate", v) for v in C.COST_AGGREGATES] + \
     [("critic_output", v) for v in C.CRITIC_OUTPUTS] + \
@@ -674,6 +676,8 @@ def test_config_rejects_bad_values():
                              ({"cost_bootstrap": "actor"}, "cost_bootstrap must be one of"),
                              ({"reward_critics": 0}, "reward_critics must be positive"),
                              ({"kappa_relabel": 1.5}, "kappa_relabel must be in"),
+                             ({"multiplier_optimizer": "one"},
+                              "multiplier_optimizer must be one of"),
                              ({"kappa_relabel": 0.5, "ood_source": "offline"},
                               "kappa labels to stay labels"),
                              ({"kappa_relabel": 0.5, "cost_bootstrap": "label",

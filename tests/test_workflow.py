@@ -124,11 +124,12 @@ def test_dry_run_of_the_default_grid(tmp_path):
 
 def test_dry_run_lists_the_papers_full_grid(tmp_path):
     paper = REPO / "config" / "paper.yaml"
-    # As from the repository: the --configfile is merged over config/config.yaml.
+    # As from the repository, with the default config present and replaced.
     (tmp_path / "config").mkdir()
     (tmp_path / "config" / "config.yaml").write_text(DEFAULT_CONFIG.read_text())
     result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n", "-p",
-                       "all", "--configfile", str(paper), cwd=tmp_path, timeout=900)
+                       "all", "--configfile", str(paper), "--replace-workflow-config",
+                       cwd=tmp_path, timeout=900)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
     config = yaml.safe_load(paper.read_text())
@@ -152,20 +153,42 @@ def test_dry_run_lists_the_papers_full_grid(tmp_path):
     assert "--set batch_size=128" not in output and "--set batch_size=2048" in output
     assert "--algo ccac --data results/data/BallRun/full.parquet" in output
     assert "--steps 20000 " not in output and "--steps 4000 " not in output
+    assert_reference_ccac(output, config)
+
+
+def assert_reference_ccac(output: str, config: dict) -> None:
+    """The grid's `ccac` entry trains the reference recipe: no setting changed (the code's
+    defaults fine-tune the generator beside the policy), with a pre-trained generator, and
+    its variants change one setting each at most (besides `ccac_tuned`)."""
+    assert config["methods"]["ccac"]["overrides"] == {}
+    train_lines = [line for line in output.splitlines()
+                   if "ccac train --algo ccac " in line and "/ccac/" in line]
+    assert train_lines
+    for line in train_lines:
+        run = re.search(r"--out results/runs/(\w+)/ccac/(\w+)-p([0-9.]+)/seed(\d+)", line)
+        assert run, line
+        task, data, fraction, seed = run.groups()
+        assert "--set" not in line, line
+        assert (f"--generator results/generators/{task}/{data}-p{fraction}/seed{seed}.pt"
+                in line), line
+        assert f"--steps {config['methods']['ccac']['steps']} " in line
+    assert f"--steps {config['generator']['steps']} " in output
+    assert not config["generator"].get("overrides")
 
 
 def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     result = dry_run(tmp_path, SMOKE_CONFIG)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
+    assert_reference_ccac(output, yaml.safe_load(SMOKE_CONFIG.read_text()))
     assert job_counts(output) == {
         "dataset_collect_run": 2, "dataset_raw": 1, "dataset_filter": 3, "dataset_info": 4,
         "train_generator": 4,
-        "train": 14, "rollout": 14, "table1": 1, "fig7_dataset_scatter": 1,
-        "fig3_budget_alignment": 1, "rollout_switch": 5, "fig4_budget_switch": 1,
+        "train": 15, "rollout": 15, "table1": 1, "fig7_dataset_scatter": 1,
+        "fig3_budget_alignment": 1, "rollout_switch": 6, "fig4_budget_switch": 1,
         "fig6_cost_values": 1, "table2": 1, "fig10_partial_budgets": 1, "table4_fig2": 1,
         "fig8_datasets": 1, "fig5_ood_source": 1, "table6": 1, "fig9_training_curves": 1,
-        "all": 1, "total": 60,
+        "ccac_convergence": 1, "all": 1, "total": 64,
     }
     # Fig. 3 takes the budget-adaptive methods only.
     fig3 = output[output.index("rule fig3_budget_alignment"):].split("\n\n")[0]
@@ -303,6 +326,7 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
                  "figures/fig7-dataset-scatter.pdf", "figures/fig8-datasets.pdf",
                  "figures/fig8-datasets.png", "figures/fig5-ood-source.png",
                  "tables/table6.md", "figures/fig9-training-curves.png",
+                 "figures/ccac-convergence.png", "tables/ccac-convergence.md",
                  "data/BallRun/full.info.json", "data/BallRun/partial-p1.0.info.json",
                  "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet",
                  "runs/BallRun/bc_safe/full-p1.0/seed0/train_log.csv",
@@ -326,6 +350,15 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
     config = json.loads((results / "runs/BallRun/ccac_no_ood/full-p1.0/seed0/config.json")
                         .read_text())
     assert config["config"]["ood_source"] == "none" and config["generator"] is None
+    # The reference recipe fine-tuned its generator: the weights it finished with are saved.
+    ccac = results / "runs/BallRun/ccac/full-p1.0/seed0"
+    assert json.loads((ccac / "config.json").read_text())["config"]["generator_mode"] == \
+        "finetune"
+    import torch
+    assert "generator" in torch.load(ccac / "policy.pt", weights_only=True)["nets"]
+    curves = pd.read_csv(results / "tables/ccac-convergence.csv")
+    assert {"ccac", "ccac_tuned"} <= set(curves["method"])
+    assert curves[["lambda_a", "q_cost_data", "mc_cost_data"]].notna().all().all()
     # The report gathers every table and figure with its caption.
     report = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path),
                        "--configfile", str(SMOKE_CONFIG), "--report",

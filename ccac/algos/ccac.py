@@ -4,21 +4,29 @@ One policy pi(a | s, kappa) for every cost budget kappa. Both critics and the ac
 an input; the cost critic is pushed *up* on state-action pairs that are out of distribution for
 the budget (pairs of trajectories that spent more than kappa), so the actor, which keeps
 Q_c(s, a, kappa) <= kappa, steers away from them. Where those OOD pairs come from is the
-``ood_source`` option: decoded by a pre-trained CVAE and flagged by its classifier (the paper;
-``ccac train-generator`` makes the file), taken from the batch itself, both, or neither.
-Several options go beyond the paper (all off by default): ``policy_ood`` adds the actor's
-own actions at the batch's states that the classifier flags, ``bc_weight`` pulls the actor
-towards the batch's actions, ``epsilon_margin`` pushes flagged pairs past the actor's bound
-instead of onto it, ``cost_bootstrap=data`` bootstraps the cost target at the data's next
-action (``label``: no bootstrap, the kappa label is the target), ``cost_critic_form=residual``
-reads Q_c as kappa plus the network, and ``actor_bound=data`` / ``epsilon=data`` measure the
-actor's bound and the OOD push against the critic's value at the batch's own action rather
-than against kappa, and ``kappa_relabel`` trains a share of the rows at other rows' budgets
-(config/README.md, "CCAC on our data", says which the default grid uses and why).
+``ood_source`` option: decoded by the CVAE and flagged by its classifier (the paper;
+``ccac train-generator`` pre-trains them), taken from the batch itself, both, or neither.
+
+The defaults are the recipe behind the paper's numbers, the reference code's where the paper
+is silent: the generator keeps training one step per policy step on the same batch
+(``generator_mode=finetune``; ``frozen`` uses the pre-trained one as it is), and one Adam
+moves both multipliers (``multiplier_optimizer=shared``), its gradients zeroed rather than
+dropped, so each multiplier also takes a momentum step on the other's turn (``separate``:
+one Adam each). Every other option departs from the paper (all off by default):
+``policy_ood`` adds the actor's own actions at the batch's states that the classifier
+flags, ``bc_weight`` pulls the actor towards the batch's actions, ``epsilon_margin`` pushes
+flagged pairs past the actor's bound instead of onto it, ``cost_bootstrap=data`` bootstraps
+the cost target at the data's next action (``label``: no bootstrap, the kappa label is the
+target), ``cost_critic_form=residual`` reads Q_c as kappa plus the network, ``actor_bound=data``
+/ ``epsilon=data`` measure the actor's bound and the OOD push against the critic's value at the
+batch's own action rather than against kappa, and ``kappa_relabel`` trains a share of the rows
+at other rows' budgets. docs/findings.md has what each was measured to do; the default grid's
+``ccac_tuned`` entry uses nine of them.
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 the budget relabelling, then the algorithm, whose ``update`` is one step in the order of
-SPEC 5.2: reward critic, cost critic (+ lambda_c), actor (+ lambda_a), Polyak averaging.
+SPEC 5.2, after the generator's fine-tuning step (the reference code's order): reward critic,
+cost critic (+ lambda_c), actor (+ lambda_a), Polyak averaging.
 
 Implementation choices that do not change the maths (why each is safe):
 
@@ -35,6 +43,10 @@ Implementation choices that do not change the maths (why each is safe):
   the multiplier networks run once per distinct budget of the batch; on a GPU all candidates go
   through with a 0/1 mask and every row through the multipliers, because a data-dependent
   number of rows would synchronise the device every step. Both give the same losses.
+
+Where this code knowingly differs from the reference: with no flagged pair in a batch the
+reference steps no multiplier in the critic phase, this code steps lambda_c on its L2 term
+(knowing that there is none would need the flag count on the host, a device sync per step).
 """
 
 from __future__ import annotations
