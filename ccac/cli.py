@@ -219,7 +219,7 @@ def cmd_train_generator(args) -> None:
     train_generator(data_path=args.data, out=args.out,
                     steps=DEFAULT_STEPS if args.steps is None else args.steps, seed=args.seed,
                     overrides=args.set, device=args.device, progress=not args.quiet,
-                    log_every=args.log_every)
+                    log_every=args.log_every, checkpoint_every=args.checkpoint_every)
 
 
 def cmd_rollout(args) -> None:
@@ -403,6 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a generator setting (see ccac.generator.GeneratorConfig)")
     p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
                    help="write a log row (mean train losses, held-out metrics) every K steps")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
+                   help="save G.checkpoint.pt beside --out every K steps; rerunning the "
+                   "command resumes from it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_train_generator)
 

@@ -398,21 +398,29 @@ def log_paths(out: str | Path) -> tuple[Path, Path]:
     return out.with_name(f"{stem}.train_log.csv"), out.with_name(f"{stem}.train.log")
 
 
+def checkpoint_path(out: str | Path) -> Path:
+    """``G.pt`` -> ``G.checkpoint.pt`` beside it (``--checkpoint-every``)."""
+    out = Path(out)
+    return out.with_name(f"{out.stem if out.suffix else out.name}.checkpoint.pt")
+
+
 def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT_STEPS,
                     seed: int = 0, overrides: list[str] | tuple[str, ...] = (),
-                    device: str = "auto", progress: bool = True, log_every: int = 1000
-                    ) -> Generator:
+                    device: str = "auto", progress: bool = True, log_every: int = 1000,
+                    checkpoint_every: int | None = None) -> Generator:
     """Train the CVAE and classifier on the dataset at ``data_path``; write ``out`` (G.pt).
 
-    ``overrides`` are ``key=value`` settings of :class:`GeneratorConfig`. Returns the trained
-    generator (still trainable, on the training device).
+    ``overrides`` are ``key=value`` settings of :class:`GeneratorConfig`. With
+    ``checkpoint_every`` the state is saved every K steps to ``G.checkpoint.pt`` and a rerun of
+    the same command resumes from it (on a CPU the result equals an unbroken run). Returns the
+    trained generator (still trainable, on the training device).
     """
     # Imported here: the training loop may come to import this module (the fine-tune option).
     from ccac.train import flush_denormals, line_logger, resolve_device, seed_everything
 
     config = apply_overrides(GeneratorConfig(), list(overrides))
-    if steps <= 0 or log_every <= 0:
-        raise ValueError("steps and log_every must be positive")
+    if steps <= 0 or log_every <= 0 or (checkpoint_every is not None and checkpoint_every <= 0):
+        raise ValueError("steps, log_every and checkpoint_every must be positive")
     data = dataset_io.load(data_path)
     torch_device = resolve_device(device)
     out = Path(out)
@@ -430,23 +438,57 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     holdout = None if held_data is None else HoldoutSet(held_data, config, torch_device, seed + 2)
 
     lines: list[str] = []
+    rows: list[dict] = []
+    sums: dict[str, torch.Tensor | float] = {}
+    count, start_step, elapsed_before = 0, 0, 0.0
+    run = {"data_resolved": str(Path(data_path).resolve()), "seed": seed,
+           "config": asdict(config)}
+    resume_from = checkpoint_path(out)
+    if checkpoint_every and resume_from.exists():
+        state = torch.load(resume_from, map_location="cpu", weights_only=True)
+        mismatched = [key for key in run if state["run"].get(key) != run[key]]
+        if mismatched:
+            raise GeneratorError(f"{resume_from} belongs to a different run "
+                                 f"({', '.join(mismatched)} differ); delete it or choose "
+                                 "another --out")
+        if state["step"] > steps:
+            raise GeneratorError(f"{resume_from} is at step {state['step']}, beyond --steps "
+                                 f"{steps}")
+        generator.load_state_dict(state["weights"])
+        trainer.load_state_dict(state["optimizers"])
+        sampler.set_state(state["sampler"])
+        rng.set_state(state["rng"])
+        start_step, elapsed_before = state["step"], state["elapsed_s"]
+        rows, lines, sums, count = (state["log_rows"], state["log_lines"], state["log_sums"],
+                                    state["log_count"])
     log = line_logger(lines, progress)
 
-    log(f"generator on {data_path} (task {data.task}, seed {seed}, device {torch_device}, "
-        f"{steps} steps)")
-    log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
-        f"{len(train_data)} transitions; held out "
-        + (f"{held_data.n_episodes} episodes ({len(holdout)} transitions evaluated)"
-           if held_data is not None else "nothing")
-        + f"; config {json.dumps(asdict(config))}")
+    if start_step == 0:
+        log(f"generator on {data_path} (task {data.task}, seed {seed}, device {torch_device}, "
+            f"{steps} steps)")
+        log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
+            f"{len(train_data)} transitions; held out "
+            + (f"{held_data.n_episodes} episodes ({len(holdout)} transitions evaluated)"
+               if held_data is not None else "nothing")
+            + f"; config {json.dumps(asdict(config))}")
+    else:
+        log(f"resumed from {resume_from} at step {start_step}")
     write_text(text_path, "\n".join(lines) + "\n")
 
-    rows: list[dict] = []
-    sums: dict[str, torch.Tensor] = {}
-    count = 0
+    def save_checkpoint(step: int, elapsed: float) -> None:
+        # Tensors, numbers, strings and lists only: loadable with weights_only=True.
+        state = {"run": run, "step": step, "elapsed_s": elapsed,
+                 "weights": generator.state_dict(), "optimizers": trainer.state_dict(),
+                 "sampler": sampler.get_state(), "rng": rng.get_state(), "log_rows": rows,
+                 "log_lines": lines, "log_sums": {k: float(v) for k, v in sums.items()},
+                 "log_count": count}
+        with atomic_path(resume_from, ".pt") as tmp:
+            torch.save(state, tmp)
+
     started = time.perf_counter()
-    bar = tqdm(total=steps, disable=not progress, desc="generator", dynamic_ncols=True)
-    for step in range(1, steps + 1):
+    bar = tqdm(total=steps, initial=start_step, disable=not progress, desc="generator",
+               dynamic_ncols=True)
+    for step in range(start_step + 1, steps + 1):
         metrics = trainer.update(sampler.sample(config.batch_size), rng)
         for key, value in metrics.items():
             sums[key] = sums.get(key, 0.0) + value
@@ -456,7 +498,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
             means = {key: float(total) / count for key, total in sums.items()}
             if holdout is not None:
                 means.update(holdout.evaluate(generator))
-            elapsed = time.perf_counter() - started
+            elapsed = elapsed_before + time.perf_counter() - started
             rows.append({"step": step, "time_s": round(elapsed, 3), **means})
             sums, count = {}, 0
             log(f"step {step}/{steps}  " + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
@@ -464,6 +506,8 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
             bar.set_postfix(means)
             write_csv(csv_path, rows)
             write_text(text_path, "\n".join(lines) + "\n")
+        if checkpoint_every and (step % checkpoint_every == 0 or step == steps):
+            save_checkpoint(step, elapsed_before + time.perf_counter() - started)
     bar.close()
 
     save_generator(generator, out, data_path=data_path, seed=seed, steps=steps,

@@ -19,6 +19,7 @@ from ccac.generator import (
     GeneratorConfig,
     GeneratorError,
     GeneratorTrainer,
+    checkpoint_path,
     classifier_loss,
     cvae_loss,
     gaussian_kl,
@@ -335,6 +336,40 @@ def test_cli_writes_generator_and_logs(tmp_path, data_file, capsys):
     assert "wrote" in text_path.read_text()
     assert load_generator(out).config == SMALL
     assert not list(out.parent.glob(".*tmp*"))  # no temporary files left behind
+
+
+def test_killed_run_resumes_from_its_checkpoint_to_the_unbroken_result(tmp_path, data_file,
+                                                                        monkeypatch):
+    kwargs = {"data_path": data_file, "steps": 12, "seed": 3, "overrides": SMALL_SETTINGS,
+              "device": "cpu", "progress": False, "log_every": 4, "checkpoint_every": 5}
+    whole = train_generator(out=tmp_path / "whole" / "G.pt", **kwargs)
+    original, calls = GeneratorTrainer.update, {"n": 0}
+
+    def dying(self, batch, rng=None):
+        calls["n"] += 1
+        if calls["n"] == 8:  # after the checkpoint at step 5
+            raise KeyboardInterrupt
+        return original(self, batch, rng)
+
+    monkeypatch.setattr(GeneratorTrainer, "update", dying)
+    out = tmp_path / "broken" / "G.pt"
+    with pytest.raises(KeyboardInterrupt):
+        train_generator(out=out, **kwargs)
+    assert not out.exists() and checkpoint_path(out).exists()
+    monkeypatch.setattr(GeneratorTrainer, "update", original)
+    resumed = train_generator(out=out, **kwargs)
+    for key, value in whole.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[key]), key
+    # The log's rows too, but for their wall times.
+    untimed = [{k: v for k, v in row.items() if k != "time_s"}
+               for row in read_log(log_paths(out)[0])]
+    assert untimed == [{k: v for k, v in row.items() if k != "time_s"}
+                       for row in read_log(log_paths(tmp_path / "whole" / "G.pt")[0])]
+    assert [row["step"] for row in untimed] == [4, 8, 12]
+    assert "resumed from" in log_paths(out)[1].read_text()
+    # A checkpoint of another run is refused, naming what differs.
+    with pytest.raises(GeneratorError, match="seed differ"):
+        train_generator(out=out, **{**kwargs, "seed": 4})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -200,6 +200,12 @@ def train_options():
     return " ".join(options)
 
 
+def generator_checkpoint_option():
+    """`--checkpoint-every K` for the generator stage, from train.checkpoint_every (if set)."""
+    every = config.get("train", {}).get("checkpoint_every")
+    return f"--checkpoint-every {int(every)}" if every else ""
+
+
 def method_setting(wildcards, key, default=None):
     return config["methods"][wildcards.method].get(key, default)
 

@@ -1,5 +1,6 @@
-# CCAC's generator stage: a CVAE and an OOD classifier trained on the training dataset, loaded
-# frozen by the policy stage (SPEC 5.1, 5.6). One generator per task, dataset and seed.
+# CCAC's generator stage: a CVAE and an OOD classifier pre-trained on the training dataset,
+# which the policy stage fine-tunes (or, with generator_mode=frozen, uses as it is). One
+# generator per task, dataset and seed; with train.checkpoint_every it checkpoints and resumes.
 
 
 rule train_generator:
@@ -14,11 +15,13 @@ rule train_generator:
         steps=config["generator"]["steps"],
         overrides=set_options(config["generator"].get("overrides")),
         device=config["train"].get("device", "auto"),
+        checkpoint=generator_checkpoint_option(),
     threads: 1
     conda:
         "../envs/ccac.yaml"
     shell:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac train-generator --data {input.data:q} --out {output:q} --steps {params.steps} "
-        "--seed {wildcards.seed} --device {params.device} {params.overrides} --quiet "
+        "--seed {wildcards.seed} --device {params.device} {params.checkpoint} "
+        "{params.overrides} --quiet "
         "> {log:q} 2>&1"
