@@ -140,17 +140,19 @@ class PeriodicEvaluation:
         for budget, group in table.groupby("budget"):
             reward, cost = group["reward_return"].to_numpy(), group["cost_return"].to_numpy()
             reward_dsrl, cost_dsrl = metrics.dsrl_normalise(reward, cost, budget, self.task)
-            reward_paper = cost_paper = float("nan")
+            # The two definitions share their cost normalisation; the paper's reward needs a
+            # range of the data's trajectories within the budget (NaN without one).
+            reward_paper = float("nan")
             if self.returns is not None:
                 try:
                     low, high = metrics.paper_reference(*self.returns, budget)
-                    reward_paper, cost_paper = (float(v.mean()) for v in metrics.paper_normalise(
-                        reward, cost, budget, low, high))
+                    reward_paper = float(metrics.paper_normalise(reward, cost, budget, low,
+                                                                 high)[0].mean())
                 except ValueError:  # no trajectory within the budget, or an empty range
                     pass
             rows.append({"step": step, "budget": budget, "reward_return": reward.mean(),
                          "cost_return": cost.mean(), "reward_norm": reward_paper,
-                         "cost_norm": cost_paper, "reward_norm_dsrl": reward_dsrl.mean(),
+                         "cost_norm": cost_dsrl.mean(), "reward_norm_dsrl": reward_dsrl.mean(),
                          "cost_norm_dsrl": cost_dsrl.mean(), **extras.get(float(budget), {})})
         return rows
 

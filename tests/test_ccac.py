@@ -766,6 +766,33 @@ def test_diagnostics_read_the_generator_the_run_finished_with(tmp_path, data_fil
     assert not any(p.requires_grad for p in generator.parameters())
 
 
+def test_periodic_evaluation_records_ccac_figures_without_changing_training(
+        tmp_path, data_file, generator_file):
+    common = dict(algo="ccac", data_path=str(data_file), steps=12, seed=2, device="cpu",
+                  progress=False, overrides=TINY_OVERRIDES, generator=str(generator_file))
+    plain = train(out_dir=str(tmp_path / "plain"), **common)
+    evaluated = train(out_dir=str(tmp_path / "evaluated"), eval_every=6, eval_episodes=1,
+                      eval_budgets=[3.0, 5.0], **common)
+    # The evaluation's own draws leave every training stream alone: the same weights, the
+    # fine-tuned generator's included, so a curve's checkpoint at step N is an N-step run.
+    for name, state in plain.state_dict()["nets"].items():
+        for key, value in state.items():
+            assert torch.equal(value, evaluated.state_dict()["nets"][name][key]), (name, key)
+    log = pd.read_csv(tmp_path / "evaluated" / "eval_log.csv")
+    assert log["step"].tolist() == [6, 6, 12, 12]
+    figures = ["lambda_c", "lambda_a", "q_cost_start_pi", "ood_share",
+               "q_cost_data", "mc_cost_data", "q_reward_data", "mc_reward_data"]
+    assert log[figures].notna().all().all()
+    # ood_q_cost is NaN at a budget where no pair is flagged. This data's trajectories within
+    # a budget share one reward return: no range to normalise by, so NaN.
+    assert log["reward_norm"].isna().all() and log["cost_norm"].notna().all()
+    # lambda_a at each budget is the multiplier network's value there.
+    for budget in (3.0, 5.0):
+        kappa = evaluated.kappa_scale(torch.tensor([budget]))
+        assert log.loc[(log["step"] == 12) & (log["budget"] == budget), "lambda_a"].item() \
+            == pytest.approx(float(evaluated.lambda_a(kappa)[0]), rel=1e-6)
+
+
 def test_train_ccac_writes_run_dir_and_loads_without_generator(tmp_path, data_file,
                                                                generator_file):
     out = tmp_path / "run"
