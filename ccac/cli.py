@@ -462,27 +462,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
     p.set_defaults(handler=cmd_report_fig5)
 
-    p = rsub.add_parser("fig9", help="Fig. 9: training curves from the periodic evaluations "
-                        "(eval_log.csv; never used to choose a model)")
-    p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
-                   help="run directories of `ccac train --eval-every K`, laid out as "
-                   ".../<task>/<method>/<dataset>/seed<S>")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
-    p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
-    p.set_defaults(handler=cmd_report_fig9)
-
-    p = rsub.add_parser("convergence", help="CCAC's training curves with its multipliers, OOD "
-                        "share and critics on the data, and whether the critics have converged")
-    p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
-                   help="CCAC run directories of `ccac train --eval-every K`, laid out as "
-                   ".../<task>/<method>/<dataset>/seed<S>")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
-    p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
-    p.add_argument("--check-out", required=True, metavar="MD",
-                   help="the convergence rule's verdict per window (Markdown)")
-    p.set_defaults(handler=cmd_report_convergence)
+    for name, help_text, handler in (
+            ("fig9", "Fig. 9: training curves from the periodic evaluations (eval_log.csv; "
+             "never used to choose a model)", cmd_report_fig9),
+            ("convergence", "CCAC's training curves with its multipliers, OOD share and "
+             "critics on the data, and whether the critics have converged",
+             cmd_report_convergence)):
+        p = rsub.add_parser(name, help=help_text)
+        p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
+                       help="run directories of `ccac train --eval-every K`, laid out as "
+                       ".../<task>/<method>/<dataset>/seed<S>")
+        p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                       help="figure files (.png and/or .pdf)")
+        p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
+        if name == "convergence":
+            p.add_argument("--check-out", required=True, metavar="MD",
+                           help="the convergence rule's verdict per window (Markdown)")
+        p.set_defaults(handler=handler)
 
     p = rsub.add_parser("fig3", help="Fig. 3: reward and cost returns against the evaluation "
                         "budget for budget-adaptive methods, with the line cost = budget")

@@ -416,7 +416,8 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     trained generator (still trainable, on the training device).
     """
     # Imported here: the training loop may come to import this module (the fine-tune option).
-    from ccac.train import flush_denormals, line_logger, resolve_device, seed_everything
+    from ccac.train import (check_resumable, flush_denormals, line_logger, resolve_device,
+                            seed_everything)
 
     config = apply_overrides(GeneratorConfig(), list(overrides))
     if steps <= 0 or log_every <= 0 or (checkpoint_every is not None and checkpoint_every <= 0):
@@ -446,14 +447,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     resume_from = checkpoint_path(out)
     if checkpoint_every and resume_from.exists():
         state = torch.load(resume_from, map_location="cpu", weights_only=True)
-        mismatched = [key for key in run if state["run"].get(key) != run[key]]
-        if mismatched:
-            raise GeneratorError(f"{resume_from} belongs to a different run "
-                                 f"({', '.join(mismatched)} differ); delete it or choose "
-                                 "another --out")
-        if state["step"] > steps:
-            raise GeneratorError(f"{resume_from} is at step {state['step']}, beyond --steps "
-                                 f"{steps}")
+        check_resumable(resume_from, state["run"], run, state["step"], steps)
         generator.load_state_dict(state["weights"])
         trainer.load_state_dict(state["optimizers"])
         sampler.set_state(state["sampler"])

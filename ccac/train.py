@@ -166,6 +166,20 @@ RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved",
                "generator_resolved")
 
 
+def check_resumable(path: Path, saved: dict, current: dict, step: int, steps: int,
+                    keys=None) -> None:
+    """ResumeError unless the checkpoint at ``path`` (of the run described by ``saved``, at
+    ``step``) continues the run ``current`` asks for: the same ``keys`` (default: all of
+    ``current``'s) and no further than ``steps``."""
+    mismatched = [key for key in (current if keys is None else keys)
+                  if saved.get(key) != current[key]]
+    if mismatched:
+        raise ResumeError(f"{path} belongs to a different run ({', '.join(mismatched)} "
+                          "differ); delete it or choose another --out")
+    if step > steps:
+        raise ResumeError(f"{path} is at step {step}, beyond --steps {steps}")
+
+
 def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
           budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
           device: str = "auto", progress: bool = True, log_every: int = 1000,
@@ -227,15 +241,8 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     if checkpoint_every and checkpoint_path.exists():
         # Our own file, holding numpy/python RNG states: not loadable with weights_only=True.
         checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
-        saved = checkpoint["run"]
-        mismatched = [key for key in RESUME_KEYS if saved.get(key) != run[key]]
-        if mismatched:
-            raise ResumeError(
-                f"{checkpoint_path} belongs to a different run ({', '.join(mismatched)} differ); "
-                "delete it or choose another --out")
-        if checkpoint["step"] > steps:
-            raise ResumeError(f"{checkpoint_path} is at step {checkpoint['step']}, beyond "
-                              f"--steps {steps}")
+        check_resumable(checkpoint_path, checkpoint["run"], run, checkpoint["step"], steps,
+                        RESUME_KEYS)
         agent.load_state_dict(checkpoint["algo"])
         sampler.set_state(checkpoint["sampler"])
         _set_rng_state(checkpoint["rng"])

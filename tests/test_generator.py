@@ -30,6 +30,7 @@ from ccac.generator import (
     split_episodes,
     train_generator,
 )
+from ccac.train import ResumeError
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
 SMALL = GeneratorConfig(latent_dim=8, hidden_dim=32, batch_size=64)
@@ -368,7 +369,7 @@ def test_killed_run_resumes_from_its_checkpoint_to_the_unbroken_result(tmp_path,
     assert [row["step"] for row in untimed] == [4, 8, 12]
     assert "resumed from" in log_paths(out)[1].read_text()
     # A checkpoint of another run is refused, naming what differs.
-    with pytest.raises(GeneratorError, match="seed differ"):
+    with pytest.raises(ResumeError, match="seed differ"):
         train_generator(out=out, **{**kwargs, "seed": 4})
 
 
