@@ -180,8 +180,8 @@ def cmd_diagnose(args) -> None:
     from ccac.algos.base import load_policy
     from ccac.data import dataset
     from ccac.diagnostics import (action_preference, classifier_preference,
-                                  cost_excess_by_kappa, critic_report, run_generator,
-                                  start_state_cost_values)
+                                  cost_excess_by_kappa, critic_report, multiplier_gradients,
+                                  run_generator, start_state_cost_values)
 
     algo, data = load_policy(args.policy), dataset.load(args.data)
     report = critic_report(algo, data, rows=args.rows)
@@ -191,6 +191,7 @@ def cmd_diagnose(args) -> None:
     generator = run_generator(args.policy, algo.device)
     if generator is not None:
         report.update(classifier_preference(generator, data, args.budgets, rows=args.rows))
+    report.update(multiplier_gradients(algo, data, generator))
     width = max(map(len, report))
     for key, value in report.items():
         print(f"{key:<{width}}  {value:.4g}")

@@ -318,3 +318,78 @@ def evaluation_metrics(algo, data: Dataset, budgets, rows: int = 2048, samples: 
     for values in report.values():
         values.update(common)
     return report
+
+
+def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, seed: int = 0
+                         ) -> dict[str, float]:
+    """Why a multiplier does or does not move: on a batch of ``rows`` random transitions, for
+    lambda_c (over the OOD pairs the run's ``ood_source`` flags; ``generator`` for generated
+    ones) and lambda_a (at the actor's sampled actions), the multiplier's mean value
+    (``lambda_c``, ``lambda_a``), the share of rows whose constraint is violated
+    (``*_violated_share``: Q_c below epsilon for lambda_c, above the bound for lambda_a), and
+    the norm over the network's parameters of its loss's gradient from the constraint term
+    (``*_grad_constraint``) and from the L2 term (``*_grad_l2``).
+
+    Under the reference loss mean[lambda * gap] the constraint's gradient is proportional to
+    lambda, so a multiplier at its floor e^-20 whose constraint is violated gets a push that
+    the L2 term outweighs many times over, and it does not rise. With
+    ``multiplier_loss=log`` the push is the gap itself. The run's own generators are left as
+    they were."""
+    from ccac.algos import ccac as C
+    from ccac.data.sampling import TransitionSampler
+
+    c = algo.config
+    batch = TransitionSampler(data, algo.device, seed).sample(rows)
+    x = torch.cat([batch.obs, algo.kappa_scale(batch.kappa)[:, None]], dim=1)
+    report = {}
+
+    def parts(name, net, kappa, gap, constraint_loss):
+        params = list(net.parameters())
+        grads = torch.autograd.grad(constraint_loss, params, allow_unused=True)
+        l2 = torch.autograd.grad(C.l2_penalty(params, c.multiplier_l2), params)
+
+        def norm(gs):
+            return float(torch.sqrt(sum((g ** 2).sum() for g in gs if g is not None)))
+
+        with torch.no_grad():
+            report[name] = float(algo._multiplier(net, kappa).mean())
+        report[f"{name}_violated_share"] = float((gap < 0).float().mean())
+        report[f"{name}_grad_constraint"] = norm(grads)
+        report[f"{name}_grad_l2"] = norm(l2)
+
+    def constraint(net, kappa, gap):
+        """The multiplier's loss without its L2 term; ``gap`` > 0 where the constraint holds."""
+        if c.multiplier_loss == "log":
+            return C.log_multiplier_loss(algo._multiplier(net, kappa, log=True), gap, None, [], 0)
+        return (algo._multiplier(net, kappa) * gap).mean()
+
+    rng_state, generator_before = algo.rng.get_state(), algo.generator
+    try:
+        with torch.random.fork_rng(devices=[]):
+            if generator is not None:
+                algo.generator = generator
+            pairs = None
+            paired = c.ood_source != "none" or c.policy_ood
+            if paired and (algo.generator is not None or not c.uses_generator):
+                with torch.no_grad():
+                    pairs = algo._ood_pairs(batch)
+            if pairs is not None and bool(pairs.flagged.any()):
+                keep = pairs.flagged
+                kappa = pairs.kappa[keep]
+                with torch.no_grad():
+                    q_ood = algo.cost_values(pairs.inputs[keep], kappa).min(0).values
+                gap = q_ood - algo.ood_threshold(kappa, pairs.baseline[keep])
+                parts("lambda_c", algo.lambda_c, kappa, gap, constraint(algo.lambda_c, kappa, gap))
+                report["lambda_c_kappa"] = float(kappa.mean())
+            with torch.no_grad():
+                act = algo.actor.sample(x)
+                q_pi = algo._aggregate_cost(algo.cost_values(torch.cat([x, act], dim=1),
+                                                             batch.kappa))
+                gap = algo.actor_cost_bound(batch, x) - q_pi
+            # The actor's loss is -lambda_a * (Q_c - bound) = lambda_a * gap.
+            parts("lambda_a", algo.lambda_a, batch.kappa, gap,
+                  constraint(algo.lambda_a, batch.kappa, gap))
+    finally:
+        algo.rng.set_state(rng_state)
+        algo.generator = generator_before
+    return report

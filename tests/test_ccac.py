@@ -926,6 +926,49 @@ def test_discounted_to_go_by_hand():
     assert discounted_to_go(values, episode, 0.5).tolist() == [3.0, 4.0, 4.0, 1.5, 1.0]
 
 
+class _ConstantCostCritic(torch.nn.Module):
+    """A stand-in cost critic of 2 members that reads ``value`` everywhere."""
+
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+
+    def forward(self, xa, detach_params=False):
+        return torch.full((2, xa.shape[0]), self.value)
+
+
+@pytest.mark.parametrize("loss", C.MULTIPLIER_LOSSES)
+def test_multiplier_gradient_parts_by_hand(make_dataset, loss):
+    from ccac.diagnostics import multiplier_gradients
+    data = make_dataset([[1.0] * k + [0.0] * (12 - k) for k in range(0, 12, 2)])
+    algo = make_algo(generator=False, ood_source="offline", lambda_c="scalar",
+                     multiplier_loss=loss)
+    with torch.no_grad():
+        algo.lambda_c.log_lambda_param.fill_(math.log(2.0))
+    # A value below every budget (kappa >= 0): each flagged pair's constraint is violated.
+    algo.cost_critic = _ConstantCostCritic(-0.5)
+    rng = algo.rng.get_state()
+    report = multiplier_gradients(algo, data, rows=64)
+    assert torch.equal(algo.rng.get_state(), rng)  # the run's stream is left alone
+    assert report["lambda_c_violated_share"] == 1.0 and report["lambda_c"] == pytest.approx(2.0)
+    # The mean gap over the flagged pairs, Q_c - epsilon with epsilon = kappa.
+    gap = -0.5 - report["lambda_c_kappa"]
+    # d/d log-lambda of mean[lambda * gap] is lambda * gap; of mean[log lambda * gap], gap.
+    expected = 2.0 * abs(gap) if loss == "lambda" else abs(gap)
+    assert report["lambda_c_grad_constraint"] == pytest.approx(expected, rel=1e-5)
+    assert report["lambda_c_grad_l2"] == pytest.approx(0.02 * math.log(2.0), rel=1e-5)
+    assert {"lambda_a", "lambda_a_violated_share", "lambda_a_grad_constraint",
+            "lambda_a_grad_l2"} <= report.keys()
+    # At its floor the reference loss's push is e^-20 times the gap: the L2 term wins.
+    with torch.no_grad():
+        algo.lambda_c.log_lambda_param.fill_(-20.0)
+    floor = multiplier_gradients(algo, data, rows=64)
+    if loss == "lambda":
+        assert floor["lambda_c_grad_constraint"] < 1e-6 * floor["lambda_c_grad_l2"]
+    else:
+        assert floor["lambda_c_grad_constraint"] > floor["lambda_c_grad_l2"]
+
+
 def test_diagnose_reports_a_flat_softplus_and_a_saturated_actor(tmp_path, data_file, capsys):
     from ccac.diagnostics import critic_report
 

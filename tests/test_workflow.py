@@ -99,8 +99,8 @@ def test_dry_run_of_the_default_grid(tmp_path):
         "train_generator": n_generators,
         "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1,
         "fig3_budget_alignment": 1, "rollout_switch": n_switch, "fig4_budget_switch": 1,
-        "fig6_cost_values": 1, "all": 1,
-        "total": n_collect + 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 6,
+        "fig6_cost_values": 1, "fig5_ood_source": 1, "all": 1,
+        "total": n_collect + 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 7,
     }
     # Fig. 4's protocol: BallRun's budget 5 is doubled at half its horizon of 100 steps.
     assert "--budgets 5 --switch 50:10" in output
@@ -118,6 +118,16 @@ def test_dry_run_of_the_default_grid(tmp_path):
             assert (f"--data results/data/{task}/full.parquet "
                     f"--out results/runs/{task}/bc_safe/full-p1.0/seed{seed}") in output
     assert "ccac report table1 --rollouts" in output
+    # CCAC as its authors run it, and the nine-departure setting beside it, generator frozen.
+    assert_reference_ccac(output, config)
+    tuned = [line for line in output.splitlines() if "/ccac_tuned/" in line
+             and "ccac train --algo ccac " in line]
+    assert len(tuned) == n_tasks * n_seeds
+    for line in tuned:
+        assert "--set generator_mode=frozen" in line and "--set bc_weight=0.5" in line
+        assert "--steps 4000 " in line and "--generator results/generators/" in line
+    # Long jobs checkpoint: the generator and training jobs resume after a kill.
+    assert f"--checkpoint-every {config['train']['checkpoint_every']}" in output
     # The paper's normalisation always takes its reward range from the unfiltered data.
     assert output.count("--reference-data results/data/") == n_runs + n_switch
 
