@@ -6,28 +6,28 @@ seeds: [0, 1]
 fractions: [1.0]
 filters: [full]
 
-# Every method, sized so that `snakemake -j2 all` from an empty results/ finishes within an
-# hour on a 2-core CPU (about 4 minutes of one core per run): a laptop-scale run of the whole
-# pipeline, far short of the paper's step counts (config/paper.yaml has those). Figures from
-# it show that every stage works and how the methods start out, not converged results.
+# Every method. The reference CCAC recipe dominates the cost: its generator pre-training (20000
+# steps, about 33 minutes of one core per task and seed) and its 20000 policy steps (about 80
+# minutes each), so `snakemake -j2 all` from an empty results/ takes about five hours on 2
+# cores. docs/findings.md (section 1) says how the schedule was chosen and what it shows; the
+# baselines run at laptop-scale step counts (minutes each), far short of the paper's
+# (config/paper.yaml has those), so their figures show how they start out, not converged
+# results.
 methods:
-  ccac:
+  ccac:                       # the reference recipe: every setting at its default, the
+    algo: ccac                # generator pre-trained and then fine-tuned beside the policy
+    steps: 20000              # the paper: 200000
+    overrides: {}
+  ccac_tuned:
     algo: ccac
-    steps: 4000               # the paper: 200000 (about 3.5 h per run on this CPU)
-    # Nine departures from the reference settings, each an option whose code default is the
-    # reference (config/README.md, "CCAC on our data"): the networks see
-    # log(1 + kappa) / log(1 + max kappa) instead of raw kappa; the critics learn at 1e-4
-    # (the reference trainer's own default) instead of 1e-3; the cost critic's targets and
-    # the actor take the mean over its members instead of the min (optimistic for a cost;
-    # the max's bias compounds through the undiscounted targets);
-    # the multipliers descend on log lambda, which cannot get stuck at lambda ~ 0; the
-    # actor's own actions that the classifier flags are OOD pairs too; the actor is pulled
-    # towards the data's actions (TD3+BC's form, which the paper does not have; weight 0.5,
-    # chosen on 13 validation training seeds); flagged
-    # pairs are pushed to kappa + 10 rather than onto the actor's own bound kappa; Q_c is
-    # undiscounted, like the budget it is compared with; and the cost target bootstraps at
-    # the data's next action, not the actor's (chosen on validation episodes; the README
-    # says what it does and does not explain). `overrides: {}` is the reference.
+    steps: 4000
+    # Nine departures from the reference, chosen at 4000 steps with a frozen 3000-step
+    # generator (docs/findings.md, section 4), each an option whose code default is the
+    # reference: log-scaled kappa input, critic lr 1e-4, the mean of the cost ensemble,
+    # multipliers that descend on log lambda, the actor's own flagged actions as OOD pairs,
+    # a TD3+BC-style pull towards the data's actions, OOD pairs pushed 10 past the actor's
+    # bound, an undiscounted cost critic, and a cost target bootstrapped at the data's next
+    # action. Its generator is the grid's (20000 steps), used as it is.
     overrides:
       kappa_input: log
       critic_lr: 1.0e-4
@@ -38,6 +38,7 @@ methods:
       epsilon_margin: 10
       cost_gamma: 1.0
       cost_bootstrap: data
+      generator_mode: frozen
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget
@@ -70,13 +71,13 @@ data:
     overrides: {}
 
 generator:                  # CCAC's CVAE + OOD classifier, one per task, dataset and seed
-  steps: 3000               # the paper: 200000 (about 2 h per generator on this CPU)
+  steps: 20000              # the paper: 200000
   overrides: {}
 
 train:
   device: auto
   log_every: null            # null = the CLI default
-  checkpoint_every: null     # null = no checkpoints
+  checkpoint_every: 2500     # the CCAC and generator jobs are long: resume, losing <= 2500 steps
   eval_every: null           # null = no periodic evaluation (training curves only)
   eval_episodes: null
 
