@@ -22,7 +22,7 @@ methods:
     algo: ccac
     steps: 4000
     # Nine departures from the reference, chosen at 4000 steps with a frozen 3000-step
-    # generator (docs/findings.md, section 4), each an option whose code default is the
+    # generator (docs/findings.md, section 5), each an option whose code default is the
     # reference: log-scaled kappa input, critic lr 1e-4, the mean of the cost ensemble,
     # multipliers that descend on log lambda, the actor's own flagged actions as OOD pairs,
     # a TD3+BC-style pull towards the data's actions, OOD pairs pushed 10 past the actor's
