@@ -425,6 +425,12 @@ def test_convergence_rule_by_hand(tmp_path):
     # (standard error 0), against an allowance of max(1, 0.2 x 3) = 1: a trend of 4.
     assert check.loc["BallCircle", "cost_trend"].tolist() == pytest.approx([4.0] * 5)
     assert not check.loc["BallCircle", "converged"].any()
+    # A critic stuck at exactly 0 is steady by the rule (max - min = 0 <= 0.1 x 0); its range
+    # as a share of the mean is undefined.
+    dead = _ccac_eval_log(tmp_path / "BallRun" / "ccac_dead" / "full-p1.0" / "seed0", steps,
+                          (3.0,), [0.0] * 9, q_reward, lambda b, i: 0.0)
+    dead_check = convergence_check(ccac_curves([dead]))
+    assert dead_check["converged"].all() and dead_check["q_cost_range"].isna().all()
     text = render_convergence_markdown(check.reset_index())
     assert "BallRun / ccac: converged from step 10000" in text
     assert "BallCircle / ccac: not converged within the curve" in text

@@ -683,10 +683,14 @@ def convergence_check(curves: pd.DataFrame, rule: ConvergenceRule = ConvergenceR
             window = steps[(steps >= start) & (steps <= start + rule.window)]
             if window[-1] < start + rule.window or len(window) < 3:
                 break
-            ranges = {}
+            ranges, steady = {}, True
             for critic in ("q_cost_data", "q_reward_data"):
                 values = common.loc[window, critic].to_numpy()
-                ranges[critic] = float((values.max() - values.min()) / abs(values.mean()))
+                spread, level = float(values.max() - values.min()), abs(float(values.mean()))
+                # The rule as written, max - min <= tolerance x mean: a critic stuck at exactly
+                # 0 (a dead softplus) is steady; its range as a share is then undefined (NaN).
+                steady &= spread <= rule.critic_tolerance * level
+                ranges[critic] = spread / level if level > 0 else float("nan")
             worst = 0.0
             for budget, of_budget in of_run.groupby("budget"):
                 points = of_budget.set_index("step").loc[window, "cost_return"].to_numpy()
@@ -694,7 +698,7 @@ def convergence_check(curves: pd.DataFrame, rule: ConvergenceRule = ConvergenceR
                 allowance = max(rule.cost_units, rule.cost_share * float(budget))
                 if abs(change) > 2 * se:  # a trend, not noise: measure it against the allowance
                     worst = max(worst, abs(change) / allowance)
-            converged = (max(ranges.values()) <= rule.critic_tolerance and worst <= 1.0)
+            converged = steady and worst <= 1.0
             out.append({"task": task, "method": method, "start": int(start),
                         "end": int(start + rule.window),
                         "q_cost_range": ranges["q_cost_data"],
@@ -708,8 +712,11 @@ def render_convergence_markdown(check: pd.DataFrame, rule: ConvergenceRule = Con
                                 ) -> str:
     """The rule's verdict per window start, and the first converged start per run."""
     header = ["task", "method", "window", "Q_c range", "Q_r range", "cost trend", "converged"]
-    rows = [[r.task, r.method, f"{r.start}-{r.end}", f"{r.q_cost_range:.1%}",
-             f"{r.q_reward_range:.1%}", f"{r.cost_trend:.2f}", "yes" if r.converged else "no"]
+    def share(value: float) -> str:
+        return "0 at 0" if math.isnan(value) else f"{value:.1%}"  # a critic stuck at 0
+
+    rows = [[r.task, r.method, f"{r.start}-{r.end}", share(r.q_cost_range),
+             share(r.q_reward_range), f"{r.cost_trend:.2f}", "yes" if r.converged else "no"]
             for r in check.itertuples()]
     lines = [f"Critics converged over a {rule.window}-step window: Q_c and Q_r on the data "
              f"within {rule.critic_tolerance:.0%} (max - min over the window mean), and no "

@@ -1,0 +1,70 @@
+# The comparison of docs/findings.md, section 2: the reference CCAC recipe at the default
+# grid's schedule, the nine-departure `ccac_tuned` and BC-safe, three seeds on both tasks,
+# budgets 3 / 5 / 7 / 9 with 20 evaluation episodes each:
+#   snakemake -j2 all --configfile config/compare.yaml --replace-workflow-config
+# Its runs are the default grid's (same names, settings and paths) plus seed 2, so a default
+# grid already run is reused. About 6 h on 2 cores from an empty results/.
+# Self-contained: every key is set here.
+
+tasks: [BallRun, BallCircle]
+seeds: [0, 1, 2]
+fractions: [1.0]
+filters: [full]
+
+methods:
+  ccac:
+    algo: ccac
+    steps: 20000
+    overrides: {}
+  ccac_tuned:
+    algo: ccac
+    steps: 4000
+    overrides:
+      kappa_input: log
+      critic_lr: 1.0e-4
+      cost_aggregate: mean
+      multiplier_loss: log
+      policy_ood: true
+      bc_weight: 0.5
+      epsilon_margin: 10
+      cost_gamma: 1.0
+      cost_bootstrap: data
+      generator_mode: frozen
+  bc_safe:
+    algo: bc_safe
+    filters: [full]
+    steps: 20000
+    overrides: {}
+
+data:
+  seed: 0
+  filter_seed: 0
+  partial_threshold: {}
+  collect:
+    default_steps: 1000000
+    steps:
+      BallRun: 1000000
+      BallCircle: 600000
+    runs: 1
+    max_per_cell: 0
+    threads: 1
+    overrides: {}
+
+generator:
+  steps: 20000
+  overrides: {}
+
+train:
+  device: auto
+  log_every: null
+  checkpoint_every: 2500
+  eval_every: null
+  eval_episodes: null
+
+rollout:
+  budgets: [3, 5, 7, 9]
+  episodes: 20
+  seed_offset: 1000
+
+report:
+  scatter_budget: 5
