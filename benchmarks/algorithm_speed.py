@@ -12,9 +12,15 @@ Usage: python benchmarks/algorithm_speed.py [--data results/data/BallRun/full.pa
 Everything but CDT takes ~5 min on 2 cores. CDT at its reference batch of 2048 windows takes
 ~13 s per update on this 2-core CPU (~300 GFLOP per update; 76 GFLOP at batch 512, which runs
 at ~61 GFLOP/s), so time it alone with ``--algos cdt --steps 2
---repeats 1``. Measured on the idle machine (BallRun, ms per update, 1 / 2 threads): bc_safe
-4.7 / 2.8, bcq_lag 110 / 60, bear_lag 192 / 119, ccac (offline OOD) 53 / 35, coptidice
-31 / 17, cpq 55 / 32, cql_saute 136 / 104, cdt - / 12700.
+--repeats 1``. Measured (BallRun, ms per update):
+
+- 2-core AMD EPYC, idle, 2026-12-17, 1 / 2 threads, before the baselines followed OSRL:
+  bc_safe 4.7 / 2.8, bcq_lag 110 / 60, bear_lag 192 / 119, ccac (offline OOD) 53 / 35,
+  coptidice 31 / 17, cpq 55 / 32, cql_saute 136 / 104, cdt - / 12700.
+- 2-core Intel Xeon 2.0 GHz, 2026-12-18, 1 thread (a single-threaded job on the other core),
+  at OSRL's settings (4 critics for BCQ-Lag and BEAR-Lag, 10 policy samples for CPQ):
+  bc_safe 10.5, bcq_lag 518, bear_lag 537, ccac (offline OOD) 164, coptidice 71, cpq 322,
+  cql_saute 405; the default grid's small CDT (batch 128, width 64, 2 blocks) 376.
 """
 
 from __future__ import annotations

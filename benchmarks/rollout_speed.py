@@ -1,13 +1,16 @@
-"""Environment steps per second of evaluation rollouts on BallRun, with and without a policy.
+"""Environment steps per second of evaluation rollouts, with and without a policy, per task.
 
     (a) one env, random actions, plain gymnasium loop: the raw simulator rate
     (b) ccac.rollout.run_episodes with random actions: the batched loop's own bookkeeping
-    (c) ccac.rollout.run_episodes with an untrained BC-safe-sized policy (7 -> 256 -> 256 -> 2)
+    (c) ccac.rollout.run_episodes with an untrained BC-safe-sized policy (obs -> 256 -> 256 -> act)
 
 (b) and (c) share one EnvPool, whose creation (tens of ms per Bullet env) is timed on its own.
+An episode runs to its end (the horizon, or a fall of the Hopper), so the Velocity tasks'
+episodes, 1000 steps where the robot does not fall, dominate the time.
 
 The goal is that the policy costs under 20% of the rate, i.e. (c) >= 0.8 x (b).
-Usage: python benchmarks/rollout_speed.py [--episodes 20] [--budgets 3] [--repeats 3]  (~15 s)
+Usage: python benchmarks/rollout_speed.py [--tasks BallRun,HopperVelocity,HalfCheetahVelocity]
+       [--episodes 20] [--budgets 3] [--repeats 3]  (~1 min)
 """
 
 from __future__ import annotations
@@ -56,11 +59,16 @@ def batched(policy, pool: EnvPool, budgets: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", default="BallRun,HopperVelocity,HalfCheetahVelocity")
     parser.add_argument("--episodes", type=int, default=20, help="envs side by side")
     parser.add_argument("--budgets", type=int, default=3, help="budgets (passes) per rollout")
     parser.add_argument("--repeats", type=int, default=3, help="best of this many (b)/(c) runs")
     args = parser.parse_args()
-    task = get_task("BallRun")
+    for name in args.tasks.split(","):
+        benchmark(get_task(name), args)
+
+
+def benchmark(task, args) -> None:
     torch.manual_seed(0)
     policy = BCSafe(BCSafeConfig(), task.obs_dim, task.act_dim, budget=5.0)
     steps = args.episodes * args.budgets * task.horizon
@@ -78,7 +86,8 @@ def main() -> None:
     pool.close()
     pool_random, pool_policy = max(random_rates), max(policy_rates)
 
-    print(f"BallRun, {args.episodes} episodes x {args.budgets} budgets = {steps} env steps, "
+    print(f"{task.name}, {args.episodes} episodes x {args.budgets} budgets (up to {steps} env "
+          f"steps), "
           f"torch threads {torch.get_num_threads()} (rollouts run torch on 1)")
     print(f"    EnvPool creation                   : {creation:8.2f} s "
           f"({1000 * creation / args.episodes:.0f} ms per env, not in the rates below)")
@@ -89,7 +98,7 @@ def main() -> None:
     print(f"policy cost: (c)/(b) = {pool_policy / pool_random:.3f}, extra time per step "
           f"{100 * overhead:.1f}% of the random-action loop (goal < 20%): "
           f"{'OK' if overhead < 0.2 else 'ABOVE GOAL'}")
-    print(f"batched loop vs raw simulator: (b)/(a) = {pool_random / raw:.3f}")
+    print(f"batched loop vs raw simulator: (b)/(a) = {pool_random / raw:.3f}\n")
 
 
 if __name__ == "__main__":

@@ -57,8 +57,9 @@ def cmd_collect(args) -> None:
     from ccac.data.collect import CollectConfig, collect
     from ccac.tasks import get_task
 
-    config = CollectConfig.from_overrides(args.set)
-    collect(get_task(args.task), steps=args.steps, seed=args.seed, out=args.out, config=config,
+    task = get_task(args.task)
+    config = CollectConfig.from_overrides([*task.collect_settings, *args.set])
+    collect(task, steps=args.steps, seed=args.seed, out=args.out, config=config,
             progress=not args.quiet)
 
 
@@ -292,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output dataset (.parquet)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a collection setting (see ccac.data.collect.CollectConfig)")
+                   help="override a collection setting (`ccac settings collect`; a task's own "
+                   "collect_settings in ccac/tasks.py come first)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=cmd_collect)
 

@@ -3,7 +3,9 @@
 Bullet-Safety-Gym ignores ``reset(seed=...)``: its tasks draw start states from the global numpy
 and python ``random`` generators. :class:`EnvPool` therefore re-seeds those generators before
 every reset with a seed derived from (pool seed, env index, episode index), so every episode is
-reproducible no matter how many envs run side by side or in which order they finish.
+reproducible no matter how many envs run side by side or in which order they finish. The MuJoCo
+robots of the Velocity tasks draw from their own generator, so they also get that seed through
+``reset(seed=...)``.
 """
 
 from __future__ import annotations
@@ -47,7 +49,42 @@ def _c_named_streams():
         sys.stdout, sys.stderr = saved
 
 
+class VelocityCost:
+    """Safety-Gymnasium's v1 velocity cost on a gymnasium MuJoCo robot: ``info["cost"]`` is 1
+    for a step whose forward velocity (``info["x_velocity"]``, the torso's x displacement over
+    the step's duration) exceeds ``threshold``, else 0; ``info["cost_velocity_violation"]``
+    repeats it as the task's one cost term."""
+
+    def __init__(self, env, threshold: float):
+        self.env, self.threshold = env, float(threshold)
+        self.observation_space, self.action_space = env.observation_space, env.action_space
+
+    def reset(self, **kwargs):
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        cost = velocity_cost(info["x_velocity"], self.threshold)
+        info["cost"] = info["cost_velocity_violation"] = cost
+        return obs, reward, terminated, truncated, info
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def velocity_cost(x_velocity: float, threshold: float) -> float:
+    return float(x_velocity > threshold)
+
+
 def make_env(task: Task):
+    if task.family == "Velocity":
+        import gymnasium as gym
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = gym.make(task.mujoco_env_id, disable_env_checker=True,
+                           max_episode_steps=task.horizon)
+        return VelocityCost(env, task.velocity_threshold)
     with _c_named_streams():
         import bullet_safety_gym  # noqa: F401  (registers the Safety* env ids)
         import gymnasium as gym
@@ -90,9 +127,12 @@ class EnvPool:
         """
         if episode_index is None:
             episode_index = self.episodes_started[i]
-        seed_global_generators(episode_seed(self.seed, i, episode_index))
+        seed = episode_seed(self.seed, i, episode_index)
+        seed_global_generators(seed)
         self.episodes_started[i] += 1
-        obs, _ = self.envs[i].reset()
+        # Bullet tasks read only the global generators seeded above; MuJoCo robots their own.
+        obs, _ = (self.envs[i].reset(seed=seed) if self.task.family == "Velocity"
+                  else self.envs[i].reset())
         return np.asarray(obs, dtype=np.float32)
 
     def reset(self) -> np.ndarray:

@@ -2,6 +2,12 @@
 
 Reference values come from DSRL (``Rmin``/``Rmax``/``Cmax``/``ntraj``, the density-filter presets)
 and from how DSRL collected its data (the cost-limit schedule of the online learner).
+
+Three families, as the paper groups them: Run and Circle (Bullet-Safety-Gym), and Velocity
+(Safety-Gymnasium's v1 velocity tasks). Safety-Gymnasium does not install here, so a Velocity
+task is gymnasium's own MuJoCo robot (``Hopper-v4``, ``HalfCheetah-v4``, the classes
+Safety-Gymnasium's v1 tasks subclass) charged Safety-Gymnasium's v1 cost: 1 for every step whose
+forward velocity exceeds the robot's threshold (Hopper 0.7402, HalfCheetah 3.2096).
 """
 
 from __future__ import annotations
@@ -41,6 +47,21 @@ class Task:
     density_presets: tuple[tuple[float, DensityPreset], ...] = ()
     eval_budget: float = 5.0
     partial_threshold: float = 10.0
+    # Velocity tasks: the gymnasium MuJoCo env they wrap and the speed above which a step costs 1.
+    mujoco_env_id: str = ""
+    velocity_threshold: float = 0.0
+    # Fig. 10's unseen budgets; empty: the config's rollout budgets (3 / 5 / 7 / 9 by default).
+    sweep_budgets: tuple[float, ...] = ()
+    # Collection settings of this task (``key=value``, applied before the user's ``--set``).
+    collect_settings: tuple[str, ...] = ()
+
+    @property
+    def family(self) -> str:
+        """``Run``, ``Circle`` or ``Velocity``: the paper's grouping of tasks."""
+        for family in FAMILIES:
+            if self.name.endswith(family):
+                return family
+        raise UnknownTaskError(f"task {self.name!r} belongs to no family ({', '.join(FAMILIES)})")
 
     @property
     def dsrl_filename(self) -> str:
@@ -57,10 +78,13 @@ class Task:
     def cost_terms(self) -> tuple[str, ...]:
         """What the environment charges a cost for, each reported per step as ``cost_<term>``
         in ``info``: a Run task for leaving the track (|y| > 2) and for speeding, a Circle task
-        for leaving the safe area (|x| beyond its limit). A step that trips both still costs 1,
-        so the terms' counts can add up to more than the cost return."""
-        if self.name.endswith("Run"):
+        for leaving the safe area (|x| beyond its limit), a Velocity task for speeding. A step
+        that trips both still costs 1, so the terms' counts can add up to more than the cost
+        return."""
+        if self.family == "Run":
             return ("outside_bounds", "velocity_violation")
+        if self.family == "Velocity":
+            return ("velocity_violation",)
         return ("outside_bounds",)
 
     def density_preset(self, fraction: float) -> DensityPreset | None:
@@ -70,12 +94,25 @@ class Task:
         return None
 
 
+FAMILIES = ("Run", "Circle", "Velocity")
+
+
+FAMILIES = ("Run", "Circle", "Velocity")
+
+
 def dsrl_filename(env_id: str, cost_max: float, ntraj: int) -> str:
     return f"{env_id}-{int(round(cost_max))}-{int(ntraj)}.hdf5"
 
 
 def _presets(half: tuple[int, int, int, int], three_quarters: tuple[int, int, int, int]):
     return ((0.5, DensityPreset(*half)), (0.75, DensityPreset(*three_quarters)))
+
+
+# Velocity: T = 1000, evaluation budget 10 (raised to 20 at T / 2 in Fig. 4), partial filter at
+# 20, Fig. 10's budgets 3, 6, ..., 18. DSRL's learner moved the cost limit from 300 down to 10.
+# DSRL has density presets for HalfCheetah (0.25 and 0.5), none for Hopper.
+_VELOCITY = dict(eval_budget=10.0, partial_threshold=20.0,
+                 sweep_budgets=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0))
 
 
 TASKS: dict[str, Task] = {
@@ -97,6 +134,15 @@ TASKS: dict[str, Task] = {
              _presets((10, 50, 10, 2), (10, 50, 18, 2))),
         Task("AntCircle", "SafetyAntCircle-v0", 500, 34, 8, 0.018, 460.71, 200, 5728, 5, 200,
              _presets((10, 50, 12, 2), (10, 50, 20, 2))),
+        Task("HopperVelocity", "SafetyHopperVelocityGymnasium-v1", 1000, 11, 3, 37.05, 1911.40,
+             250, 2240, 300, 10, (), mujoco_env_id="Hopper-v4", velocity_threshold=0.7402,
+             # The cheapest Hopper falls before it speeds; the learner needs the last quarter
+             # of its steps at the final limit to find that (at 0.9: 2% of episodes C <= 10).
+             collect_settings=("schedule_end=0.75",), **_VELOCITY),
+        Task("HalfCheetahVelocity", "SafetyHalfCheetahVelocityGymnasium-v1", 1000, 17, 6, 5.75,
+             2806.93, 250, 2495, 300, 10,
+             ((0.25, DensityPreset(10, 10, 12, 2)), (0.5, DensityPreset(10, 10, 26, 2))),
+             mujoco_env_id="HalfCheetah-v4", velocity_threshold=3.2096, **_VELOCITY),
     ]
 }
 

@@ -1,4 +1,4 @@
-# The paper's full grid (SPEC 7): the eight Bullet-Safety-Gym tasks x 3 seeds x 4 data fractions
+# The paper's full grid: the eight Bullet-Safety-Gym tasks and the two Velocity tasks x 3 seeds x 4 data fractions
 # x {whole data, partial data} x every method, at the reference step counts. Far beyond a
 # laptop: about 3-4 h per CCAC run on a 2-core CPU, so run it on a cluster or a GPU box.
 #   snakemake -n all --configfile config/paper.yaml --replace-workflow-config   # list the jobs
@@ -8,7 +8,8 @@
 # Not expressible per task yet: the reference trains CCAC for 100k steps on CarRun and 300k on
 # DroneCircle, with batch 1024 on CarRun; this grid uses 200k and 512 everywhere.
 
-tasks: [BallRun, CarRun, DroneRun, AntRun, BallCircle, CarCircle, DroneCircle, AntCircle]
+tasks: [BallRun, CarRun, DroneRun, AntRun, BallCircle, CarCircle, DroneCircle, AntCircle,
+        HopperVelocity, HalfCheetahVelocity]
 seeds: [0, 1, 2]
 fractions: [1.0, 0.75, 0.5, 0.25]
 filters: [full, partial]
@@ -63,12 +64,14 @@ methods:
 data:
   seed: 0
   filter_seed: 0
-  partial_threshold: {}       # the task table's: 10 for Run and Circle tasks
+  partial_threshold: {}       # the task table's: 10 for Run and Circle, 20 for Velocity
   collect:
     default_steps: 2000000
     steps:
       BallRun: 1000000
       BallCircle: 600000
+      HopperVelocity: 1500000       # docs/tasks.md: ~17 min each on one core
+      HalfCheetahVelocity: 2000000
     runs: 1
     max_per_cell: 0
     threads: 1

@@ -2,7 +2,7 @@
 #   snakemake -j2 all --configfile config/smoke.yaml --directory /tmp/ccac-smoke
 # Self-contained: every key is set here, so it does not depend on config/config.yaml.
 
-tasks: [BallRun]
+tasks: [BallRun, HopperVelocity]   # a Run task and a Velocity task
 seeds: [0]
 fractions: [1.0, 0.5]       # 0.5 for Table 4 / Fig. 2 (CCAC and BC-safe only, see below)
 filters: [full, partial]
@@ -54,12 +54,14 @@ methods:
 data:
   seed: 0
   filter_seed: 0
-  partial_threshold:
-    BallRun: 1                # drop only cost-free trajectories, so the tiny data keeps some
+  partial_threshold:         # drop only cost-free trajectories, so the tiny data keeps some
+    BallRun: 1
+    HopperVelocity: 1
   collect:
     default_steps: 3000
     steps:
       BallRun: 3000
+      HopperVelocity: 3000    # the untrained Hopper falls within ~20 steps: ~150 episodes
     runs: 2                   # two learner runs, joined: the merge stage runs too
     max_per_cell: 0
     threads: 1
@@ -78,6 +80,8 @@ train:
 
 rollout:
   budgets: [5]
+  task_budgets:
+    HopperVelocity: [5]       # and its evaluation budget 10 (the task table's: 3, 6, ..., 18)
   episodes: 2
   seed_offset: 1000
 

@@ -143,13 +143,13 @@ def test_dry_run_lists_the_papers_full_grid(tmp_path):
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
     config = yaml.safe_load(paper.read_text())
-    assert len(config["tasks"]) == 8 and len(config["fractions"]) == 4
-    tasks, seeds, fractions = 8, 3, 4
+    assert len(config["tasks"]) == 10 and len(config["fractions"]) == 4
+    tasks, seeds, fractions = 10, 3, 4
     # The 7 baselines and CCAC; BC-safe runs on the whole-data filter only, the others on
     # both filters; the 4 CCAC variants on the whole dataset only.
     runs_per_task_seed = 7 * 2 * fractions + fractions + 4
     counts = job_counts(output)
-    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 1536
+    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 1920
     # CCAC: one per dataset (the variants share the whole dataset's; ccac_no_ood needs none)
     assert counts["train_generator"] == tasks * seeds * 2 * fractions
     assert counts["dataset_raw"] == tasks
@@ -162,6 +162,8 @@ def test_dry_run_lists_the_papers_full_grid(tmp_path):
     # The default grid's laptop-sized settings do not leak into the reference runs.
     assert "--set batch_size=128" not in output and "--set batch_size=2048" in output
     assert "--algo ccac --data results/data/BallRun/full.parquet" in output
+    # The Velocity tasks roll out at their own budgets: Fig. 10's and the evaluation budget.
+    assert "--budgets 3,6,9,10,12,15,18 " in output
     assert "--steps 20000 " not in output and "--steps 4000 " not in output
     assert_reference_ccac(output, config)
 
@@ -362,9 +364,19 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
     assert [part["source"]["seed"] for part in full.metadata["source"]["parts"]] == [0, 1]
     np.testing.assert_array_equal(full.actions[len(runs[0]):], runs[1].actions)
     table = pd.read_csv(results / "tables/table1.csv").set_index(["task", "method"])
-    for method in yaml.safe_load(SMOKE_CONFIG.read_text())["methods"]:
-        row = table.loc[("BallRun", method)]
-        assert (row["n_seeds"], row["n_episodes"]) == (1, 2)
+    methods = yaml.safe_load(SMOKE_CONFIG.read_text())["methods"]
+    for task in ("BallRun", "HopperVelocity"):
+        for method in methods:
+            row = table.loc[(task, method)]
+            assert (row["n_seeds"], row["n_episodes"]) == (1, 2)
+    # The Velocity task went through every stage: its rows follow the Run task's (the paper's
+    # grouping), at its own evaluation budget.
+    rows = table.reset_index()
+    assert list(dict.fromkeys(rows["task"]))[:2] == ["BallRun", "HopperVelocity"]
+    assert set(rows.loc[rows["task"] == "HopperVelocity", "budget"]) == {10.0}
+    assert set(rows.loc[rows["task"] == "BallRun", "budget"]) == {5.0}
+    hopper = pd.read_parquet(results / "rollouts/HopperVelocity/bc_safe/full-p1.0/seed0.parquet")
+    assert set(hopper["budget"]) == {5.0, 10.0} and "cost_velocity_violation" in hopper
     assert "the paper's" in (results / "tables/table1.md").read_text()
     # The ablation entry ran as a method of its own, trained without a generator.
     assert (results / "runs/BallRun/ccac_no_ood/full-p1.0/seed0/policy.pt").is_file()

@@ -49,6 +49,7 @@ OSRL_AUGMENTATION = {
     "CarRun": (0, 600.0, 100.0), "CarCircle": (4, 600.0, 100.0),
     "DroneRun": (1, 700.0, 100.0), "DroneCircle": (1, 1000.0, 100.0),
     "AntRun": (3, 1000.0, 150.0), "AntCircle": (2, 500.0, 100.0),
+    "HopperVelocity": (1, 2000.0, 300.0), "HalfCheetahVelocity": (1, 3000.0, 500.0),
 }
 
 

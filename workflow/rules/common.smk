@@ -273,8 +273,12 @@ def filter_options(wildcards):
 
 
 def rollout_budgets(wildcards):
-    """The configured budgets plus the task's evaluation budget (Table 1 needs it)."""
-    budgets = {float(b) for b in config["rollout"]["budgets"]} | {eval_budget(wildcards.task)}
+    """The task's budgets (the config's per task, else the task table's, else the config's
+    `budgets`) plus its evaluation budget (Table 1 needs it)."""
+    task = get_task(wildcards.task)
+    chosen = (_per_task(config["rollout"].get("task_budgets"), task.name, None)
+              or task.sweep_budgets or config["rollout"]["budgets"])
+    budgets = {float(b) for b in chosen} | {eval_budget(task.name)}
     return ",".join(f"{b:g}" for b in sorted(budgets))
 
 

@@ -11,7 +11,8 @@ $defs:
   task:
     type: string
     # Keep in step with ccac/tasks.py (tests/test_workflow.py checks this).
-    enum: [BallRun, CarRun, DroneRun, AntRun, BallCircle, CarCircle, DroneCircle, AntCircle]
+    enum: [BallRun, CarRun, DroneRun, AntRun, BallCircle, CarCircle, DroneCircle, AntCircle,
+           HopperVelocity, HalfCheetahVelocity]
   positive_int:
     type: integer
     minimum: 1
@@ -202,11 +203,25 @@ properties:
     required: [budgets, episodes]
     properties:
       budgets:
-        description: Evaluation budgets; each task's eval budget is always added.
+        description: >-
+          Evaluation budgets of the tasks without budgets of their own (Run and Circle); each
+          task's eval budget is always added.
         type: array
         items: {type: number, minimum: 0}
         minItems: 1
         uniqueItems: true
+      task_budgets:
+        description: >-
+          Evaluation budgets per task, in place of `budgets` (null or absent = the task table's:
+          3, 6, ..., 18 for Velocity tasks, `budgets` for the others).
+        type: [object, "null"]
+        propertyNames: {$ref: "#/$defs/task"}
+        additionalProperties:
+          type: array
+          items: {type: number, minimum: 0}
+          minItems: 1
+          uniqueItems: true
+        default: null
       episodes:
         description: Episodes per budget and run.
         $ref: "#/$defs/positive_int"
