@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, fields
 
 
@@ -32,6 +33,8 @@ def apply_overrides(config, overrides: list[str]):
                 value = text
         except ValueError:
             raise ValueError(f"setting {key!r}: cannot read {text!r} as {type(default).__name__}") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"setting {key!r}: {text!r} is not a finite number")
         updates[key] = value
     return type(config)(**{**asdict(config), **updates})
 

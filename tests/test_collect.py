@@ -73,6 +73,11 @@ def test_overrides_are_typed_and_checked():
         apply_overrides(CollectConfig(), ["n_env=3"])
     with pytest.raises(ValueError, match="'n_envs'"):
         apply_overrides(CollectConfig(), ["n_envs=three"])
+    for text in ("nan", "inf", "-Infinity"):
+        with pytest.raises(ValueError, match=f"setting 'actor_lr': '{text}' is not a finite"):
+            apply_overrides(CollectConfig(), [f"actor_lr={text}"])
+    # An optional float takes null, and a finite value.
+    assert apply_overrides(CollectConfig(), ["cost_limit_end=none"]).cost_limit_end is None
 
 
 TINY = CollectConfig(n_envs=2, steps_per_epoch=400, minibatch_size=200, update_epochs=2,

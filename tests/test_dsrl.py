@@ -11,7 +11,7 @@ import pytest
 from ccac import cli
 from ccac.data import dataset, dsrl
 from ccac.data.dataset import DatasetError
-from ccac.tasks import UnknownTaskError
+from ccac.tasks import UnknownTaskError, get_task
 
 OBS_DIM, ACT_DIM = 7, 2
 # Three episodes: 4 steps ending in a timeout, 2 steps ending early in a terminal, 3 steps
@@ -316,3 +316,17 @@ def test_cli_import_unknown_task(tmp_path, capsys):
     assert cli.main(["dataset", "import", str(source), str(parquet), "--task", "Nope"]) == 2
     assert "unknown task 'Nope'" in capsys.readouterr().err
     assert not parquet.exists()
+
+
+@pytest.mark.parametrize("task", ["HopperVelocity", "HalfCheetahVelocity"])
+def test_a_velocity_dataset_round_trips_under_its_dsrl_name(tmp_path, make_dataset, task):
+    """A Velocity dataset is written under DSRL's name for it (env id, then its largest cost
+    return and its trajectory count), with the robot's widths; export then import gives back
+    every array."""
+    original = make_dataset([[0, 1, 1], [1, 0]], task=task, terminated=[True, False])
+    assert original.obs_dim == get_task(task).obs_dim
+    exported = dsrl.write_dsrl(original, tmp_path)
+    assert exported.name == f"{get_task(task).env_id}-2-2.hdf5"
+    assert_same_transitions(original, dsrl.read_dsrl(exported, task))
+    with pytest.raises(DatasetError, match="field 'observations'.*BallRun"):
+        dsrl.read_dsrl(exported, "BallRun")

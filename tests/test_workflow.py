@@ -55,7 +55,10 @@ def job_counts(output: str) -> dict[str, int]:
 
 
 def write_config(path: Path, base: Path = SMOKE_CONFIG, **changes) -> Path:
+    """``base`` with the dotted keys of ``changes`` replaced; on BallRun alone unless
+    ``tasks`` is given."""
     config = yaml.safe_load(base.read_text())
+    config["tasks"] = ["BallRun"]
     for dotted, value in changes.items():
         node = config
         *parents, last = dotted.split(".")
@@ -193,15 +196,20 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     assert_reference_ccac(output, yaml.safe_load(SMOKE_CONFIG.read_text()))
-    assert job_counts(output) == {
-        "dataset_collect_run": 2, "dataset_raw": 1, "dataset_filter": 3, "dataset_info": 4,
-        "train_generator": 4,
-        "train": 15, "rollout": 15, "table1": 1, "fig7_dataset_scatter": 1,
-        "fig3_budget_alignment": 1, "rollout_switch": 6, "fig4_budget_switch": 1,
-        "fig6_cost_values": 1, "table2": 1, "fig10_partial_budgets": 1, "table4_fig2": 1,
-        "fig8_datasets": 1, "fig5_ood_source": 1, "table6": 1, "fig9_training_curves": 1,
-        "ccac_convergence": 1, "all": 1, "total": 64,
-    }
+    tasks = 2  # BallRun and HopperVelocity, each through every per-task stage
+    per_task = {"dataset_collect_run": 2, "dataset_raw": 1, "dataset_filter": 3,
+                "dataset_info": 4, "train_generator": 4, "train": 15, "rollout": 15,
+                "rollout_switch": 6}
+    reports = {"table1": 1, "fig7_dataset_scatter": 1, "fig3_budget_alignment": 1,
+               "fig4_budget_switch": 1, "fig6_cost_values": 1, "table2": 1,
+               "fig10_partial_budgets": 1, "table4_fig2": 1, "fig8_datasets": 1,
+               "fig5_ood_source": 1, "table6": 1, "fig9_training_curves": 1,
+               "ccac_convergence": 1, "all": 1}
+    expected = {**{rule: tasks * n for rule, n in per_task.items()}, **reports}
+    assert job_counts(output) == {**expected, "total": sum(expected.values())}
+    # The Velocity task rolls out at the smoke config's budget for it and its own 10, and its
+    # Fig. 4 switch raises 10 to 20 halfway through its 1000 steps.
+    assert "--budgets 5,10 " in output and "--budgets 10 --switch 500:20" in output
     # Fig. 3 takes the budget-adaptive methods only.
     fig3 = output[output.index("rule fig3_budget_alignment"):].split("\n\n")[0]
     for method, adaptive in (("ccac", True), ("cql_saute", True), ("cdt", True),
@@ -281,6 +289,24 @@ def test_bad_config_fails_validation(tmp_path, changes, expected):
     assert "Error validating config file" in output, output
     for text in expected:
         assert text in output, output
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    ({"no_such_setting": 1}, "config: methods.broken.overrides: unknown setting 'no_such_setting'"),
+    ({"lr": "nan"}, "config: methods.broken.overrides: setting 'lr': 'nan' is not a finite"),
+    ({"batch_size": 0}, "config: methods.broken.overrides: batch_size must be positive"),
+])
+def test_a_bad_override_fails_before_any_job_runs(tmp_path, overrides, expected):
+    """An override its algorithm does not have, or a value it refuses, stops the workflow when
+    it loads the config, naming the entry, instead of failing that method's first job."""
+    config = write_config(tmp_path / "bad.yaml", methods={
+        "bc_safe": {"algo": "bc_safe", "steps": 5, "overrides": {}},
+        "broken": {"algo": "bc_safe", "steps": 5, "overrides": overrides}})
+    result = dry_run(tmp_path, config)
+    output = result.stdout + result.stderr
+    assert result.returncode != 0, output
+    assert expected in output, output
+    assert not (tmp_path / "results").exists()
 
 
 @pytest.mark.parametrize("grid", sorted(p.name for p in (REPO / "config").glob("*.yaml")))
@@ -414,14 +440,14 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
 
 @pytest.mark.slow
 def test_a_failed_job_leaves_no_output_and_the_rest_keeps_going(tmp_path):
-    """One method's training fails (an unknown setting); with --keep-going the other method
-    is trained and rolled out, the failed run leaves nothing, its log names the cause, and
-    nothing downstream of it (Table 1) is built."""
+    """One method's training fails (a learning rate torch refuses, which the config check
+    lets through); with --keep-going the other method is trained and rolled out, the failed
+    run leaves nothing, its log names the cause, and nothing downstream of it (Table 1) is
+    built."""
     config = write_config(
         tmp_path / "grid.yaml", filters=["full"], fractions=[1.0],
         methods={"bc_safe": {"algo": "bc_safe", "steps": 20, "overrides": {}},
-                 "broken": {"algo": "bc_safe", "steps": 20,
-                            "overrides": {"no_such_setting": 1}}})
+                 "broken": {"algo": "bc_safe", "steps": 20, "overrides": {"lr": -1.0}}})
     result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-j2",
                        "--keep-going", "all", "--configfile", str(config), cwd=tmp_path,
                        timeout=900)
@@ -431,7 +457,7 @@ def test_a_failed_job_leaves_no_output_and_the_rest_keeps_going(tmp_path):
     assert (results / "rollouts/BallRun/bc_safe/full-p1.0/seed0.parquet").is_file(), output
     broken = results / "runs/BallRun/broken/full-p1.0/seed0"
     assert not broken.exists() or not any(broken.iterdir())
-    assert "no_such_setting" in (results / "logs/train/BallRun/broken/full-p1.0/seed0.log"
-                                 ).read_text()
+    assert "learning rate" in (results / "logs/train/BallRun/broken/full-p1.0/seed0.log"
+                               ).read_text()
     assert not (results / "tables/table1.csv").exists()
     assert not list(results.rglob("*.tmp*"))

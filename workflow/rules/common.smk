@@ -34,6 +34,29 @@ def fraction_label(value):
     return repr(float(value))
 
 
+def check_overrides():
+    """Every `overrides` mapping of the config must name settings of its stage and values they
+    accept: checked when the workflow loads, not when the first job that uses it starts."""
+    from ccac.algos.base import get_algorithm
+    from ccac.config import apply_overrides
+    from ccac.data.collect import CollectConfig
+    from ccac.generator import GeneratorConfig
+
+    sections = [(f"methods.{name}.overrides", get_algorithm(entry["algo"]).Config,
+                 entry.get("overrides")) for name, entry in config["methods"].items()]
+    sections += [("generator.overrides", GeneratorConfig, config["generator"].get("overrides")),
+                 ("data.collect.overrides", CollectConfig,
+                  config["data"]["collect"].get("overrides"))]
+    for where, config_class, overrides in sections:
+        try:
+            apply_overrides(config_class(), [f"{key}={value}" for key, value in
+                                             (overrides or {}).items()])
+        except ValueError as error:
+            raise ValueError(f"config: {where}: {error}") from None
+
+
+check_overrides()
+
 TASK_NAMES = list(config["tasks"])
 SEEDS = [int(s) for s in config["seeds"]]
 FRACTIONS = [fraction_label(f) for f in config["fractions"]]
