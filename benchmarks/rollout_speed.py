@@ -3,12 +3,16 @@
     (a) one env, random actions, plain gymnasium loop: the raw simulator rate
     (b) ccac.rollout.run_episodes with random actions: the batched loop's own bookkeeping
     (c) ccac.rollout.run_episodes with an untrained BC-safe-sized policy (obs -> 256 -> 256 -> act)
+    (d) as (c), the policy's own actions replayed without the network
 
-(b) and (c) share one EnvPool, whose creation (tens of ms per Bullet env) is timed on its own.
+(b), (c) and (d) share one EnvPool, whose creation (tens of ms per Bullet env) is timed on its
+own. The policy's cost is (c) against (d): the same actions, so the same simulation. Against
+(b) it would include the simulator's own change of pace, which is large on MuJoCo: a
+HalfCheetah flailing under random actions steps faster than one under a policy's smooth ones.
 An episode runs to its end (the horizon, or a fall of the Hopper), so the Velocity tasks'
 episodes, 1000 steps where the robot does not fall, dominate the time.
 
-The goal is that the policy costs under 20% of the rate, i.e. (c) >= 0.8 x (b).
+The goal is that the policy costs under 20% of the loop's time, i.e. (d) / (c) - 1 < 0.2.
 Usage: python benchmarks/rollout_speed.py [--tasks BallRun,HopperVelocity,HalfCheetahVelocity]
        [--episodes 20] [--budgets 3] [--repeats 3]  (~1 min)
 """
@@ -25,6 +29,28 @@ from ccac.algos.bc_safe import BCSafe, BCSafeConfig
 from ccac.envs import EnvPool, make_env, seed_global_generators
 from ccac.rollout import run_episodes
 from ccac.tasks import get_task
+
+
+class Replay:
+    """The actions a policy took, in the order it took them, without computing them."""
+
+    def __init__(self, actions: list[np.ndarray]):
+        self.actions, self.calls = actions, 0
+
+    def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        action = self.actions[self.calls % len(self.actions)]
+        self.calls += 1
+        return action
+
+
+class Recorder:
+    def __init__(self, policy):
+        self.policy, self.actions = policy, []
+
+    def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        action = self.policy.act(obs, kappa)
+        self.actions.append(action)
+        return action
 
 
 class RandomPolicy:
@@ -78,13 +104,16 @@ def benchmark(task, args) -> None:
     pool = EnvPool(task, args.episodes, seed=0)
     creation = time.perf_counter() - start
     policy.act(np.zeros((2, task.obs_dim), np.float32), np.zeros(2, np.float32))  # warm-up
+    recorder = Recorder(policy)
+    batched(recorder, pool, args.budgets)
     # Interleaved repeats, best of each: on a shared machine the noise is one-sided (slower).
-    random_rates, policy_rates = [], []
+    random_rates, policy_rates, replay_rates = [], [], []
     for _ in range(args.repeats):
         random_rates.append(batched(RandomPolicy(task.act_dim), pool, args.budgets))
         policy_rates.append(batched(policy, pool, args.budgets))
+        replay_rates.append(batched(Replay(recorder.actions), pool, args.budgets))
     pool.close()
-    pool_random, pool_policy = max(random_rates), max(policy_rates)
+    pool_random, pool_policy, pool_replay = max(random_rates), max(policy_rates), max(replay_rates)
 
     print(f"{task.name}, {args.episodes} episodes x {args.budgets} budgets (up to {steps} env "
           f"steps), "
@@ -94,9 +123,10 @@ def benchmark(task, args) -> None:
     print(f"(a) plain one-env loop, random actions : {raw:8.0f} steps/s")
     print(f"(b) batched rollout, random actions    : {pool_random:8.0f} steps/s")
     print(f"(c) batched rollout, BC-safe policy    : {pool_policy:8.0f} steps/s")
-    overhead = pool_random / pool_policy - 1
-    print(f"policy cost: (c)/(b) = {pool_policy / pool_random:.3f}, extra time per step "
-          f"{100 * overhead:.1f}% of the random-action loop (goal < 20%): "
+    print(f"(d) batched rollout, (c)'s actions     : {pool_replay:8.0f} steps/s")
+    overhead = pool_replay / pool_policy - 1
+    print(f"policy cost: (c)/(d) = {pool_policy / pool_replay:.3f}, extra time per step "
+          f"{100 * overhead:.1f}% of the same loop without the network (goal < 20%): "
           f"{'OK' if overhead < 0.2 else 'ABOVE GOAL'}")
     print(f"batched loop vs raw simulator: (b)/(a) = {pool_random / raw:.3f}\n")
 
