@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -18,12 +19,16 @@ class CLIError(ValueError):
 
 
 def _budgets(text: str) -> list[float]:
+    parts = text.split(",")
+    if any(not part.strip() for part in parts):
+        raise argparse.ArgumentTypeError(f"budgets must be comma-separated numbers with none "
+                                         f"empty, got {text!r}")
     try:
-        values = [float(part) for part in text.split(",") if part.strip()]
+        values = [float(part) for part in parts]
     except ValueError:
         raise argparse.ArgumentTypeError(f"budgets must be comma-separated numbers, got {text!r}")
-    if not values or any(v < 0 for v in values):
-        raise argparse.ArgumentTypeError(f"budgets must be non-negative numbers, got {text!r}")
+    if any(not math.isfinite(v) or v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"budgets must be finite numbers >= 0, got {text!r}")
     return values
 
 

@@ -192,7 +192,7 @@ def _write_parquet(table: pd.DataFrame, path, metadata: dict) -> None:
     arrow = arrow.replace_schema_metadata({**(arrow.schema.metadata or {}),
                                            b"ccac": json.dumps(metadata).encode()})
     with atomic_path(path, ".parquet") as tmp:
-        pq.write_table(arrow, tmp)
+        pq.write_table(arrow, tmp, write_page_checksum=True)
 
 
 def rollout_to_file(policy_dir, task_name: str, budgets, episodes: int, seed: int, out,

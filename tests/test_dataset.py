@@ -175,6 +175,35 @@ def test_save_load_round_trip(three_episodes, tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["data.parquet"]  # no temp file left
 
 
+def test_a_corrupted_page_fails_the_load_instead_of_changing_values(make_dataset, tmp_path):
+    """40 random 64-byte corruptions of the column data (between the magic bytes and the
+    footer): each load either fails with a DatasetError or, where the bytes hit nothing
+    read, gives back the same arrays. Without page checksums some loaded changed values."""
+    original = make_dataset([[0.5] * 40 for _ in range(30)], seed=3)
+    path = tmp_path / "data.parquet"
+    dataset.save(original, path)
+    raw = path.read_bytes()
+    footer_length = int.from_bytes(raw[-8:-4], "little")
+    data_end = len(raw) - 8 - footer_length
+    rng = np.random.default_rng(0)
+    caught = 0
+    for trial in range(40):
+        start = int(rng.integers(4, data_end - 64))
+        corrupted = bytearray(raw)
+        corrupted[start:start + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+        bad = tmp_path / f"bad{trial}.parquet"
+        bad.write_bytes(bytes(corrupted))
+        try:
+            loaded = dataset.load(bad)
+        except DatasetError as err:
+            assert str(bad) in str(err)
+            caught += 1
+            continue
+        for name in ARRAY_FIELDS:
+            np.testing.assert_array_equal(getattr(loaded, name), getattr(original, name))
+    assert caught >= 35
+
+
 def _write_table(data: Dataset, path, table_edit=None, metadata_edit=None) -> None:
     """Write ``data`` as Parquet bypassing save()'s validation, optionally corrupting it."""
     table = dataset.to_table(data)

@@ -192,3 +192,12 @@ def test_rollout_without_reference_trajectory_fails_before_rolling_out(
                      "--out", str(tmp_path / "x.parquet"), "--quiet"]) == 2
     assert "no trajectory has cost return <= budget 1" in capsys.readouterr().err
     assert not (tmp_path / "x.parquet").exists()
+
+
+@pytest.mark.parametrize("text", ["5,,7", "5,7,", ",5", "nan", "3,inf", "-1", "five"])
+def test_bad_budget_lists_are_refused_before_anything_runs(text, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["rollout", "--policy", "absent", "--budgets", text, "--episodes", "1",
+                  "--out", "never.parquet"])
+    assert exit_info.value.code == 2
+    assert "--budgets" in capsys.readouterr().err

@@ -341,7 +341,8 @@ def save(data: Dataset, path: str | os.PathLike) -> None:
     validate(data, str(path))
     table = to_table(data)
     with atomic_path(path, ".parquet") as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        # Page checksums: a flipped byte in a page fails the read instead of changing values.
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
 
 
 def load(path: str | os.PathLike, validate_data: bool = True) -> Dataset:
@@ -349,7 +350,7 @@ def load(path: str | os.PathLike, validate_data: bool = True) -> Dataset:
     if not Path(path).is_file():
         raise DatasetError(f"{source}: no such file")
     try:
-        table = pq.read_table(path)
+        table = pq.read_table(path, page_checksum_verification=True)
     except (pa.ArrowInvalid, OSError) as err:
         raise DatasetError(f"{source}: not a readable Parquet file ({err})") from None
     raw_meta = (table.schema.metadata or {}).get(METADATA_KEY)
