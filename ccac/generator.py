@@ -1,9 +1,9 @@
-"""The generator stage of CCAC (SPEC 5.1, Eq. 3-4): a CVAE over (s, a) and an OOD classifier.
+"""The generator stage of CCAC (docs/ccac.md, Eq. 3-4): a CVAE over (s, a) and an OOD classifier.
 
 The CVAE learns p(s, a | kappa) from the dataset; the classifier h(s, a | kappa_bar) learns
 whether a pair belongs to trajectories whose cost-to-go exceeds a reference budget kappa_bar.
 CCAC's cost critic then decodes pairs for each batch element's budget and penalises those the
-classifier flags (SPEC 5.2), so what the policy stage needs from here is
+classifier flags (docs/ccac.md), so what the policy stage needs from here is
 
     generator = load_generator("G.pt", device)         # frozen unless trainable=True
     s, a = generator.sample(kappa, rng)                 # decoded pairs, one per budget
@@ -43,7 +43,7 @@ from ccac.nets import clamp_straight_through, fused_adam, mlp
 
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
-DEFAULT_STEPS = 200_000  # the reference generator pre-training M (SPEC 5.3)
+DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/ccac.md)
 
 
 class GeneratorError(ValueError):

@@ -1,4 +1,4 @@
-"""Budget-conditioned evaluation rollouts (SPEC 5.4).
+"""Budget-conditioned evaluation rollouts (docs/metrics.md).
 
 Every episode starts with kappa = budget; the policy sees [s_t, kappa_t] and acts
 deterministically; after each step kappa_{t+1} = max(0, kappa_t - c_t). Fixed-threshold
@@ -161,7 +161,7 @@ def target_budgets(table: pd.DataFrame) -> np.ndarray:
 
 
 def add_metrics(table: pd.DataFrame, reference: dataset.Dataset, task: Task) -> pd.DataFrame:
-    """Both normalisations (SPEC 4) and the safety flag, against each episode's target budget.
+    """Both normalisations (docs/metrics.md) and the safety flag, against each episode's target.
 
     Paper: reward range of the ``reference`` trajectories within the budget, C / budget.
     DSRL: the task's global reward range, (C + e) / (budget + e).

@@ -156,7 +156,7 @@ def test_dry_run_lists_the_papers_full_grid(tmp_path):
     # CCAC: one per dataset (the variants share the whole dataset's; ccac_no_ood needs none)
     assert counts["train_generator"] == tasks * seeds * 2 * fractions
     assert counts["dataset_raw"] == tasks
-    # Every experiment of SPEC 7 is a target of this grid.
+    # Every experiment of the paper is a target of this grid.
     for rule in ("table1", "table2", "table4_fig2", "table6", "fig3_budget_alignment",
                  "fig4_budget_switch", "fig5_ood_source", "fig6_cost_values",
                  "fig7_dataset_scatter", "fig8_datasets", "fig9_training_curves",

@@ -1,4 +1,4 @@
-"""BC-safe (SPEC 6): behaviour cloning on the trajectories that satisfy the training budget.
+"""BC-safe: behaviour cloning on the trajectories that satisfy the training budget.
 
 A fixed-threshold baseline: one policy per budget, and the budget enters only through the data
 selection, so ``act`` ignores kappa.

@@ -1,4 +1,4 @@
-"""BCQ-Lag (SPEC 6): batch-constrained Q-learning with a PID Lagrangian on the cost critic.
+"""BCQ-Lag: batch-constrained Q-learning with a PID Lagrangian on the cost critic.
 
 A fixed-threshold baseline, one policy per training budget, in the form of OSRL's BCQ-L
 (osrl/algorithms/bcql.py, the code behind the paper's BCQ-Lag numbers). The policy only

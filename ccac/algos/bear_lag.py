@@ -1,4 +1,4 @@
-"""BEAR-Lag (SPEC 6): bootstrapping error reduction with a PID Lagrangian on the cost critic.
+"""BEAR-Lag: bootstrapping error reduction with a PID Lagrangian on the cost critic.
 
 A fixed-threshold baseline in the form of OSRL's BEAR-L (osrl/algorithms/bearl.py, the code
 behind the paper's BEAR-Lag numbers). The actor is kept on the support of the dataset's actions

@@ -1,4 +1,4 @@
-"""CCAC: Constraint-Conditioned Actor-Critic (ICLR 2025; SPEC 5).
+"""CCAC: Constraint-Conditioned Actor-Critic (ICLR 2025; docs/ccac.md).
 
 One policy pi(a | s, kappa) for every cost budget kappa. Both critics and the actor take kappa as
 an input; the cost critic is pushed *up* on state-action pairs that are out of distribution for
@@ -25,7 +25,7 @@ at other rows' budgets. docs/findings.md has what each was measured to do; the d
 
 Layout: the config, the losses as pure functions of tensors, the construction of OOD pairs,
 the budget relabelling, then the algorithm, whose ``update`` is one step in the order of
-SPEC 5.2, after the generator's fine-tuning step (the reference code's order): reward critic,
+docs/ccac.md, after the generator's fine-tuning step (the reference code's order): reward critic,
 cost critic (+ lambda_c), actor (+ lambda_a), Polyak averaging.
 
 Implementation choices that do not change the maths (why each is safe):
@@ -92,7 +92,7 @@ COST_CRITIC_FORMS = ("direct", "residual")
 
 @dataclass(frozen=True)
 class CCACConfig(AlgoConfig):
-    """Defaults are the reference values (SPEC 5.1-5.3) and the paper-vs-code defaults of 5.6."""
+    """Defaults are the reference values and the paper-vs-code choices of docs/ccac.md."""
 
     gamma: float = 0.99  # discount of the reward critic (and V)
     cost_gamma: float = 0.99  # discount of the cost critic (reference: gamma); 1: undiscounted
@@ -110,7 +110,7 @@ class CCACConfig(AlgoConfig):
     cost_critics: int = 4  # members of the Q_c ensemble
     multiplier_hidden_dim: int = 512  # width of the hidden layers of the multiplier networks
     multiplier_hidden_layers: int = 2  # their number of hidden layers
-    ood_source: str = "cvae"  # OOD pairs for Q_c: cvae | offline | both | none (SPEC 5.7)
+    ood_source: str = "cvae"  # OOD pairs for Q_c: cvae | offline | both | none (docs/ccac.md)
     epsilon: str = "kappa"  # OOD constraint Q_c(s~, a~, kappa) >= epsilon: kappa | data | a number
     epsilon_margin: float = 0.0  # added to epsilon: > 0 puts flagged pairs past the actor's bound
     lambda_c: str = "network"  # the OOD multiplier: "network" of kappa, or one "scalar"
@@ -379,7 +379,7 @@ def relabel_budgets(batch: Batch, share: float, rng: torch.Generator | None) -> 
     On its own label a row's budget is exactly what its trajectory went on to spend, so every
     (s, a) is seen with one budget, tied to the behaviour that collected it. At another budget
     the Bellman target c + Q(s', a' ~ pi(s', kappa'), kappa') is the actor's continuation under
-    that budget, the way a rollout spends it (SPEC 5.4). Partners' labels keep the budgets'
+    that budget, the way a rollout spends it (docs/metrics.md). Partners' labels keep the budgets'
     distribution the data's."""
     n = len(batch)
     partner = torch.randint(n, (n,), generator=rng, device=batch.kappa.device)

@@ -1,4 +1,4 @@
-"""CDT (SPEC 6): the constrained decision transformer.
+"""CDT: the constrained decision transformer.
 
 A sequence model conditioned on the reward still to come and the cost still allowed: a causal
 transformer reads the last ``context`` steps as tokens (reward-to-go, cost-to-go, state, action)

@@ -1,4 +1,4 @@
-"""COptiDICE (SPEC 6): offline constrained RL by stationary-distribution correction.
+"""COptiDICE: offline constrained RL by stationary-distribution correction.
 
 A fixed-threshold baseline. Instead of a Q function it learns the ratio w(s, a) = d_pi / d_D of
 the optimal policy's discounted state-action distribution to the dataset's, from the dual of a

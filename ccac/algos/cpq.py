@@ -1,4 +1,4 @@
-"""CPQ (SPEC 6): constraints penalised Q-learning.
+"""CPQ: constraints penalised Q-learning.
 
 A fixed-threshold baseline in the form of OSRL's CPQ (osrl/algorithms/cpq.py, the code behind
 the paper's CPQ numbers). Of the ``samples`` actions the policy draws per state, those a VAE of

@@ -1,4 +1,4 @@
-"""CQL-Sauté (SPEC 6): conservative Q-learning on the state augmented with the remaining budget.
+"""CQL-Sauté: conservative Q-learning on the state augmented with the remaining budget.
 
 Sauté RL augments the state with the remaining budget and replaces the reward by a penalty once
 the budget is spent. With hindsight cost-to-go labels the remaining budget kappa of every dataset

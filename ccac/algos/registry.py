@@ -13,6 +13,6 @@ ALGORITHMS: dict[str, str] = {
     "cql_saute": "ccac.algos.cql_saute:CQLSaute",
 }
 
-# Those that take the budget at deployment (fed in and decremented online, SPEC 6); every
+# Those that take the budget at deployment (fed in and decremented online); every
 # other one is trained for one fixed budget.
 BUDGET_ADAPTIVE = frozenset({"ccac", "cdt", "cql_saute"})

@@ -5,7 +5,7 @@ A rollouts DataFrame has one row per evaluation episode with at least the column
 ``method``, ``run_seed`` (the training seed: one run per seed), ``budget`` and the four
 normalised metrics
 
-    reward_norm, cost_norm                 the paper's normalisation (SPEC 4, the default here)
+    reward_norm, cost_norm                 the paper's normalisation (docs/metrics.md; the default)
     reward_norm_dsrl, cost_norm_dsrl       DSRL's normalisation
 
 :func:`load_rollouts` builds one from the files ``ccac rollout`` writes (it accepts the names
@@ -138,7 +138,7 @@ def _ordered(values: Iterable[str], reference: Sequence[str]) -> list[str]:
 
 
 def eval_budget_rows(rollouts: pd.DataFrame) -> pd.DataFrame:
-    """The episodes evaluated at their task's evaluation budget (SPEC 7: 5 for Run and Circle)."""
+    """The episodes evaluated at their task's evaluation budget (Run, Circle 5; Velocity 10)."""
     budgets = rollouts["task"].map(lambda name: float(get_task(name).eval_budget))
     keep = np.isclose(rollouts["budget"].to_numpy(dtype=float), budgets.to_numpy(dtype=float))
     return rollouts[keep]
@@ -269,7 +269,7 @@ def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
 
 
 TABLE1_NOTE = """\
-Normalisation: **the paper's** (SPEC 4), in the Reward and Cost columns: for the evaluation
+Normalisation: **the paper's** (docs/metrics.md), in the Reward and Cost columns: for the evaluation
 budget kappa, R_norm = (R - R_min,kappa) / (R_max,kappa - R_min,kappa), with the min and max
 reward return over the dataset trajectories whose cost return is at most kappa, and
 C_norm = C / kappa. The DSRL columns use **DSRL's** normalisation: the task's global reference
@@ -557,10 +557,10 @@ def data_fraction_table(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
 
 
 TABLE4_NOTE = """\
-Normalisation: **the paper's** (SPEC 4; DSRL's in the CSV): R_norm from the reward range of
+Normalisation: **the paper's** (docs/metrics.md; DSRL's in the CSV): R_norm from the reward range of
 the unfiltered dataset's trajectories within the budget, C_norm = C / kappa, at each task's
 evaluation budget. The data fraction p is the share of trajectories the density filter kept
-(SPEC 3.3). Each cell is the mean ± std over seeds of each run's mean over its episodes
+(docs/data.md). Each cell is the mean ± std over seeds of each run's mean over its episodes
 (std with ddof = {ddof}). Safe iff the mean normalised cost is at most 1."""
 
 

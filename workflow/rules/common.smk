@@ -258,7 +258,7 @@ def training_data(wildcards):
 
 
 def generator_input(wildcards):
-    """CCAC's frozen generator for this run, unless its OOD pairs come from elsewhere (SPEC 5.7)."""
+    """CCAC's generator for this run, unless its OOD pairs come from elsewhere (docs/ccac.md)."""
     method = wildcards.method
     ood_source = _override(method, "ood_source", "cvae")
     policy_ood = _override(method, "policy_ood", False).lower() in ("true", "1")
@@ -278,7 +278,7 @@ def generator_option(wildcards):
 
 def reference_data(wildcards):
     """The paper's normalisation always takes its reward range from the task's unfiltered data,
-    so scores compare across data fractions and exist under the partial filter (SPEC 4)."""
+    so scores compare across data fractions and exist under the partial filter (docs/metrics.md)."""
     return [f"results/data/{wildcards.task}/full.parquet"]
 
 
@@ -306,7 +306,7 @@ def rollout_budgets(wildcards):
 
 
 # ---------------------------------------------------------------------------------------------
-# The paper's experiments (SPEC 7): which the grid covers, and their inputs
+# The paper's experiments (config/README.md lists them): which the grid covers, and their inputs
 
 
 def ccac_methods():
