@@ -114,7 +114,13 @@ def cmd_dataset_filter(args) -> None:
     if args.drop_safe_below is not None:
         data = filters.drop_safe_below(data, args.drop_safe_below)
     if args.fraction is not None:
+        before = data.n_episodes
         data = filters.density_filter(data, args.fraction, seed=args.seed)
+        note = data.metadata["filters"][-1]
+        if not note["target_reached"]:
+            raise CLIError(f"{args.input}: --fraction {args.fraction:g}: the grid filter keeps "
+                           f"{data.n_episodes} of {before} trajectories at best "
+                           f"({note['fraction_kept']:.1%}); nothing written")
     dataset.save(data, args.out)
     print(f"wrote {args.out}: {data.n_episodes} episodes, {len(data)} transitions")
 

@@ -147,3 +147,21 @@ def test_drop_safe_below_fails_when_nothing_is_left(make_trajectories):
     data = make_trajectories([1, 2], [0, 3])
     with pytest.raises(ValueError, match="nothing would be left"):
         drop_safe_below(data, 10)
+
+
+def test_cli_refuses_a_fraction_the_grid_filter_cannot_reach(tmp_path, make_trajectories,
+                                                              capsys):
+    from ccac import cli
+    from ccac.data import dataset
+
+    source = tmp_path / "small.parquet"
+    # Four cells of ten trajectories: the fewest the filter can keep is one per cell, 10%.
+    rewards, costs = np.repeat([10.0, 50, 90, 130], 10), np.repeat([1.0, 5, 10, 15], 10)
+    dataset.save(make_trajectories(rewards, costs), source)
+    out = tmp_path / "tiny.parquet"
+    code = cli.main(["dataset", "filter", str(source), str(out), "--fraction", "0.001"])
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists() and list(tmp_path.iterdir()) == [source]
+    assert "error:" in err and str(source) in err and "4 of 40 trajectories" in err
+    assert cli.main(["dataset", "filter", str(source), str(out), "--fraction", "0.5"]) == 0
+    assert dataset.load(out).metadata["filters"][-1]["target_reached"]
