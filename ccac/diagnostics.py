@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ccac.data.dataset import Dataset
+from ccac.io import load_weights
 
 FLAT_SOFTPLUS = -10.0  # softplus'(x) = sigmoid(x) < 5e-5 below this: no gradient to speak of
 SATURATED = 0.99  # |a| above this: tanh's gradient is below 2%
@@ -243,7 +244,7 @@ def run_generator(run_dir, device: str | torch.device = "cpu"):
     if path is None:
         return None
     generator = load_generator(path, device)
-    nets = torch.load(Path(run_dir) / "policy.pt", map_location="cpu", weights_only=True)["nets"]
+    nets = load_weights(Path(run_dir) / "policy.pt")["nets"]
     if "generator" in nets:
         try:
             generator.load_state_dict(nets["generator"])

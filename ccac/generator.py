@@ -38,7 +38,7 @@ from ccac.config import apply_overrides
 from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
-from ccac.io import atomic_path, write_csv, write_text
+from ccac.io import atomic_path, load_checkpoint, write_csv, write_text
 from ccac.nets import clamp_straight_through, fused_adam, mlp
 
 FORMAT = "ccac-generator"
@@ -445,8 +445,8 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     run = {"data_resolved": str(Path(data_path).resolve()), "seed": seed,
            "config": asdict(config)}
     resume_from = checkpoint_path(out)
-    if checkpoint_every and resume_from.exists():
-        state = torch.load(resume_from, map_location="cpu", weights_only=True)
+    state = load_checkpoint(resume_from) if checkpoint_every else None
+    if state is not None:
         check_resumable(resume_from, state["run"], run, state["step"], steps)
         generator.load_state_dict(state["weights"])
         trainer.load_state_dict(state["optimizers"])

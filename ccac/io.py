@@ -1,10 +1,12 @@
-"""Writing outputs atomically: a stage that fails leaves no file behind, not even half of one."""
+"""Writing outputs atomically (a stage that fails leaves no file behind, not even half of one),
+and reading our weight files back."""
 
 from __future__ import annotations
 
 import csv
 import io
 import os
+import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -49,3 +51,38 @@ def write_csv(path: str | os.PathLike, rows: list[dict]) -> None:
     writer.writeheader()
     writer.writerows(rows)
     write_text(path, buffer.getvalue())
+
+
+def load_weights(path: str | os.PathLike) -> dict:
+    """``torch.load`` of one of our weight files, tensors and plain values only
+    (``weights_only``); an unreadable, truncated or foreign file is a ValueError naming it."""
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # torch raises several types for a damaged zip or pickle
+        first_line = (str(err).strip().splitlines() or ["no detail"])[0]
+        raise ValueError(f"{path}: not a readable weights file ({type(err).__name__}: "
+                         f"{first_line})") from None
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict | None:
+    """The checkpoint at ``path``; None when there is none, or after setting an unreadable one
+    aside (renamed ``<name>.broken``, ``.broken1``, ..., never deleted), so the run starts from
+    scratch and the damaged file stays for inspection. Says which on stderr."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        return load_weights(path)
+    except ValueError as err:
+        aside, number = path.with_name(path.name + ".broken"), 0
+        while aside.exists():
+            number += 1
+            aside = path.with_name(f"{path.name}.broken{number}")
+        path.rename(aside)
+        print(f"warning: {err}; set aside as {aside.name}, starting from scratch",
+              file=sys.stderr)
+        return None

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from ccac.algos.base import Algorithm, get_algorithm
 from ccac.config import apply_overrides
 from ccac.data import dataset
-from ccac.io import atomic_path, write_csv, write_text
+from ccac.io import atomic_path, load_checkpoint, write_csv, write_text
 from ccac.tasks import get_task
 
 
@@ -76,8 +76,16 @@ def seed_everything(seed: int) -> None:
 
 
 def _rng_state() -> dict:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-             "random": random.getstate()}
+    """The global generators' states as tensors and plain values, so a checkpoint loads with
+    ``weights_only=True`` (no pickled numpy objects)."""
+    kind, keys, position, has_gauss, gauss = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    state = {"torch": torch.get_rng_state(),
+             "numpy": {"kind": str(kind), "keys": torch.from_numpy(keys.astype(np.int64)),
+                       "position": int(position), "has_gauss": int(has_gauss),
+                       "gauss": float(gauss)},
+             "random": {"version": int(version), "internal": list(internal),
+                        "gauss_next": gauss_next}}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -85,10 +93,21 @@ def _rng_state() -> dict:
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["random"])
+    numpy_state = state["numpy"]
+    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32),
+                         numpy_state["position"], numpy_state["has_gauss"],
+                         numpy_state["gauss"]))
+    python_state = state["random"]
+    random.setstate((python_state["version"], tuple(python_state["internal"]),
+                     python_state["gauss_next"]))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _plain(value):
+    """``value`` with numpy scalars and str subclasses (torch's version) as plain Python
+    values, which ``weights_only`` loading accepts."""
+    return json.loads(json.dumps(value, default=float))
 
 
 def _save_torch(obj, path: Path) -> None:
@@ -238,9 +257,8 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     sums: dict[str, float | torch.Tensor] = {}
     count = 0
     checkpoint_path = out / "checkpoint.pt"
-    if checkpoint_every and checkpoint_path.exists():
-        # Our own file, holding numpy/python RNG states: not loadable with weights_only=True.
-        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    checkpoint = load_checkpoint(checkpoint_path) if checkpoint_every else None
+    if checkpoint is not None:
         check_resumable(checkpoint_path, checkpoint["run"], run, checkpoint["step"], steps,
                         RESUME_KEYS)
         agent.load_state_dict(checkpoint["algo"])
@@ -264,11 +282,11 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     write_text(out / "train.log", "\n".join(lines) + "\n")
 
     def save_checkpoint(step: int, elapsed: float) -> None:
-        _save_torch({"step": step, "elapsed_s": elapsed, "run": run,
+        _save_torch({"step": step, "elapsed_s": elapsed, "run": _plain(run),
                      "algo": agent.state_dict(optimizers=True), "sampler": sampler.get_state(),
-                     "rng": _rng_state(), "log_rows": rows, "log_lines": lines,
+                     "rng": _rng_state(), "log_rows": _plain(rows), "log_lines": lines,
                      "log_sums": {key: float(value) for key, value in sums.items()},
-                     "log_count": count, "eval_rows": eval_rows},
+                     "log_count": count, "eval_rows": _plain(eval_rows)},
                     checkpoint_path)
 
     evaluate = None

@@ -240,7 +240,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, data_file, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         train(out_dir=broken, **kwargs)
     assert not (broken / "policy.pt").exists()
-    assert torch.load(broken / "checkpoint.pt", weights_only=False)["step"] == 40
+    assert torch.load(broken / "checkpoint.pt", weights_only=True)["step"] == 40
     assert not [p for p in broken.iterdir() if ".tmp" in p.name]  # nothing half-written
     monkeypatch.setattr(BCSafe, "update", original_update)
 
@@ -249,6 +249,45 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, data_file, monkeypatch):
     assert all(torch.equal(whole[name], resumed[name]) for name in whole)
     assert _losses(tmp_path / "whole") == _losses(broken)
     assert "resumed from" in (broken / "train.log").read_text()
+
+
+def test_a_truncated_checkpoint_is_set_aside_and_the_run_starts_over(tmp_path, data_file,
+                                                                     capsys):
+    """A checkpoint cut short (a full disk, a copy interrupted) is renamed, not deleted, and
+    the run trains from scratch to the weights of an unbroken run, saying so."""
+    kwargs = dict(algo="bc_safe", data_path=data_file, steps=40, seed=0,
+                  overrides=["batch_size=32", "hidden_dim=32"], device="cpu", progress=False,
+                  log_every=20, checkpoint_every=20)
+    train(out_dir=tmp_path / "whole", **kwargs)
+    run = tmp_path / "run"
+    run.mkdir()
+    whole_checkpoint = (tmp_path / "whole" / "checkpoint.pt").read_bytes()
+    for attempt in range(2):  # a second broken file does not overwrite the first one set aside
+        (run / "checkpoint.pt").write_bytes(whole_checkpoint[:len(whole_checkpoint) // 2])
+        train(out_dir=run, **kwargs)
+        assert "not a readable weights file" in capsys.readouterr().err
+        (run / "policy.pt").unlink()
+    assert sorted(p.name for p in run.glob("checkpoint.pt.broken*")) == [
+        "checkpoint.pt.broken", "checkpoint.pt.broken1"]
+    train(out_dir=run, **kwargs)  # the good checkpoint of the last run: resumed, no step taken
+    whole, rerun = _weights(tmp_path / "whole"), _weights(run)
+    assert all(torch.equal(whole[name], rerun[name]) for name in whole)
+
+
+def test_a_truncated_policy_file_is_an_error_naming_it(tmp_path, data_file, capsys):
+    from ccac import cli
+
+    run = tmp_path / "run"
+    train(out_dir=run, algo="bc_safe", data_path=data_file, steps=5, seed=0,
+          overrides=["batch_size=16"], device="cpu", progress=False)
+    policy = run / "policy.pt"
+    policy.write_bytes(policy.read_bytes()[:100])
+    code = cli.main(["rollout", "--policy", str(run), "--task", "BallRun", "--budgets", "5",
+                     "--episodes", "1",
+                     "--out", str(tmp_path / "r.parquet")])
+    err = capsys.readouterr().err
+    assert code == 2 and f"error: {policy}: not a readable weights file" in err
+    assert not (tmp_path / "r.parquet").exists()
 
 
 def test_run_killed_after_its_final_checkpoint_resumes_to_every_output(tmp_path, data_file):

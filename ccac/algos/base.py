@@ -32,6 +32,7 @@ from torch import nn
 from ccac.algos.registry import ALGORITHMS
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
+from ccac.io import load_weights
 
 
 @dataclass(frozen=True)
@@ -177,5 +178,6 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> Algo
         raise FileNotFoundError(f"{run_dir}: no policy.pt (training not finished?)")
     cls = get_algorithm(run["algorithm"])
     algo = cls(cls.Config(**run["config"]), run["obs_dim"], run["act_dim"], run["budget"], device)
-    algo.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+    algo.load_state_dict(load_weights(weights))
     return algo
+
