@@ -117,10 +117,15 @@ def cmd_dataset_filter(args) -> None:
         before = data.n_episodes
         data = filters.density_filter(data, args.fraction, seed=args.seed)
         note = data.metadata["filters"][-1]
-        if not note["target_reached"]:
+        if not note["target_reached"] and args.closest:
+            print(f"warning: {args.input}: --fraction {args.fraction:g}: kept the closest "
+                  f"share, {data.n_episodes} of {before} trajectories "
+                  f"({note['fraction_kept']:.1%})", file=sys.stderr)
+        elif not note["target_reached"]:
             raise CLIError(f"{args.input}: --fraction {args.fraction:g}: the grid filter keeps "
                            f"{data.n_episodes} of {before} trajectories at best "
-                           f"({note['fraction_kept']:.1%}); nothing written")
+                           f"({note['fraction_kept']:.1%}); nothing written (--closest keeps "
+                           "it anyway)")
     dataset.save(data, args.out)
     print(f"wrote {args.out}: {data.n_episodes} episodes, {len(data)} transitions")
 
@@ -343,6 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep this share of trajectories, spread over the cost-reward plane")
     p.add_argument("--drop-safe-below", type=float, default=None, metavar="C",
                    help="remove every trajectory whose cost return is below C")
+    p.add_argument("--closest", action="store_true",
+                   help="where the grid filter cannot keep the share --fraction asks for, keep "
+                   "the closest share it can (recorded in the metadata) instead of refusing")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=cmd_dataset_filter)
 

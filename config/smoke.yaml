@@ -54,6 +54,7 @@ methods:
 data:
   seed: 0
   filter_seed: 0
+  closest_fraction: true      # the tiny data cannot hold an exact half on the grid
   partial_threshold:         # drop only cost-free trajectories, so the tiny data keeps some
     BallRun: 1
     HopperVelocity: 1

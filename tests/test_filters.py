@@ -165,3 +165,9 @@ def test_cli_refuses_a_fraction_the_grid_filter_cannot_reach(tmp_path, make_traj
     assert "error:" in err and str(source) in err and "4 of 40 trajectories" in err
     assert cli.main(["dataset", "filter", str(source), str(out), "--fraction", "0.5"]) == 0
     assert dataset.load(out).metadata["filters"][-1]["target_reached"]
+    # --closest keeps the closest share, says so, and records it.
+    assert cli.main(["dataset", "filter", str(source), str(out), "--fraction", "0.001",
+                     "--closest"]) == 0
+    assert "kept the closest share, 4 of 40 trajectories" in capsys.readouterr().err
+    note = dataset.load(out).metadata["filters"][-1]
+    assert not note["target_reached"] and note["fraction_kept"] == 0.1

@@ -292,6 +292,8 @@ def filter_options(wildcards):
         options.append(f"--drop-safe-below {partial_threshold(wildcards):g}")
     if float(wildcards.fraction) != 1.0:
         options.append(f"--fraction {float(wildcards.fraction):g}")
+        if config["data"].get("closest_fraction"):
+            options.append("--closest")
     return " ".join(options)
 
 

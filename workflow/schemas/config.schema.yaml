@@ -103,6 +103,12 @@ properties:
         description: Seed of the density filter's random choices.
         type: integer
         minimum: 0
+      closest_fraction:
+        description: >-
+          Where the density filter cannot keep a requested data fraction (small data), keep
+          the closest share it can instead of failing the job (`ccac dataset filter --closest`).
+        type: boolean
+        default: false
       partial_threshold:
         description: Per-task cost threshold of the partial-data filter (default ccac/tasks.py).
         type: object
