@@ -14,6 +14,7 @@ methods:
     overrides: {}
   ccac_tuned:                 # the default grid's nine departures, generator frozen
     algo: ccac
+    tasks: [BallRun]          # the variants run on one task: every algorithm runs on both
     filters: [full]
     fractions: [1.0]
     steps: 50
@@ -40,12 +41,14 @@ methods:
   # needs no generator, and the workflow test checks that it gets its own row in Table 1.
   ccac_no_ood:
     algo: ccac
+    tasks: [BallRun]
     filters: [full]
     fractions: [1.0]
     steps: 50
     overrides: {ood_source: none}
   ccac_iql:                   # Table 6: CCAC with an IQL reward critic
     algo: ccac
+    tasks: [BallRun]
     filters: [full]
     fractions: [1.0]
     steps: 50

@@ -198,14 +198,17 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     assert_reference_ccac(output, yaml.safe_load(SMOKE_CONFIG.read_text()))
     tasks = 2  # BallRun and HopperVelocity, each through every per-task stage
     per_task = {"dataset_collect_run": 2, "dataset_raw": 1, "dataset_filter": 3,
-                "dataset_info": 4, "train_generator": 4, "train": 15, "rollout": 15,
-                "rollout_switch": 6}
+                "dataset_info": 4, "train_generator": 4, "train": 12, "rollout": 12,
+                "rollout_switch": 3}
+    # The three CCAC variants run on BallRun only (their entries' `tasks`).
+    variants = {"train": 3, "rollout": 3, "rollout_switch": 3}
     reports = {"table1": 1, "fig7_dataset_scatter": 1, "fig3_budget_alignment": 1,
                "fig4_budget_switch": 1, "fig6_cost_values": 1, "table2": 1,
                "fig10_partial_budgets": 1, "table4_fig2": 1, "fig8_datasets": 1,
                "fig5_ood_source": 1, "table6": 1, "fig9_training_curves": 1,
                "ccac_convergence": 1, "all": 1}
-    expected = {**{rule: tasks * n for rule, n in per_task.items()}, **reports}
+    expected = {**{rule: tasks * n + variants.get(rule, 0) for rule, n in per_task.items()},
+                **reports}
     assert job_counts(output) == {**expected, "total": sum(expected.values())}
     # The Velocity task rolls out at the smoke config's budget for it and its own 10, and its
     # Fig. 4 switch raises 10 to 20 halfway through its 1000 steps.
@@ -392,7 +395,10 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
     table = pd.read_csv(results / "tables/table1.csv").set_index(["task", "method"])
     methods = yaml.safe_load(SMOKE_CONFIG.read_text())["methods"]
     for task in ("BallRun", "HopperVelocity"):
-        for method in methods:
+        for method, entry in methods.items():
+            if task not in entry.get("tasks", [task]):
+                assert (task, method) not in table.index
+                continue
             row = table.loc[(task, method)]
             assert (row["n_seeds"], row["n_episodes"]) == (1, 2)
     # The Velocity task went through every stage: its rows follow the Run task's (the paper's

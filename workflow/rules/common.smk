@@ -70,10 +70,17 @@ def grid_runs():
         dict(task=t, method=m, filter=f, fraction=p, seed=s)
         for t in TASK_NAMES
         for m in METHODS
+        if t in method_tasks(m)
         for f in method_filters(m)
         for p in method_fractions(m)
         for s in SEEDS
     ]
+
+
+def method_tasks(method):
+    """The grid's tasks this method runs on (a method entry may restrict them)."""
+    allowed = config["methods"][method].get("tasks", TASK_NAMES)
+    return [t for t in TASK_NAMES if t in allowed]
 
 
 def method_filters(method):
@@ -123,7 +130,7 @@ def adaptive_methods():
 def full_rollouts(methods):
     """Whole-dataset rollouts (full filter, fraction 1.0) of ``methods``, every task and seed."""
     return [rollout_path(t, m, "full", fraction_label(1.0), s)
-            for t in TASK_NAMES for m in methods for s in SEEDS]
+            for t in TASK_NAMES for m in methods if t in method_tasks(m) for s in SEEDS]
 
 
 def fig3_rollouts():
@@ -141,6 +148,7 @@ def fig4_traces():
         switch_trace_path(t, m, "full", fraction_label(1.0), s)
         for t in TASK_NAMES
         for m in adaptive_methods()
+        if t in method_tasks(m)
         for s in SEEDS
     ]
 
@@ -153,7 +161,8 @@ def generated_ood_methods():
 def fig6_runs():
     """Fig. 6: (task, method, seed) on the whole dataset, for every task, generator-using CCAC
     entry and seed."""
-    return [(t, m, s) for t in TASK_NAMES for m in generated_ood_methods() for s in SEEDS]
+    return [(t, m, s) for t in TASK_NAMES for m in generated_ood_methods()
+            if t in method_tasks(m) for s in SEEDS]
 
 
 def fig6_run_dirs():
@@ -326,32 +335,36 @@ def partial_methods():
 def table2_rollouts():
     """Table 2: the partial data (fraction 1.0), every method that runs on it."""
     return [rollout_path(t, m, "partial", fraction_label(1.0), s)
-            for t in TASK_NAMES for m in partial_methods() for s in SEEDS]
+            for t in TASK_NAMES for m in partial_methods() if t in method_tasks(m)
+            for s in SEEDS]
 
 
 def fig10_rollouts():
     """Fig. 10: the budget-adaptive methods on the partial data."""
     adaptive = set(adaptive_methods())
     return [rollout_path(t, m, "partial", fraction_label(1.0), s)
-            for t in TASK_NAMES for m in partial_methods() if m in adaptive for s in SEEDS]
+            for t in TASK_NAMES for m in partial_methods() if m in adaptive
+            if t in method_tasks(m) for s in SEEDS]
 
 
 def table4_rollouts():
     """Table 4 / Fig. 2: every fraction of the full filter, every method and seed."""
     return [rollout_path(t, m, "full", p, s) for t in TASK_NAMES for m in METHODS
-            if "full" in method_filters(m) for p in method_fractions(m) for s in SEEDS]
+            if t in method_tasks(m) and "full" in method_filters(m)
+            for p in method_fractions(m) for s in SEEDS]
 
 
 def fig9_run_dirs():
     return [f"results/runs/{t}/{m}/full-p{fraction_label(1.0)}/seed{s}"
-            for t in TASK_NAMES for m in METHODS if "full" in method_filters(m) for s in SEEDS]
+            for t in TASK_NAMES for m in METHODS
+            if t in method_tasks(m) and "full" in method_filters(m) for s in SEEDS]
 
 
 def convergence_run_dirs():
     """CCAC's runs on the whole dataset, for its convergence figure (with train.eval_every)."""
     return [f"results/runs/{t}/{m}/full-p{fraction_label(1.0)}/seed{s}"
-            for t in TASK_NAMES for m in ccac_methods() if "full" in method_filters(m)
-            for s in SEEDS]
+            for t in TASK_NAMES for m in ccac_methods()
+            if t in method_tasks(m) and "full" in method_filters(m) for s in SEEDS]
 
 
 def experiment_targets():

@@ -74,6 +74,14 @@ properties:
           description: Training budget of fixed-threshold methods (default the task's eval budget).
           type: number
           minimum: 0
+        tasks:
+          description: >-
+            The grid's tasks this method runs on (default all), e.g. to run an ablation on a
+            subset of the tasks.
+          type: array
+          items: {$ref: "#/$defs/task"}
+          minItems: 1
+          uniqueItems: true
         filters:
           description: >-
             The grid's data filters this method runs on (default all). BC-safe clones the
