@@ -8,11 +8,12 @@ filters: [full]
 
 # Every method. The reference CCAC recipe dominates the cost: its generator pre-training (20000
 # steps, about 33 minutes of one core per task and seed) and its 20000 policy steps (about 80
-# minutes each), so `snakemake -j2 all` from an empty results/ takes about five hours on 2
-# cores. docs/findings.md (section 1) says how the schedule was chosen and what it shows; the
-# baselines run at laptop-scale step counts (minutes each), far short of the paper's
-# (config/paper.yaml has those), so their figures show how they start out, not converged
-# results.
+# minutes each), so `snakemake -j2 all` from an empty results/ takes about five hours on a
+# 2-core AMD EPYC (each update 2-3x as long on a 2-core 2.0 GHz Intel Xeon). docs/findings.md
+# (section 1) says how the schedule was chosen and what it shows; the baselines run at
+# laptop-scale step counts (minutes each), far short of the paper's (config/paper.yaml has
+# those), chosen from their training curves where measured (docs/baselines-parity.md, the
+# last section), so their figures show how they start out, not converged results.
 methods:
   ccac:                       # the reference recipe: every setting at its default, the
     algo: ccac                # generator pre-trained and then fine-tuned beside the policy
@@ -44,16 +45,16 @@ methods:
     filters: [full]           # the partial filter leaves no trajectory within its budget
     steps: 20000
     overrides: {}
-  coptidice: {algo: coptidice, steps: 5000, overrides: {}}
+  coptidice: {algo: coptidice, steps: 12000, overrides: {}}
   cpq: {algo: cpq, steps: 2500, overrides: {}}
   bcq_lag: {algo: bcq_lag, steps: 1200, overrides: {}}
-  bear_lag: {algo: bear_lag, steps: 700, overrides: {}}
+  bear_lag: {algo: bear_lag, steps: 2000, overrides: {}}
   cql_saute: {algo: cql_saute, steps: 1000, overrides: {}}
   cdt:
     algo: cdt
-    steps: 1000
+    steps: 2500
     # The reference transformer (batch 2048, width 128, 3 blocks) costs ~13 s per update on
-    # this CPU; this one ~0.13 s.
+    # a 2-core CPU; this one ~0.13 s (AMD, 2 threads), 0.38 s (Intel, 1 thread).
     overrides: {batch_size: 128, embed_dim: 64, layers: 2, heads: 4}
 
 data:
