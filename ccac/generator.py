@@ -23,7 +23,6 @@ each under a temporary name and renamed, so ``G.pt`` exists only for finished ru
 from __future__ import annotations
 
 import json
-import pickle
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -38,7 +37,7 @@ from ccac.config import apply_overrides
 from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
-from ccac.io import atomic_path, load_checkpoint, write_csv, write_text
+from ccac.io import atomic_path, load_checkpoint, load_weights, write_csv, write_text
 from ccac.nets import clamp_straight_through, fused_adam, mlp
 
 FORMAT = "ccac-generator"
@@ -540,11 +539,10 @@ def read_generator_file(path: str | Path) -> dict:
     if not Path(path).is_file():
         raise GeneratorError(f"{source}: no such file (train it with `ccac train-generator`)")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as err:
-        # What torch raises for a foreign pickle, a corrupt zip, a truncated file.
-        first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise GeneratorError(f"{source}: not a readable generator file ({first_line})") from None
+        state = load_weights(path)
+    except ValueError as err:
+        raise GeneratorError(str(err).replace("not a readable weights file",
+                                              "not a readable generator file")) from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise GeneratorError(f"{source}: not a generator file (written by `ccac "
                              "train-generator`)")
