@@ -23,6 +23,7 @@ methods:                      # under their own names: longer runs than the grid
   bear_lag_curves: {algo: bear_lag, steps: 2000, overrides: {}}
   cql_saute_curves: {algo: cql_saute, steps: 2500, overrides: {}}
   fisor_curves: {algo: fisor, steps: 1200, overrides: {}}   # 733 ms per update: ~15 minutes
+  voce_curves: {algo: voce, steps: 1000, overrides: {}}     # 1.84 s per update: ~31 minutes
   cdt_curves:
     algo: cdt
     steps: 2500

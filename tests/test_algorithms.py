@@ -51,6 +51,7 @@ TINY = {
     "cpq": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
     "cql_saute": ["hidden_dim=16", "cql_samples=2"],
     "fisor": ["hidden_dim=16", "blocks=1", "critic_batch=16", "samples=4"],
+    "voce": ["hidden_dim=16", "action_samples=4", "cql_samples=2", "mstep_iterations=2"],
 }
 
 

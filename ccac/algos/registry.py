@@ -12,6 +12,7 @@ ALGORITHMS: dict[str, str] = {
     "cpq": "ccac.algos.cpq:CPQ",
     "cql_saute": "ccac.algos.cql_saute:CQLSaute",
     "fisor": "ccac.algos.fisor:FISOR",
+    "voce": "ccac.algos.voce:VOCE",
 }
 
 # Those that take the budget at deployment (fed in and decremented online); every
