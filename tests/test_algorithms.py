@@ -51,6 +51,8 @@ TINY = {
     "cpq": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
     "cql_saute": ["hidden_dim=16", "cql_samples=2"],
     "fisor": ["hidden_dim=16", "blocks=1", "critic_batch=16", "samples=4"],
+    "trebi": ["horizon=4", "width=16", "levels=2", "diffusion_steps=3", "plan_samples=2",
+              "value_every=2"],
     "voce": ["hidden_dim=16", "action_samples=4", "cql_samples=2", "mstep_iterations=2"],
 }
 
@@ -480,7 +482,7 @@ def test_registry_names_which_algorithms_adapt_to_the_budget():
     from ccac.algos.registry import BUDGET_ADAPTIVE
 
     adaptive = {name for name in ALGORITHMS if get_algorithm(name).budget_adaptive}
-    assert adaptive == BUDGET_ADAPTIVE == {"ccac", "cdt", "cql_saute"}
+    assert adaptive == BUDGET_ADAPTIVE == {"ccac", "cdt", "cql_saute", "trebi"}
     assert all(get_algorithm(name).name == name for name in ALGORITHMS)
 
 

@@ -12,9 +12,10 @@ ALGORITHMS: dict[str, str] = {
     "cpq": "ccac.algos.cpq:CPQ",
     "cql_saute": "ccac.algos.cql_saute:CQLSaute",
     "fisor": "ccac.algos.fisor:FISOR",
+    "trebi": "ccac.algos.trebi:TREBI",
     "voce": "ccac.algos.voce:VOCE",
 }
 
 # Those that take the budget at deployment (fed in and decremented online); every
 # other one is trained for one fixed budget.
-BUDGET_ADAPTIVE = frozenset({"ccac", "cdt", "cql_saute"})
+BUDGET_ADAPTIVE = frozenset({"ccac", "cdt", "cql_saute", "trebi"})

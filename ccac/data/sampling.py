@@ -227,3 +227,76 @@ class SequenceSampler(_SeededSampler):
             fields_["reward_to_go"] = fields_["reward_to_go"] + self.reward_offset[episode, None] * mask
             fields_["kappa"] = fields_["kappa"] + self.cost_offset[episode, None] * mask
         return SequenceBatch(**fields_, mask=mask, episode=episode)
+
+
+@dataclass(frozen=True)
+class WindowBatch:
+    """Windows of ``H`` steps ``(B, H, ...)`` for trajectory diffusion (TREBI), padded past
+    their episode's end with zero rows, as Diffuser pads; ``reward_value`` / ``cost_value``
+    (B,) the discounted sums from each window's first step to its episode's end."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    reward_value: torch.Tensor
+    cost_value: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+
+def discounted_to_go(values: np.ndarray, episode: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = v_t + gamma G_{t+1} within each episode (rows in order, episodes contiguous)."""
+    out = np.zeros(len(values), dtype=np.float64)
+    following = 0.0
+    for row in range(len(values) - 1, -1, -1):
+        if row == len(values) - 1 or episode[row + 1] != episode[row]:
+            following = 0.0
+        following = values[row] + gamma * following
+        out[row] = following
+    return out
+
+
+class WindowSampler(_SeededSampler):
+    """Windows starting at a transition drawn uniformly from the dataset (Diffuser's index of
+    every (episode, start) pair, padding on). The value targets add a termination penalty to
+    the last step of each episode that ended by termination, not by timeout (Diffuser's
+    ``termination_penalty``: -100 on rewards, +100 on costs in TREBI's configs)."""
+
+    def __init__(self, data: Dataset, horizon: int, gamma: float,
+                 reward_termination_penalty: float = 0.0, cost_termination_penalty: float = 0.0,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        if len(data) == 0:
+            raise ValueError("cannot sample from an empty dataset")
+        if horizon <= 0:
+            raise ValueError(f"horizon must be positive, got {horizon}")
+        self.device = torch.device(device)
+        self.horizon = horizon
+        rewards = data.rewards.astype(np.float64).copy()
+        costs = data.costs.astype(np.float64).copy()
+        terminated = data.terminals & ~data.timeouts
+        rewards[terminated] += reward_termination_penalty
+        costs[terminated] += cost_termination_penalty
+        starts = data.episode_starts()
+        ends = np.r_[starts[1:], len(data)]
+        episode_of_row = np.repeat(np.arange(len(starts)), ends - starts)
+
+        def tensor(array, dtype=torch.float32):
+            return torch.as_tensor(np.asarray(array), dtype=dtype).to(self.device)
+
+        self.tensors = {"obs": tensor(np.r_[data.observations, np.zeros((1, data.obs_dim))]),
+                        "act": tensor(np.r_[data.actions, np.zeros((1, data.act_dim))])}
+        self.reward_value = tensor(discounted_to_go(rewards, episode_of_row, gamma))
+        self.cost_value = tensor(discounted_to_go(costs, episode_of_row, gamma))
+        self.episode_end = tensor(ends[episode_of_row], torch.long)
+        self.pad = len(data)
+        self.size = len(data)
+        self._seed(self.device, seed)
+
+    def sample(self, batch_size: int) -> WindowBatch:
+        start = torch.randint(self.size, (batch_size,), generator=self.generator,
+                              device=self.device)
+        index = start[:, None] + torch.arange(self.horizon, device=self.device)
+        index = torch.where(index < self.episode_end[start][:, None], index, self.pad)
+        return WindowBatch(obs=self.tensors["obs"][index], act=self.tensors["act"][index],
+                           reward_value=self.reward_value[start],
+                           cost_value=self.cost_value[start])
