@@ -10,9 +10,9 @@ with its generator and against naive variants.
 Usage: python benchmarks/algorithm_speed.py [--data results/data/BallRun/full.parquet]
        [--algos bc_safe,cpq] [--steps 10] [--repeats 3] [--threads 1,2]
 
-Everything but CDT takes ~5 min on 2 cores. CDT at its reference batch of 2048 windows takes
-~13 s per update on this 2-core CPU (~300 GFLOP per update; 76 GFLOP at batch 512, which runs
-at ~61 GFLOP/s), so time it alone with ``--algos cdt --steps 2
+Everything but CDT and TREBI takes ~5 min on 2 cores. CDT at its reference batch of 2048
+windows takes ~13 s per update on this 2-core CPU (~300 GFLOP per update; 76 GFLOP at batch
+512, which runs at ~61 GFLOP/s), so time it alone with ``--algos cdt --steps 2
 --repeats 1``. Measured (BallRun, ms per update):
 
 - 2-core AMD EPYC, idle, 2026-12-17, 1 / 2 threads, before the baselines followed OSRL:
@@ -22,6 +22,10 @@ at ~61 GFLOP/s), so time it alone with ``--algos cdt --steps 2
   at OSRL's settings (4 critics for BCQ-Lag and BEAR-Lag, 10 policy samples for CPQ):
   bc_safe 10.5, bcq_lag 518, bear_lag 537, ccac (offline OOD) 164, coptidice 71, cpq 322,
   cql_saute 405; the default grid's small CDT (batch 128, width 64, 2 blocks) 376.
+- Same machine, 1 thread, the paper's other three baselines at their authors' settings:
+  fisor 733 (95 ms per act), voce 1839 (0.9 ms per act), trebi 580 (140 s per act: 20 U-Net
+  passes and 80 value gradients on 64 windows per state; time it alone with ``--algos trebi
+  --steps 5 --repeats 1``, about 6 minutes).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-# Training curves of the seven baselines on BallRun (docs/baselines-parity.md: how far each
+# Training curves of the baselines on BallRun (docs/baselines-parity.md: how far each
 # must train before its Table 1 entry means something), seed 0, each at its reference
 # settings, evaluated every 500 steps at the evaluation budget (10 episodes on environment
 # seeds no final rollout uses):
@@ -6,8 +6,9 @@
 #       --configfile config/baseline_curves.yaml --replace-workflow-config
 # Steps: what one core of the 2-core Intel Xeon (2.0 GHz) machine of 2026-12-18 trains in
 # about 15 minutes per method (benchmarks/algorithm_speed.py at one thread: bc_safe 10.5 ms,
-# coptidice 71, cpq 322, cql_saute 405, bcq_lag 518, bear_lag 537, the small CDT 376), about
-# 1 h 45 min in all. Raise the steps where more time is at hand. The periodic evaluations draw
+# coptidice 71, cpq 322, cql_saute 405, bcq_lag 518, bear_lag 537, the small CDT 376, fisor
+# 733, voce 1839; VOCE and the small TREBI, with its planning evaluations, about 30 minutes
+# each), about 3 h in all. Raise the steps where more time is at hand. The periodic evaluations draw
 # the curves only; nothing is chosen from them. Self-contained: every key is set here.
 
 tasks: [BallRun]
@@ -24,6 +25,9 @@ methods:                      # under their own names: longer runs than the grid
   cql_saute_curves: {algo: cql_saute, steps: 2500, overrides: {}}
   fisor_curves: {algo: fisor, steps: 1200, overrides: {}}   # 733 ms per update: ~15 minutes
   voce_curves: {algo: voce, steps: 1000, overrides: {}}     # 1.84 s per update: ~31 minutes
+  # TREBI plans each step with 64 windows of a 4-million-weight U-Net: 14 s per state on one
+  # core, so its evaluations here plan with a smaller model (docs/new-baselines.md).
+  trebi_curves: {algo: trebi, steps: 1500, overrides: {width: 16, plan_samples: 4}}
   cdt_curves:
     algo: cdt
     steps: 2500

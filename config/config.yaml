@@ -54,6 +54,18 @@ methods:
   # the grid affords, ~30 minutes of one core for its 4 runs on the AMD machine (733 ms per
   # update at one thread on the Intel machine).
   fisor: {algo: fisor, steps: 1500, overrides: {}}
+  # VOCE: 1.84 s per update at one thread on the Intel machine (its CQL terms score 31
+  # actions per state for each critic); its BallRun curve: docs/new-baselines.md.
+  voce: {algo: voce, steps: 1000, overrides: {}}
+  # TREBI plans every step with 64 windows of a 4-million-weight U-Net, 14 s per state on one
+  # core: the grid's 4 x 20 episodes per run would take days. Here a smaller model plans with
+  # 4 windows (9 s per rollout step of 20 episodes; about 80 minutes of one Intel core per
+  # run, rollouts included), on BallRun only; docs/new-baselines.md.
+  trebi:
+    algo: trebi
+    tasks: [BallRun]
+    steps: 1500
+    overrides: {width: 16, plan_samples: 4}
   cdt:
     algo: cdt
     steps: 2500

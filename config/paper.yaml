@@ -26,6 +26,8 @@ methods:
     overrides: {}
   cql_saute: {algo: cql_saute, steps: 200000, overrides: {}}
   fisor: {algo: fisor, steps: 1000001, overrides: {}}   # the authors' iterations
+  voce: {algo: voce, steps: 30000, overrides: {}}       # the authors' 3000 epochs of 10
+  trebi: {algo: trebi, steps: 1000000, overrides: {}}   # the authors' diffusion steps
   bcq_lag: {algo: bcq_lag, steps: 100000, overrides: {}}
   bear_lag: {algo: bear_lag, steps: 300000, overrides: {}}
   cpq: {algo: cpq, steps: 100000, overrides: {}}

@@ -37,8 +37,15 @@ methods:
   coptidice: {algo: coptidice, filters: [full], fractions: [1.0], steps: 20,
               overrides: {batch_size: 64}}
   cdt: {algo: cdt, filters: [full], fractions: [1.0], steps: 20, overrides: {batch_size: 64}}
-  fisor: {algo: fisor, filters: [full], fractions: [1.0], steps: 20,
+  # The paper's other three baselines on BallRun only (enough to run each through the DAG;
+  # CI time is short), TREBI's planner at toy sizes: its reference plans cost seconds per step.
+  fisor: {algo: fisor, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
           overrides: {batch_size: 64, critic_batch: 32}}
+  voce: {algo: voce, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
+         overrides: {batch_size: 64, action_samples: 8, cql_samples: 4}}
+  trebi: {algo: trebi, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
+          overrides: {batch_size: 16, horizon: 4, width: 16, levels: 2, diffusion_steps: 3,
+                      plan_samples: 2}}
   # An ablation is one more entry (config/README.md): CCAC without its OOD term (Fig. 5). It
   # needs no generator, and the workflow test checks that it gets its own row in Table 1.
   ccac_no_ood:

@@ -91,12 +91,15 @@ def test_dry_run_of_the_default_grid(tmp_path):
     assert result.returncode == 0, output
     config = yaml.safe_load(DEFAULT_CONFIG.read_text())
     n_tasks, n_seeds = len(config["tasks"]), len(config["seeds"])
-    n_runs = n_tasks * n_seeds * len(config["methods"])
+
+    def runs(entries):  # an entry may restrict its tasks (TREBI: BallRun only)
+        return sum(len(entry.get("tasks", config["tasks"])) * n_seeds for entry in entries)
+
+    n_runs = runs(config["methods"].values())
     n_generators = n_tasks * n_seeds  # one per CCAC run
     n_collect = n_tasks * config["data"]["collect"]["runs"]
-    adaptive = [m for m, entry in config["methods"].items()
-                if entry["algo"] in ("ccac", "cql_saute", "cdt")]
-    n_switch = n_tasks * n_seeds * len(adaptive)
+    n_switch = runs(entry for entry in config["methods"].values()
+                    if entry["algo"] in ("ccac", "cql_saute", "cdt", "trebi"))
     assert job_counts(output) == {
         "dataset_collect_run": n_collect, "dataset_raw": n_tasks, "dataset_info": n_tasks,
         "train_generator": n_generators,
@@ -148,11 +151,11 @@ def test_dry_run_lists_the_papers_full_grid(tmp_path):
     config = yaml.safe_load(paper.read_text())
     assert len(config["tasks"]) == 10 and len(config["fractions"]) == 4
     tasks, seeds, fractions = 10, 3, 4
-    # The 8 baselines and CCAC; BC-safe runs on the whole-data filter only, the others on
+    # The 10 baselines and CCAC; BC-safe runs on the whole-data filter only, the others on
     # both filters; the 4 CCAC variants on the whole dataset only.
-    runs_per_task_seed = 8 * 2 * fractions + fractions + 4
+    runs_per_task_seed = 10 * 2 * fractions + fractions + 4
     counts = job_counts(output)
-    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 2160
+    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 2640
     # CCAC: one per dataset (the variants share the whole dataset's; ccac_no_ood needs none)
     assert counts["train_generator"] == tasks * seeds * 2 * fractions
     assert counts["dataset_raw"] == tasks
@@ -198,10 +201,11 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     assert_reference_ccac(output, yaml.safe_load(SMOKE_CONFIG.read_text()))
     tasks = 2  # BallRun and HopperVelocity, each through every per-task stage
     per_task = {"dataset_collect_run": 2, "dataset_raw": 1, "dataset_filter": 3,
-                "dataset_info": 4, "train_generator": 4, "train": 13, "rollout": 13,
+                "dataset_info": 4, "train_generator": 4, "train": 12, "rollout": 12,
                 "rollout_switch": 3}
-    # The three CCAC variants run on BallRun only (their entries' `tasks`).
-    variants = {"train": 3, "rollout": 3, "rollout_switch": 3}
+    # On BallRun only (their entries' `tasks`): the three CCAC variants, FISOR, VOCE and TREBI
+    # (budget-adaptive: a switch rollout too).
+    variants = {"train": 6, "rollout": 6, "rollout_switch": 4}
     reports = {"table1": 1, "fig7_dataset_scatter": 1, "fig3_budget_alignment": 1,
                "fig4_budget_switch": 1, "fig6_cost_values": 1, "table2": 1,
                "fig10_partial_budgets": 1, "table4_fig2": 1, "fig8_datasets": 1,
@@ -216,10 +220,12 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     # Fig. 3 takes the budget-adaptive methods only.
     fig3 = output[output.index("rule fig3_budget_alignment"):].split("\n\n")[0]
     for method, adaptive in (("ccac", True), ("cql_saute", True), ("cdt", True),
-                             ("bc_safe", False), ("bcq_lag", False)):
+                             ("trebi", True), ("bc_safe", False), ("bcq_lag", False),
+                             ("voce", False)):
         assert (f"results/rollouts/BallRun/{method}/full-p1.0/seed0.parquet" in fig3) == adaptive
     # Every baseline runs through the DAG once, on the full data.
-    for method in ("cql_saute", "bcq_lag", "bear_lag", "cpq", "coptidice", "cdt", "fisor"):
+    for method in ("cql_saute", "bcq_lag", "bear_lag", "cpq", "coptidice", "cdt", "fisor",
+                   "voce", "trebi"):
         assert f"ccac train --algo {method} " in output
         assert f"results/rollouts/BallRun/{method}/full-p1.0/seed0.parquet" in output
         assert f"results/runs/BallRun/{method}/partial-p1.0" not in output
