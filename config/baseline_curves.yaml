@@ -25,6 +25,8 @@ methods:                      # under their own names: longer runs than the grid
   cql_saute_curves: {algo: cql_saute, steps: 2500, overrides: {}}
   fisor_curves: {algo: fisor, steps: 1200, overrides: {}}   # 733 ms per update: ~15 minutes
   voce_curves: {algo: voce, steps: 1000, overrides: {}}     # 1.84 s per update: ~31 minutes
+  # A variant beside it: the cost critic's CQL term on -Q_c (docs/new-baselines.md)
+  voce_negated_cost_curves: {algo: voce, steps: 1000, overrides: {cost_cql: negated}}
   # TREBI plans each step with 64 windows of a 4-million-weight U-Net: 14 s per state on one
   # core, so its evaluations here plan with a smaller model (docs/new-baselines.md).
   trebi_curves: {algo: trebi, steps: 1500, overrides: {width: 16, plan_samples: 4}}

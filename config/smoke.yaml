@@ -43,9 +43,9 @@ methods:
           overrides: {batch_size: 64, critic_batch: 32}}
   voce: {algo: voce, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
          overrides: {batch_size: 64, action_samples: 8, cql_samples: 4}}
-  trebi: {algo: trebi, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
+  trebi: {algo: trebi, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 10,
           overrides: {batch_size: 16, horizon: 4, width: 16, levels: 2, diffusion_steps: 3,
-                      plan_samples: 2}}
+                      plan_samples: 2, guide_steps: 1}}
   # An ablation is one more entry (config/README.md): CCAC without its OOD term (Fig. 5). It
   # needs no generator, and the workflow test checks that it gets its own row in Table 1.
   ccac_no_ood:

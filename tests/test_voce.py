@@ -33,8 +33,12 @@ def test_conservative_gap_by_hand():
     gap = conservative_gap(zeros, policy, policy, torch.ones(1), act_dim=1)
     assert gap.item() == pytest.approx(math.log(4.0) - 1.0)
     # The cost critic's flipped uniform term: -0 + log 0.5, so logsumexp = log(0.5 + 1 + 1)
-    gap_cost = conservative_gap(zeros, policy, policy, torch.ones(1), act_dim=1, cost=True)
+    gap_cost = conservative_gap(zeros, policy, policy, torch.ones(1), act_dim=1, cost="authors")
     assert gap_cost.item() == pytest.approx(math.log(2.5) - 1.0)
+    # CQL of -Q_c: -0 - log 0.5 = log 2 at the uniform action, as for the reward; + Q_c(data)
+    gap_negated = conservative_gap(zeros, policy, policy, torch.ones(1), act_dim=1,
+                                   cost="negated")
+    assert gap_negated.item() == pytest.approx(math.log(4.0) + 1.0)
     # temperature T: T logsumexp(x / T); two states average, log-densities are subtracted
     q_policy = torch.tensor([[2.0, 0.0], [0.0, 0.0]])
     log_prob = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
@@ -46,16 +50,18 @@ def test_conservative_gap_by_hand():
     assert gap.item() == pytest.approx((first + second) / 2, rel=1e-6)
 
 
-def test_descending_the_cost_gap_raises_q_cost_at_uniform_actions_only():
+@pytest.mark.parametrize("cost, uniform_sign, policy_sign", [
+    (None, 1, 1), ("authors", -1, 1), ("negated", -1, -1)])
+def test_which_values_descending_the_gap_raises(cost, uniform_sign, policy_sign):
     q_uniform = torch.zeros(3, 4, requires_grad=True)
     q_policy = torch.zeros(3, 5, requires_grad=True)
-    for cost in (False, True):
-        q_uniform.grad = q_policy.grad = None
-        conservative_gap(q_uniform, q_policy, torch.zeros(3, 5), torch.zeros(3), act_dim=2,
-                         cost=cost).backward()
-        # A gradient step moves values against their gradient.
-        assert (q_uniform.grad < 0).all() if cost else (q_uniform.grad > 0).all()
-        assert (q_policy.grad > 0).all()  # pushed down in both critics
+    q_data = torch.zeros(3, requires_grad=True)
+    conservative_gap(q_uniform, q_policy, torch.zeros(3, 5), q_data, act_dim=2,
+                     cost=cost).backward()
+    # A gradient step moves each value against its gradient: a negative gradient raises it.
+    assert (torch.sign(q_uniform.grad) == uniform_sign).all()
+    assert (torch.sign(q_policy.grad) == policy_sign).all()
+    assert (torch.sign(q_data.grad) == (1 if cost == "negated" else -1)).all()
 
 
 def test_e_step_dual_by_hand():

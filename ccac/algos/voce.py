@@ -30,6 +30,11 @@ train 3000 epochs of 10 updates: ``default_steps`` = 30 000.
 
 Departures: the networks start from torch's default initialisation (the authors': Xavier-
 normal). The actor acts with its mean, as the authors' evaluation does.
+
+A variant beside the method: ``cost_cql: negated`` gives the cost critic CQL(H)'s term of
+-Q_c, which raises Q_c at every sampled action (the uniform ones and the policy's) and lowers
+it at the data's: the pessimistic cost estimate the paper's "conservative estimation" reads
+as, where the authors' code lowers Q_c at the policy's own actions.
 """
 
 from __future__ import annotations
@@ -70,6 +75,7 @@ class VOCEConfig(AlgoConfig):
     cql_temperature: float = 1.0  # temperature of CQL's logsumexp
     cql_weight: float = 1.0  # scale of the conservative term before its multiplier
     cql_target_gap: float = 10.0  # the gap the CQL multipliers hold the term to
+    cost_cql: str = "authors"  # the cost critic's CQL term: "authors" (their code: Q_c raised at uniform actions, lowered at the policy's) or "negated" (CQL of -Q_c: raised at every sampled action)
 
     def __post_init__(self):
         super().__post_init__()
@@ -79,6 +85,8 @@ class VOCEConfig(AlgoConfig):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.dual_constraint <= 0 or self.cql_temperature <= 0:
             raise ValueError("dual_constraint and cql_temperature must be positive")
+        if self.cost_cql not in COST_CQL_FORMS:
+            raise ValueError(f"cost_cql must be one of {COST_CQL_FORMS}, got {self.cost_cql!r}")
         if not DUAL_BOUNDS[0] <= self.dual_init <= DUAL_BOUNDS[1]:
             raise ValueError(f"dual_init must be in {list(DUAL_BOUNDS)}, got {self.dual_init}")
 
@@ -129,20 +137,35 @@ class CholeskyGaussianActor(nn.Module):
 # Losses (pure functions)
 
 
+COST_CQL_FORMS = ("authors", "negated")
+
+
 def conservative_gap(q_uniform: torch.Tensor, q_policy: torch.Tensor,
                      log_prob_policy: torch.Tensor, q_data: torch.Tensor, act_dim: int,
-                     temperature: float = 1.0, cost: bool = False) -> torch.Tensor:
+                     temperature: float = 1.0, cost: str | None = None) -> torch.Tensor:
     """CQL(H)'s importance-sampled term of one head: the batch mean of
     ``temperature logsumexp([Q(s, a_u) - log p_u, Q(s, a_pi) - log pi(a_pi)] / temperature)``
     less the mean of ``Q(s, a_data)``, with p_u = 0.5^act_dim the uniform density on [-1, 1].
+    Descending it lowers Q at the sampled actions and raises it at the data's.
 
     ``q_uniform`` ``(B, n_u)``, ``q_policy`` / ``log_prob_policy`` ``(B, n_pi)``, ``q_data``
-    ``(B,)``. ``cost``: VOCE's cost critic flips the uniform terms, -Q(s, a_u) + log p_u, so
-    descending the gap raises Q_c there (and still lowers it at the policy's actions)."""
+    ``(B,)``. ``cost`` (a cost critic's form; None: a reward critic's):
+
+    * ``"authors"``: VOCE's code flips the uniform terms only, -Q(s, a_u) + log p_u, so
+      descending raises Q_c at the uniform actions and still lowers it at the policy's;
+    * ``"negated"``: the same term of -Q_c (a cost is a negative reward): every sampled
+      action's Q_c is raised and the data's lowered, a pessimistic cost critic."""
     log_uniform = act_dim * math.log(0.5)
-    uniform = -q_uniform + log_uniform if cost else q_uniform - log_uniform
-    scores = torch.cat([uniform, q_policy - log_prob_policy], 1)
-    return (temperature * torch.logsumexp(scores / temperature, 1)).mean() - q_data.mean()
+    if cost is None:
+        uniform, policy, data = q_uniform - log_uniform, q_policy - log_prob_policy, q_data
+    elif cost == "authors":
+        uniform, policy, data = -q_uniform + log_uniform, q_policy - log_prob_policy, q_data
+    elif cost == "negated":
+        uniform, policy, data = -q_uniform - log_uniform, -q_policy - log_prob_policy, -q_data
+    else:
+        raise ValueError(f"cost must be None or one of {COST_CQL_FORMS}, got {cost!r}")
+    scores = torch.cat([uniform, policy], 1)
+    return (temperature * torch.logsumexp(scores / temperature, 1)).mean() - data.mean()
 
 
 def e_step_dual(x: np.ndarray, q_reward: np.ndarray, q_cost: np.ndarray, eps: float,
@@ -236,7 +259,7 @@ class VOCE(FixedThresholdAlgorithm):
 
     # -- critics ---------------------------------------------------------------------------------
     def _critic_loss(self, critic, target_critic, batch: Batch, signal: torch.Tensor,
-                     not_done: torch.Tensor | float, cql_weight: LogScalar, cost: bool):
+                     not_done: torch.Tensor | float, cql_weight: LogScalar, cost: str | None):
         """One critic's TD loss plus its weighted conservative term, and the multiplier's
         loss (ascending while the term exceeds the target gap); the gaps for the log."""
         c = self.config
@@ -276,10 +299,10 @@ class VOCE(FixedThresholdAlgorithm):
         not_done = 1.0 - batch.done
         loss_reward, weight_reward, gap_reward = self._critic_loss(
             self.reward_critic, self.reward_critic_target, batch, batch.reward, not_done,
-            self.reward_cql_weight,cost=False)
+            self.reward_cql_weight, cost=None)
         loss_cost, weight_cost, gap_cost = self._critic_loss(
             self.cost_critic, self.cost_critic_target, batch, batch.cost, 1.0, self.cost_cql_weight,
-            cost=True)
+            cost=c.cost_cql)
         self.step(("reward_critic", "cost_critic", "cql_weights"),
                   loss_reward + loss_cost + weight_reward + weight_cost)
 
