@@ -27,15 +27,18 @@ methods:
     steps: 200
     overrides: {}
   # The other baselines, a few steps each: enough to run every algorithm through the DAG.
+  # The budget-adaptive ones on both tasks (Figs. 3 and 4 on a Velocity task too), the
+  # fixed-threshold ones on BallRun only: every job starts a Python, and CI time is short.
   cql_saute: {algo: cql_saute, filters: [full], fractions: [1.0], steps: 20,
               overrides: {batch_size: 64}}
-  bcq_lag: {algo: bcq_lag, filters: [full], fractions: [1.0], steps: 20,
+  bcq_lag: {algo: bcq_lag, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
             overrides: {batch_size: 64}}
-  bear_lag: {algo: bear_lag, filters: [full], fractions: [1.0], steps: 20,
+  bear_lag: {algo: bear_lag, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
              overrides: {batch_size: 64}}
-  cpq: {algo: cpq, filters: [full], fractions: [1.0], steps: 20, overrides: {batch_size: 64}}
-  coptidice: {algo: coptidice, filters: [full], fractions: [1.0], steps: 20,
-              overrides: {batch_size: 64}}
+  cpq: {algo: cpq, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
+        overrides: {batch_size: 64}}
+  coptidice: {algo: coptidice, tasks: [BallRun], filters: [full], fractions: [1.0],
+              steps: 20, overrides: {batch_size: 64}}
   cdt: {algo: cdt, filters: [full], fractions: [1.0], steps: 20, overrides: {batch_size: 64}}
   # The paper's other three baselines on BallRun only (enough to run each through the DAG;
   # CI time is short), TREBI's planner at toy sizes: its reference plans cost seconds per step.
