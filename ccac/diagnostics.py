@@ -14,24 +14,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccac.data.dataset import Dataset
+from ccac.data.dataset import Dataset, discounted_to_go
 from ccac.io import load_weights
 
 FLAT_SOFTPLUS = -10.0  # softplus'(x) = sigmoid(x) < 5e-5 below this: no gradient to speak of
 SATURATED = 0.99  # |a| above this: tanh's gradient is below 2%
-
-
-def discounted_to_go(values: np.ndarray, episode: np.ndarray, gamma: float) -> np.ndarray:
-    """sum_{t' >= t} gamma^(t' - t) v_t' within each episode (float64), for every row."""
-    values = np.asarray(values, dtype=np.float64)
-    out = np.empty_like(values)
-    running = 0.0
-    for t in range(len(values) - 1, -1, -1):
-        if t == len(values) - 1 or episode[t + 1] != episode[t]:
-            running = 0.0
-        running = values[t] + gamma * running
-        out[t] = running
-    return out
 
 
 @torch.no_grad()

@@ -918,7 +918,7 @@ def test_data_bound_cancels_an_offset_the_kappa_bound_cannot_meet():
 
 
 def test_discounted_to_go_by_hand():
-    from ccac.diagnostics import discounted_to_go
+    from ccac.data.dataset import discounted_to_go
 
     values = np.array([1.0, 2.0, 4.0, 1.0, 1.0])
     episode = np.array([0, 0, 0, 1, 1])

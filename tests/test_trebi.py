@@ -20,7 +20,7 @@ from ccac.algos.trebi import (
     remaining_threshold,
     trajectory_loss_weights,
 )
-from ccac.data.sampling import WindowSampler, discounted_to_go
+from ccac.data.sampling import WindowSampler
 from ccac.diffusion import NoiseSchedule, TemporalUnet, TrajectoryValue, cosine_betas
 
 TINY = TREBIConfig(batch_size=8, horizon=4, width=16, levels=2, diffusion_steps=3,
@@ -62,12 +62,6 @@ def test_trajectory_networks_keep_the_window_shape():
     x, t = torch.randn(5, 8, 9), torch.tensor([0, 1, 2, 3, 4])
     assert TemporalUnet(9, width=16, levels=3)(x, t).shape == (5, 8, 9)
     assert TrajectoryValue(9, 8, width=16, levels=3)(x, t).shape == (5,)
-
-
-def test_discounted_to_go_by_hand():
-    values = np.array([1.0, 1.0, 1.0, 2.0, 2.0])
-    episode = np.array([0, 0, 0, 1, 1])
-    assert discounted_to_go(values, episode, 0.5).tolist() == [1.75, 1.5, 1.0, 3.0, 2.0]
 
 
 def test_windows_follow_their_episode_and_pad_past_its_end(make_dataset):

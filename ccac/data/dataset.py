@@ -75,6 +75,19 @@ def step_indices(episode: np.ndarray) -> np.ndarray:
     return (np.arange(n) - np.repeat(starts, lengths)).astype(np.int32)
 
 
+def discounted_to_go(values: np.ndarray, episode: np.ndarray, gamma: float) -> np.ndarray:
+    """sum_{t' >= t} gamma^(t' - t) v_t' within each episode (float64), for every row."""
+    values = np.asarray(values, dtype=np.float64)
+    out = np.empty_like(values)
+    running = 0.0
+    for t in range(len(values) - 1, -1, -1):
+        if t == len(values) - 1 or episode[t + 1] != episode[t]:
+            running = 0.0
+        running = values[t] + gamma * running
+        out[t] = running
+    return out
+
+
 def kappa_labels(costs: np.ndarray, episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cost-to-go before and after each step: kappa_t = sum_{t' >= t} c_t', next = kappa_t - c_t.
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from ccac.data.dataset import Dataset
+from ccac.data.dataset import Dataset, discounted_to_go
 
 
 @dataclass(frozen=True)
@@ -242,18 +242,6 @@ class WindowBatch:
 
     def __len__(self) -> int:
         return self.obs.shape[0]
-
-
-def discounted_to_go(values: np.ndarray, episode: np.ndarray, gamma: float) -> np.ndarray:
-    """G_t = v_t + gamma G_{t+1} within each episode (rows in order, episodes contiguous)."""
-    out = np.zeros(len(values), dtype=np.float64)
-    following = 0.0
-    for row in range(len(values) - 1, -1, -1):
-        if row == len(values) - 1 or episode[row + 1] != episode[row]:
-            following = 0.0
-        following = values[row] + gamma * following
-        out[row] = following
-    return out
 
 
 class WindowSampler(_SeededSampler):
