@@ -242,7 +242,8 @@ class TemporalUnet(nn.Module):
         for i, (c_in, c_out) in enumerate(pairs):
             last = i == len(pairs) - 1
             self.downs.append(nn.ModuleList([
-                ResidualTemporalBlock(c_in, c_out, width), ResidualTemporalBlock(c_out, c_out, width),
+                ResidualTemporalBlock(c_in, c_out, width),
+                ResidualTemporalBlock(c_out, c_out, width),
                 nn.Identity() if last else downsample(c_out)]))
         middle = channels[-1]
         self.middle = nn.ModuleList([ResidualTemporalBlock(middle, middle, width),
@@ -250,7 +251,8 @@ class TemporalUnet(nn.Module):
         self.ups = nn.ModuleList()
         for c_in, c_out in reversed(pairs[1:]):
             self.ups.append(nn.ModuleList([
-                ResidualTemporalBlock(2 * c_out, c_in, width), ResidualTemporalBlock(c_in, c_in, width),
+                ResidualTemporalBlock(2 * c_out, c_in, width),
+                ResidualTemporalBlock(c_in, c_in, width),
                 nn.ConvTranspose1d(c_in, c_in, 4, 2, 1)]))
         self.final = nn.Sequential(conv_block(width, width), nn.Conv1d(width, transition_dim, 1))
 
@@ -286,7 +288,8 @@ class TrajectoryValue(nn.Module):
         top = channels[-1]
         self.middle = nn.ModuleList([
             nn.ModuleList([ResidualTemporalBlock(top, top // 2, width), downsample(top // 2)]),
-            nn.ModuleList([ResidualTemporalBlock(top // 2, top // 4, width), downsample(top // 4)])])
+            nn.ModuleList([ResidualTemporalBlock(top // 2, top // 4, width),
+                           downsample(top // 4)])])
         length = horizon
         for _ in range(levels + 2):
             length = (length + 1) // 2

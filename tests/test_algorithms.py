@@ -52,7 +52,7 @@ TINY = {
     "cql_saute": ["hidden_dim=16", "cql_samples=2"],
     "fisor": ["hidden_dim=16", "blocks=1", "critic_batch=16", "samples=4"],
     "trebi": ["horizon=4", "width=16", "levels=2", "diffusion_steps=3", "plan_samples=2",
-              "value_every=2"],
+              "guide_steps=1", "value_every=2"],
     "voce": ["hidden_dim=16", "action_samples=4", "cql_samples=2", "mstep_iterations=2"],
 }
 

@@ -265,7 +265,8 @@ class TREBI(Algorithm):
         self.step("model", loss)
         self.model_steps += 1
         self._ema_step(("model",), self.model_steps)
-        if (self.model_steps - 1) % c.value_every == 0:  # steps 1, 1 + k, ...: a loss to log from the start
+        # value steps at updates 1, 1 + k, 1 + 2k, ...: a loss to log from the first
+        if (self.model_steps - 1) % c.value_every == 0:
             losses = []
             for name, target in (("reward_value", batch.reward_value),
                                  ("cost_value", batch.cost_value)):

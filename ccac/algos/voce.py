@@ -75,7 +75,7 @@ class VOCEConfig(AlgoConfig):
     cql_temperature: float = 1.0  # temperature of CQL's logsumexp
     cql_weight: float = 1.0  # scale of the conservative term before its multiplier
     cql_target_gap: float = 10.0  # the gap the CQL multipliers hold the term to
-    cost_cql: str = "authors"  # the cost critic's CQL term: "authors" (their code: Q_c raised at uniform actions, lowered at the policy's) or "negated" (CQL of -Q_c: raised at every sampled action)
+    cost_cql: str = "authors"  # cost critic's CQL term: "authors" (theirs) or "negated" (of -Q_c)
 
     def __post_init__(self):
         super().__post_init__()
