@@ -4,6 +4,7 @@ the plan ranking, and the budget it carries through an episode."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -87,6 +88,20 @@ def test_windows_follow_their_episode_and_pad_past_its_end(make_dataset):
         assert batch.cost_value[i].item() == pytest.approx(cost_value[start])
 
 
+def test_windows_start_no_later_than_the_path_length_allows(make_dataset):
+    # Diffuser's max_start = min(path_length - 1, max_path_length - horizon): with 4-step
+    # paths and windows of 3, a full episode (4 steps) starts windows at steps 0 and 1 only;
+    # an episode cut short (2 steps) at both of its steps.
+    data = make_dataset([[0.0] * 4, [0.0] * 2], terminated=[False, True])
+    sampler = WindowSampler(data, horizon=3, gamma=0.5, max_path_length=4, seed=0)
+    obs = torch.as_tensor(data.observations, dtype=torch.float32)
+    first = sampler.sample(300).obs[:, 0]
+    starts = {int((obs == row).all(1).nonzero()[0]) for row in first}
+    assert starts == {0, 1, 4, 5}
+    with pytest.raises(ValueError, match="no window of 5 steps"):
+        WindowSampler(data, horizon=5, gamma=0.5, max_path_length=4)
+
+
 def test_loss_weights_and_conditioning():
     weights = trajectory_loss_weights(horizon=3, act_dim=2, obs_dim=1, action_weight=10.0)
     assert weights.tolist() == [[10.0, 10.0, 1.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]
@@ -147,6 +162,30 @@ def test_the_budget_is_tracked_per_episode_and_follows_a_new_total(make_dataset,
     agent.act(obs[1:], np.array([20.0]), env_ids=np.array([1]))
     b20 = 2 * b0
     assert seen[2] == pytest.approx([b20 / gamma**2])
+    # env 0's budget is cut below what it has spent (kappa 0): its total becomes that spending
+    agent.act(obs[:1], np.array([0.0]), env_ids=np.array([0]))
+    b1 = b0 / 10  # a total of 1, converted as 10 was
+    assert seen[3] == pytest.approx([(b1 - 1.0) / gamma])
+
+
+def test_planning_copies_follow_diffusers_trainer(make_dataset):
+    data = make_dataset([[0.0, 1.0, 0.0, 0.0, 1.0], [0.0] * 5])
+    config = dataclasses.replace(TINY, ema_every=2, ema_start=2)
+    agent = TREBI(config, data.obs_dim, data.act_dim, budget=5.0)
+    agent.prepare_data(data)
+    sampler = agent.make_sampler(data, torch.device("cpu"), 0)
+
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters()))
+
+    agent.update(sampler.sample(8))  # optimiser step 0: a plain copy
+    assert same(agent.ema["model"], agent.model)
+    agent.update(sampler.sample(8))  # step 1: untouched
+    assert not same(agent.ema["model"], agent.model)
+    before = [p.clone() for p in agent.ema["model"].parameters()]
+    agent.update(sampler.sample(8))  # step 2 = ema_start: the first average, 0.995 old + 0.005 new
+    expected = [0.995 * old + 0.005 * new for old, new in zip(before, agent.model.parameters())]
+    assert all(torch.allclose(p, e) for p, e in zip(agent.ema["model"].parameters(), expected))
 
 
 def test_planning_keeps_the_action_box_and_is_seeded(make_dataset):

@@ -7,8 +7,9 @@ Read from the authors' fork of Diffuser (qianlin04/Safe-offline-RL-with-diffusio
 defaults here:
 
 * **Trajectory model.** Windows of 32 steps of [action, state], each dimension normalised to
-  zero mean and unit variance over the dataset, windows past an episode's end padded with
-  zero rows. A temporal U-Net (``ccac.diffusion.TemporalUnet``, channels 32/64/128/256)
+  zero mean and unit variance over the dataset, starting at any step up to T - 32 (Diffuser's
+  ``max_path_length`` is the episode length T: the task's horizon here), padded with zero
+  rows past an episode that ended early. A temporal U-Net (``ccac.diffusion.TemporalUnet``, channels 32/64/128/256)
   predicts the clean window from a noisy one (20 steps of Diffuser's cosine schedule), the
   first state held at its clean value in both; the loss is the squared error, weighted 10 on
   the first action.
@@ -30,7 +31,8 @@ defaults here:
   unspent, seen from step t. The authors' script turns an undiscounted budget kappa into B
   over a fixed length T as kappa (1 - gamma^T) / ((1 - gamma) T) (``test_cost_with_fixed_length``;
   their discounted budget tables are not in the repository); so does this port, with T the
-  task's horizon. When the rollout changes the budget mid-episode, B follows the new total.
+  task's horizon. When the rollout changes the budget mid-episode, B follows the new total
+  (one below the cost already spent reads as that spending: nothing left).
   So TREBI follows a budget given at deployment (budget-adaptive, stateful).
 
 Departures: the value networks train on the diffusion model's batches (fresh noise), not on
@@ -224,8 +226,10 @@ class TREBI(Algorithm):
 
     def make_sampler(self, data: Dataset, device: torch.device, seed: int) -> WindowSampler:
         c = self.config
+        # Diffuser's max_path_length is the environment's episode length: the task's horizon.
         return WindowSampler(data, c.horizon, c.gamma, c.reward_termination_penalty,
-                             c.cost_termination_penalty, device, seed)
+                             c.cost_termination_penalty, device, seed,
+                             max_path_length=get_task(data.task).horizon)
 
     def extra_state(self) -> dict:
         return {"model_steps": self.model_steps, "value_steps": self.value_steps,
@@ -242,13 +246,15 @@ class TREBI(Algorithm):
         noisy = self.schedule.noisy(x0, t, torch.randn_like(x0))
         return condition(noisy, x0[:, 0, self.act_dim:], self.act_dim), t
 
-    def _ema_step(self, names: tuple[str, ...], steps: int) -> None:
+    def _ema_step(self, names: tuple[str, ...], step: int) -> None:
+        """Diffuser's trainer after its optimiser step number ``step`` (0-based): every
+        ``ema_every`` steps from the first, a plain copy before ``ema_start``."""
         c = self.config
-        if steps % c.ema_every:
+        if step % c.ema_every:
             return
         for name in names:
             online = getattr(self, name)
-            if steps < c.ema_start:
+            if step < c.ema_start:
                 self.ema[name].load_state_dict(online.state_dict())
             else:
                 polyak_update([(self.ema[name], online)], 1.0 - c.ema_decay)
@@ -263,8 +269,8 @@ class TREBI(Algorithm):
         squared = (recon - x0).pow(2)
         loss = (squared * self.loss_weights).mean()
         self.step("model", loss)
-        self.model_steps += 1
         self._ema_step(("model",), self.model_steps)
+        self.model_steps += 1
         # value steps at updates 1, 1 + k, 1 + 2k, ...: a loss to log from the first
         if (self.model_steps - 1) % c.value_every == 0:
             losses = []
@@ -274,8 +280,8 @@ class TREBI(Algorithm):
                 value_loss = (getattr(self, name)(noisy_v, t_v) - target).pow(2).mean()
                 self.step(name, value_loss)
                 losses.append(value_loss.detach())
-            self.value_steps += 1
             self._ema_step(("reward_value", "cost_value"), self.value_steps)
+            self.value_steps += 1
             self._last_value_losses = tuple(losses)
         return {"loss_diffusion": loss.detach(),
                 "loss_first_action": squared[:, 0, :self.act_dim].mean().detach(),
@@ -338,10 +344,12 @@ class TREBI(Algorithm):
             env_ids = np.arange(len(obs))
         e, env_ids = self._episodes, np.asarray(env_ids)
         kappa = np.asarray(kappa, dtype=np.float64)
-        # kappa is the budget still unspent; while positive, kappa + spent is the episode's
-        # total (the rollout may change it mid-episode), once spent the total is kept.
-        positive = kappa > 0
-        e["total"][env_ids[positive]] = kappa[positive] + e["spent"][env_ids[positive]]
+        # kappa is the budget still unspent: while positive, kappa + spent is the episode's
+        # total (the rollout may change it mid-episode); at 0 the total is at most what has
+        # been spent (a new budget below the spending reads as spent, b_t < 0 from then).
+        spent = e["spent"][env_ids]
+        e["total"][env_ids] = np.where(kappa > 0, kappa + spent,
+                                       np.minimum(e["total"][env_ids], spent))
         horizon = self.task_horizon or 1
         threshold = remaining_threshold(e["total"][env_ids], e["discounted"][env_ids],
                                         e["t"][env_ids], self.config.gamma, horizon)

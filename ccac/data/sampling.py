@@ -245,14 +245,18 @@ class WindowBatch:
 
 
 class WindowSampler(_SeededSampler):
-    """Windows starting at a transition drawn uniformly from the dataset (Diffuser's index of
-    every (episode, start) pair, padding on). The value targets add a termination penalty to
-    the last step of each episode that ended by termination, not by timeout (Diffuser's
-    ``termination_penalty``: -100 on rewards, +100 on costs in TREBI's configs)."""
+    """Windows drawn uniformly from Diffuser's index of (episode, start) pairs, padding on:
+    a window may start at any step of its episode up to ``max_path_length - horizon``
+    (Diffuser's ``max_start = min(path_length - 1, max_path_length - horizon)``), so in an
+    episode of full length the last ``horizon - 1`` steps start no window; None: no cap. The
+    value targets add a termination penalty to the last step of each episode that ended by
+    termination, not by timeout (Diffuser's ``termination_penalty``: -100 on rewards, +100
+    on costs in TREBI's configs)."""
 
     def __init__(self, data: Dataset, horizon: int, gamma: float,
                  reward_termination_penalty: float = 0.0, cost_termination_penalty: float = 0.0,
-                 device: str | torch.device = "cpu", seed: int = 0):
+                 device: str | torch.device = "cpu", seed: int = 0,
+                 max_path_length: int | None = None):
         if len(data) == 0:
             raise ValueError("cannot sample from an empty dataset")
         if horizon <= 0:
@@ -267,6 +271,13 @@ class WindowSampler(_SeededSampler):
         starts = data.episode_starts()
         ends = np.r_[starts[1:], len(data)]
         episode_of_row = np.repeat(np.arange(len(starts)), ends - starts)
+        window_starts = np.arange(len(data))
+        if max_path_length is not None:
+            window_starts = window_starts[window_starts - starts[episode_of_row]
+                                          <= max_path_length - horizon]
+            if window_starts.size == 0:
+                raise ValueError(f"no window of {horizon} steps fits episodes of at most "
+                                 f"{max_path_length} steps")
 
         def tensor(array, dtype=torch.float32):
             return torch.as_tensor(np.asarray(array), dtype=dtype).to(self.device)
@@ -276,13 +287,14 @@ class WindowSampler(_SeededSampler):
         self.reward_value = tensor(discounted_to_go(rewards, episode_of_row, gamma))
         self.cost_value = tensor(discounted_to_go(costs, episode_of_row, gamma))
         self.episode_end = tensor(ends[episode_of_row], torch.long)
+        self.window_starts = tensor(window_starts, torch.long)
         self.pad = len(data)
-        self.size = len(data)
+        self.size = len(window_starts)
         self._seed(self.device, seed)
 
     def sample(self, batch_size: int) -> WindowBatch:
-        start = torch.randint(self.size, (batch_size,), generator=self.generator,
-                              device=self.device)
+        start = self.window_starts[torch.randint(self.size, (batch_size,),
+                                                 generator=self.generator, device=self.device)]
         index = start[:, None] + torch.arange(self.horizon, device=self.device)
         index = torch.where(index < self.episode_end[start][:, None], index, self.pad)
         return WindowBatch(obs=self.tensors["obs"][index], act=self.tensors["act"][index],
