@@ -27,9 +27,9 @@ methods:
     steps: 200
     overrides: {}
   # The other baselines, a few steps each: enough to run every algorithm through the DAG.
-  # The budget-adaptive ones on both tasks (Figs. 3 and 4 on a Velocity task too), the
-  # fixed-threshold ones on BallRun only: every job starts a Python, and CI time is short.
-  cql_saute: {algo: cql_saute, filters: [full], fractions: [1.0], steps: 20,
+  # On BallRun only: CCAC and BC-safe take the Velocity task through every stage (CCAC its
+  # budget-adaptive figures too); every job starts a Python, and CI time is short.
+  cql_saute: {algo: cql_saute, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
               overrides: {batch_size: 64}}
   bcq_lag: {algo: bcq_lag, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
             overrides: {batch_size: 64}}
@@ -39,7 +39,8 @@ methods:
         overrides: {batch_size: 64}}
   coptidice: {algo: coptidice, tasks: [BallRun], filters: [full], fractions: [1.0],
               steps: 20, overrides: {batch_size: 64}}
-  cdt: {algo: cdt, filters: [full], fractions: [1.0], steps: 20, overrides: {batch_size: 64}}
+  cdt: {algo: cdt, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,
+        overrides: {batch_size: 64}}
   # The paper's other three baselines on BallRun only (enough to run each through the DAG;
   # CI time is short), TREBI's planner at toy sizes: its reference plans cost seconds per step.
   fisor: {algo: fisor, tasks: [BallRun], filters: [full], fractions: [1.0], steps: 20,

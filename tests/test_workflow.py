@@ -201,12 +201,11 @@ def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
     assert_reference_ccac(output, yaml.safe_load(SMOKE_CONFIG.read_text()))
     tasks = 2  # BallRun and HopperVelocity, each through every per-task stage
     per_task = {"dataset_collect_run": 2, "dataset_raw": 1, "dataset_filter": 3,
-                "dataset_info": 4, "train_generator": 4, "train": 8, "rollout": 8,
-                "rollout_switch": 3}
-    # On BallRun only (their entries' `tasks`): the three CCAC variants, the four
-    # fixed-threshold OSRL baselines, FISOR, VOCE and TREBI (budget-adaptive: a switch rollout
-    # too).
-    variants = {"train": 10, "rollout": 10, "rollout_switch": 4}
+                "dataset_info": 4, "train_generator": 4, "train": 6, "rollout": 6,
+                "rollout_switch": 1}
+    # On BallRun only (their entries' `tasks`): the three CCAC variants and every baseline but
+    # BC-safe (the budget-adaptive CQL-Sauté, CDT and TREBI with a switch rollout too).
+    variants = {"train": 12, "rollout": 12, "rollout_switch": 6}
     reports = {"table1": 1, "fig7_dataset_scatter": 1, "fig3_budget_alignment": 1,
                "fig4_budget_switch": 1, "fig6_cost_values": 1, "table2": 1,
                "fig10_partial_budgets": 1, "table4_fig2": 1, "fig8_datasets": 1,
