@@ -79,15 +79,23 @@ class NoiseSchedule(nn.Module):
                   t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The mean and log-variance of q(x_{t-1} | x_t, x0) at 0-based steps ``t``: mean
         beta_t sqrt(alpha_bar_{t-1}) / (1 - alpha_bar_t) x0 + (1 - alpha_bar_{t-1})
-        sqrt(alpha_t) / (1 - alpha_bar_t) x_t, variance beta_t (1 - alpha_bar_{t-1}) /
-        (1 - alpha_bar_t), its log floored at log 1e-20 (the variance is 0 at t = 0)."""
-        previous = torch.cat([self.alpha_bars.new_ones(1), self.alpha_bars[:-1]])[t]
+        sqrt(alpha_t) / (1 - alpha_bar_t) x_t (the log-variance: ``posterior_log_variance``)."""
+        previous = self._previous_alpha_bars(t)
         beta, alpha, alpha_bar = self.betas[t], self.alphas[t], self.alpha_bars[t]
         coef_x0 = beta * previous.sqrt() / (1.0 - alpha_bar)
         coef_xt = (1.0 - previous) * alpha.sqrt() / (1.0 - alpha_bar)
-        variance = beta * (1.0 - previous) / (1.0 - alpha_bar)
         mean = _per_row(coef_x0, x0) * x0 + _per_row(coef_xt, x_t) * x_t
-        return mean, _per_row(variance.clamp(min=1e-20).log(), x_t)
+        return mean, self.posterior_log_variance(t, x_t)
+
+    def posterior_log_variance(self, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """log of beta_t (1 - alpha_bar_{t-1}) / (1 - alpha_bar_t), floored at log 1e-20 (the
+        variance is 0 at t = 0), shaped to broadcast over ``like``."""
+        variance = (self.betas[t] * (1.0 - self._previous_alpha_bars(t))
+                    / (1.0 - self.alpha_bars[t]))
+        return _per_row(variance.clamp(min=1e-20).log(), like)
+
+    def _previous_alpha_bars(self, t: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.alpha_bars.new_ones(1), self.alpha_bars[:-1]])[t]
 
 
 def _per_row(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

@@ -297,7 +297,7 @@ class TREBI(Algorithm):
         if not guide:  # the gradient would be zeroed: x stays, so the values are one pass
             with torch.no_grad():
                 return x, reward_net(x, t), cost_net(x, t)
-        _, log_variance = self.schedule.posterior(x, x, t)
+        log_variance = self.schedule.posterior_log_variance(t, x)
         for _ in range(c.guide_steps):
             with torch.enable_grad():
                 leaf = x.detach().requires_grad_()
