@@ -22,6 +22,7 @@ from ccac.report.tables import (
     budget_switch_curves,
     data_fraction_table,
     dataset_fraction,
+    format_steps,
     label_rollouts,
     load_rollouts,
     render_table1_latex,
@@ -150,6 +151,18 @@ def test_steps_column_shows_the_share_of_the_reference_schedule(rollouts):
     assert "| BallCircle | bc_safe | 5 | 2 | 2 | 30000 (30%) |" in text
     assert "| BallRun | ccac_no_ood | 5 | 1 | 2 | 20000 (10%) |" in text
     assert f"| {AVERAGE} | bc_safe | - | - | 8 | - |" in text
+
+
+@pytest.mark.parametrize("steps, reference, expected", [
+    (20000, 200000, "20000 (10%)"),
+    (2500, 250000, "2500 (1%)"),
+    (1500, 1000000, "1500 (0.15%)"),   # FISOR at the default grid's steps: not "0%"
+    (1000, 30000000, "1000 (0.0033%)"),
+    (1000, math.nan, "1000"),
+    (math.nan, 100000, "-"),
+])
+def test_steps_column_keeps_small_shares_visible(steps, reference, expected):
+    assert format_steps(steps, reference) == expected
 
 
 def rollout_file_frame(seed, rewards, costs, budget=5.0):

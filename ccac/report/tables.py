@@ -205,12 +205,14 @@ def training_steps(rollouts: pd.DataFrame) -> pd.DataFrame:
 
 
 def format_steps(steps: float, reference: float) -> str:
-    """``20000 (10%)``: training steps and their share of the reference steps."""
+    """``20000 (10%)``: training steps and their share of the reference steps. Shares under
+    1% keep two significant digits (``1500 (0.15%)``), so a short run never reads as 0%."""
     if steps is None or pd.isna(steps):
         return "-"
     if reference is None or pd.isna(reference):
         return str(int(steps))
-    return f"{int(steps)} ({100.0 * steps / reference:.0f}%)"
+    share = 100.0 * steps / reference
+    return f"{int(steps)} ({share:.0f}%)" if share >= 1 else f"{int(steps)} ({share:.2g}%)"
 
 
 def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
