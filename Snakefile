@@ -14,7 +14,17 @@ from snakemake.utils import min_version, validate
 min_version("9.0")
 
 
-configfile: "config/config.yaml"
+# A grid file is the whole grid. The default grid is read only when no --configfile is given,
+# so `--configfile config/paper.yaml` runs the paper's grid and nothing of the default's
+# (Snakemake would otherwise merge the two key by key). It is found beside this Snakefile, so
+# `--directory DIR` runs the default grid too. `--config KEY=VALUE` still applies on top of
+# either.
+DEFAULT_GRID = os.path.join(workflow.basedir, "config", "config.yaml")
+
+if not workflow.overwrite_configfiles:
+
+    configfile: DEFAULT_GRID
+
 
 
 validate(config, "workflow/schemas/config.schema.yaml")

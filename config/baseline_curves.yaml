@@ -3,7 +3,7 @@
 # settings, evaluated every 500 steps at the evaluation budget (10 episodes on environment
 # seeds no final rollout uses):
 #   .venv/bin/snakemake -j1 results/figures/fig9-training-curves.png \
-#       --configfile config/baseline_curves.yaml --replace-workflow-config
+#       --configfile config/baseline_curves.yaml
 # Steps: what one core of the 2-core Intel Xeon (2.0 GHz) machine of 2026-12-18 trains in
 # about 15 minutes per method (benchmarks/algorithm_speed.py at one thread: bc_safe 10.5 ms,
 # coptidice 71, cpq 322, cql_saute 405, bcq_lag 518, bear_lag 537, the small CDT 376, fisor

@@ -1,10 +1,9 @@
 # The paper's full grid: the eight Bullet-Safety-Gym tasks and the two Velocity tasks x 3 seeds x 4 data fractions
 # x {whole data, partial data} x every method, at the reference step counts. Far beyond a
 # laptop: about 3-4 h per CCAC run on a 2-core CPU, so run it on a cluster or a GPU box.
-#   .venv/bin/snakemake -n all --configfile config/paper.yaml --replace-workflow-config   # list the jobs
-# Self-contained: every key is set here. Give --replace-workflow-config: without it the file is
-# merged over config/config.yaml, whose extra entries (the default grid's `ccac_tuned`) would
-# join this grid.
+#   .venv/bin/snakemake -n all --configfile config/paper.yaml   # list the jobs
+# Self-contained, like every grid file: every key is set here, and nothing of
+# config/config.yaml joins it.
 # Not expressible per task yet: the reference trains CCAC for 100k steps on CarRun and 300k on
 # DroneCircle, with batch 1024 on CarRun; this grid uses 200k and 512 everywhere.
 

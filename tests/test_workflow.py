@@ -69,6 +69,57 @@ def write_config(path: Path, base: Path = SMOKE_CONFIG, **changes) -> Path:
     return path
 
 
+def as_from_the_repository(workdir: Path) -> None:
+    """Lay the default grid where a run from a checkout finds it, config/config.yaml of the
+    working directory, so a dry run there would see it if the workflow merged it in."""
+    (workdir / "config").mkdir(exist_ok=True)
+    (workdir / "config" / "config.yaml").write_text(DEFAULT_CONFIG.read_text())
+
+
+def train_commands(output: str) -> dict[tuple, dict]:
+    """Every `ccac train` command of a dry run, keyed by (task, method, filter, fraction, seed):
+    its --algo, --steps and --set options."""
+    commands = {}
+    for line in output.splitlines():
+        if "ccac train --algo " not in line:
+            continue
+        run = re.search(r"--out results/runs/(\w+)/(\w+)/(\w+)-p([0-9.]+)/seed(\d+)", line)
+        assert run, line
+        task, method, data, fraction, seed = run.groups()
+        commands[(task, method, data, float(fraction), int(seed))] = {
+            "algo": re.search(r"--algo (\w+)", line).group(1),
+            "steps": int(re.search(r"--steps (\d+)", line).group(1)),
+            "sets": sorted(option.strip("'") for option in re.findall(r"--set (\S+)", line)),
+        }
+    return commands
+
+
+def assert_lists_exactly_its_runs(output: str, config: dict) -> None:
+    """The dry run trains the grid file's runs and nothing else, each with its own algorithm,
+    steps and settings: nothing of another grid (the default) is merged in."""
+    expected = {}
+    for name, entry in config["methods"].items():
+        for task in config["tasks"]:
+            if task not in entry.get("tasks", config["tasks"]):
+                continue
+            for data in config["filters"]:
+                if data not in entry.get("filters", config["filters"]):
+                    continue
+                for fraction in config["fractions"]:
+                    if fraction not in entry.get("fractions", config["fractions"]):
+                        continue
+                    for seed in config["seeds"]:
+                        expected[(task, name, data, float(fraction), seed)] = {
+                            "algo": entry["algo"], "steps": entry["steps"],
+                            "sets": sorted(f"{key}={value}" for key, value
+                                           in (entry.get("overrides") or {}).items()),
+                        }
+    listed = train_commands(output)
+    assert set(listed) == set(expected), sorted(set(listed) ^ set(expected))[:10]
+    for run, command in listed.items():
+        assert command == expected[run], (run, command, expected[run])
+
+
 # ---------------------------------------------------------------------------------------------
 # (a) lint
 
@@ -86,10 +137,14 @@ def test_lint_reports_nothing():
 
 
 def test_dry_run_of_the_default_grid(tmp_path):
-    result = dry_run(tmp_path, DEFAULT_CONFIG)
+    # As the README runs it: no --configfile. The default grid is found beside the Snakefile,
+    # whatever the working directory.
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n", "-p",
+                       "all", cwd=tmp_path)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     config = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    assert_lists_exactly_its_runs(output, config)
     n_tasks, n_seeds = len(config["tasks"]), len(config["seeds"])
 
     def runs(entries):  # an entry may restrict its tasks (TREBI: BallRun only)
@@ -105,8 +160,8 @@ def test_dry_run_of_the_default_grid(tmp_path):
         "train_generator": n_generators,
         "train": n_runs, "rollout": n_runs, "table1": 1, "fig7_dataset_scatter": 1,
         "fig3_budget_alignment": 1, "rollout_switch": n_switch, "fig4_budget_switch": 1,
-        "fig6_cost_values": 1, "fig5_ood_source": 1, "all": 1,
-        "total": n_collect + 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 7,
+        "fig6_cost_values": 1, "all": 1,
+        "total": n_collect + 2 * n_tasks + n_generators + 2 * n_runs + n_switch + 6,
     }
     # Fig. 4's protocol: BallRun's budget 5 is doubled at half its horizon of 100 steps.
     assert "--budgets 5 --switch 50:10" in output
@@ -124,14 +179,8 @@ def test_dry_run_of_the_default_grid(tmp_path):
             assert (f"--data results/data/{task}/full.parquet "
                     f"--out results/runs/{task}/bc_safe/full-p1.0/seed{seed}") in output
     assert "ccac report table1 --rollouts" in output
-    # CCAC as its authors run it, and the nine-departure setting beside it, generator frozen.
+    # CCAC as its authors run it.
     assert_reference_ccac(output, config)
-    tuned = [line for line in output.splitlines() if "/ccac_tuned/" in line
-             and "ccac train --algo ccac " in line]
-    assert len(tuned) == n_tasks * n_seeds
-    for line in tuned:
-        assert "--set generator_mode=frozen" in line and "--set bc_weight=0.5" in line
-        assert "--steps 4000 " in line and "--generator results/generators/" in line
     # Long jobs checkpoint: the generator and training jobs resume after a kill.
     assert f"--checkpoint-every {config['train']['checkpoint_every']}" in output
     # The paper's normalisation always takes its reward range from the unfiltered data.
@@ -140,15 +189,16 @@ def test_dry_run_of_the_default_grid(tmp_path):
 
 def test_dry_run_lists_the_papers_full_grid(tmp_path):
     paper = REPO / "config" / "paper.yaml"
-    # As from the repository, with the default config present and replaced.
-    (tmp_path / "config").mkdir()
-    (tmp_path / "config" / "config.yaml").write_text(DEFAULT_CONFIG.read_text())
+    # As a cluster user types it: the grid file alone, no --replace-workflow-config.
+    as_from_the_repository(tmp_path)
     result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n", "-p",
-                       "all", "--configfile", str(paper), "--replace-workflow-config",
-                       cwd=tmp_path, timeout=900)
+                       "all", "--configfile", str(paper), cwd=tmp_path, timeout=900)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
     config = yaml.safe_load(paper.read_text())
+    # The paper's grid alone: no `ccac_tuned`, TREBI at its authors' sizes.
+    assert_lists_exactly_its_runs(output, config)
+    assert "ccac_tuned" not in output and "--set width=" not in output
     assert len(config["tasks"]) == 10 and len(config["fractions"]) == 4
     tasks, seeds, fractions = 10, 3, 4
     # The 10 baselines and CCAC; BC-safe runs on the whole-data filter only, the others on
@@ -192,6 +242,46 @@ def assert_reference_ccac(output: str, config: dict) -> None:
         assert f"--steps {config['methods']['ccac']['steps']} " in line
     assert f"--steps {config['generator']['steps']} " in output
     assert not config["generator"].get("overrides")
+
+
+@pytest.mark.parametrize("grid", ["baseline_curves.yaml", "compare.yaml", "curves.yaml",
+                                  "smoke.yaml"])
+def test_a_grid_file_is_the_whole_grid(tmp_path, grid):
+    """`--configfile GRID` runs GRID's runs and nothing of the default grid (Snakemake alone
+    would merge the two key by key); the default and paper grids are checked above."""
+    path = REPO / "config" / grid
+    as_from_the_repository(tmp_path)
+    result = dry_run(tmp_path, path)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    assert_lists_exactly_its_runs(output, yaml.safe_load(path.read_text()))
+
+
+def test_two_grid_files_merge_and_the_default_is_not_read(tmp_path):
+    """Several --configfile files merge in order (a variant file over a grid); the default grid
+    still stays out."""
+    variant = tmp_path / "variant.yaml"
+    variant.write_text(yaml.safe_dump({"seeds": [3]}))
+    as_from_the_repository(tmp_path)
+    result = dry_run(tmp_path, SMOKE_CONFIG, "--configfile", str(SMOKE_CONFIG), str(variant))
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    config = yaml.safe_load(SMOKE_CONFIG.read_text())
+    config["seeds"] = [3]
+    assert_lists_exactly_its_runs(output, config)
+
+
+@pytest.mark.parametrize("key", ["rollout", "generator", "methods"])
+def test_a_grid_file_without_a_required_key_names_it(tmp_path, key):
+    config = yaml.safe_load(SMOKE_CONFIG.read_text())
+    del config[key]
+    path = tmp_path / "partial-grid.yaml"
+    path.write_text(yaml.safe_dump(config))
+    result = dry_run(tmp_path, path)
+    output = result.stdout + result.stderr
+    assert result.returncode != 0, output
+    assert f"'{key}' is a required property" in output, output[-3000:]
+    assert not (tmp_path / "results").exists()
 
 
 def test_dry_run_of_the_smoke_grid_runs_every_stage(tmp_path):
