@@ -73,7 +73,7 @@ class SquashedGaussianActor(nn.Module):
         mean, log_std = self._mean_log_std(x)
         std = log_std.exp()
         u = mean if deterministic else mean + std * torch.randn_like(mean)
-        log_prob = torch.distributions.Normal(mean, std).log_prob(u).sum(-1)
+        log_prob = torch.distributions.Normal(mean, std, validate_args=False).log_prob(u).sum(-1)
         # Change of variables for tanh, in the numerically stable form used by SAC codebases:
         # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)).
         log_prob = log_prob - (2 * (math.log(2.0) - u - nn.functional.softplus(-2 * u))).sum(-1)
@@ -85,7 +85,8 @@ class SquashedGaussianActor(nn.Module):
         mean, log_std = self._mean_log_std(x)
         action = action.clamp(-1.0 + eps, 1.0 - eps)
         u = torch.atanh(action)
-        log_prob = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1)
+        log_prob = torch.distributions.Normal(mean, log_std.exp(),
+                                              validate_args=False).log_prob(u).sum(-1)
         return log_prob - torch.log1p(-action.pow(2)).sum(-1)
 
 
@@ -367,11 +368,15 @@ class LogScalar(nn.Module):
         return self.log_value.exp()
 
 
-def dual_step(log_value: torch.Tensor, violation: float, lr: float,
+def dual_step(log_value: torch.Tensor, violation: torch.Tensor | float, lr: float,
               bounds: tuple[float, float]) -> None:
     """OSRL's dual ascent on a log-parametrised weight w, in place: log w += lr w violation,
-    then clamped to ``bounds`` (the gradient of w * violation with respect to log w)."""
+    then clamped to ``bounds`` (the gradient of w * violation with respect to log w).
+    ``violation`` may stay a tensor on the device (no wait for it); it is rounded to the
+    weight's dtype first, as a Python float would be."""
     with torch.no_grad():
+        if isinstance(violation, torch.Tensor):
+            violation = violation.to(log_value.dtype)
         log_value += lr * log_value.exp() * violation
         log_value.clamp_(*bounds)
 

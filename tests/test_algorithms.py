@@ -106,6 +106,102 @@ def test_algorithm_trains_saves_loads_and_rolls_out(name, tmp_path, data_file):
     assert np.isfinite(actions).all() and np.abs(actions).max() <= 1.0
 
 
+# Conversions an update may make without waiting for a device: torch's optimisers read their
+# step counters, CPU tensors even in a GPU run; VOCE solves its E-step's dual with SciPy on the
+# host, as its authors do (its docstring says so).
+HOST_SIDE_READS = {("torch/optim/optimizer.py", "_get_value"), ("ccac/algos/voce.py", "update")}
+READ_BACKS = ("__float__", "__int__", "__bool__", "__index__", "item", "tolist", "numpy")
+
+
+def record_read_backs(monkeypatch) -> list[tuple[str, str, str]]:
+    """Patch every way a tensor's value reaches Python; return the list each call is noted in,
+    as (method, caller's file, caller's function)."""
+    import traceback
+
+    calls = []
+    for method in READ_BACKS:
+        original = getattr(torch.Tensor, method)
+
+        def noted(self, *args, __original=original, __method=method, **kwargs):
+            caller = traceback.extract_stack(limit=2)[0]
+            where = caller.filename.replace("\\", "/")
+            where = where[where.rfind("ccac/"):] if "/ccac/" in where else where
+            where = where[where.rfind("torch/"):] if "site-packages/torch/" in where else where
+            calls.append((__method, where, caller.name))
+            return __original(self, *args, **kwargs)
+
+        monkeypatch.setattr(torch.Tensor, method, noted)
+    return calls
+
+
+def trained_agent(name, data_file, steps=2):
+    from ccac.config import apply_overrides
+    from ccac.data import dataset
+
+    cls = get_algorithm(name)
+    config = apply_overrides(cls.Config(), ["batch_size=16", *TINY[name]])
+    torch.manual_seed(0)
+    agent = cls(config, OBS_DIM, ACT_DIM, 5.0, torch.device("cpu"))
+    sampler = agent.make_sampler(agent.prepare_data(dataset.load(data_file)),
+                                 torch.device("cpu"), 0)
+    for _ in range(steps):
+        agent.update(sampler.sample(16))
+    return agent, sampler
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_an_update_returns_tensors_and_reads_nothing_back(name, data_file, monkeypatch):
+    """No host synchronisation per update on a GPU: the metrics stay tensors (the loop converts
+    them at its log steps only), and nothing in the step reads a tensor's value into Python.
+    On this CPU a read-back costs nothing, so it is caught by patching every way one happens."""
+    agent, sampler = trained_agent(name, data_file)
+    batch = sampler.sample(16)
+    calls = record_read_backs(monkeypatch)
+    metrics = agent.update(batch)
+    monkeypatch.undo()
+    assert metrics
+    for key, value in metrics.items():
+        assert isinstance(value, torch.Tensor) and value.numel() == 1, (key, value)
+        assert not value.requires_grad, key
+    assert [call for call in calls if call[1:] not in HOST_SIDE_READS] == []
+
+
+def test_the_training_loop_reads_metrics_back_only_at_its_log_steps(data_file, tmp_path,
+                                                                    monkeypatch):
+    calls = record_read_backs(monkeypatch)
+    train("bcq_lag", data_file, tmp_path / "run", steps=12, seed=0,
+          overrides=["batch_size=16", *TINY["bcq_lag"]], device="cpu", progress=False,
+          log_every=6)
+    monkeypatch.undo()
+    rows = pd.read_csv(tmp_path / "run" / "train_log.csv")
+    metrics = [column for column in rows.columns if column not in ("step", "time_s")]
+    in_loop = [call for call in calls if call[1] == "ccac/train.py"]
+    # One conversion per metric and log row (2 rows of 6 steps), not one per step.
+    assert len(rows) == 2 and len(in_loop) == 2 * len(metrics), in_loop
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("name", sorted(set(ALGORITHMS) - {"voce"}))
+def test_a_cuda_update_never_synchronises(name, data_file):
+    """Where a GPU exists: torch's own sync check, set to fail on any synchronising call."""
+    from ccac.config import apply_overrides
+    from ccac.data import dataset
+
+    cls = get_algorithm(name)
+    config = apply_overrides(cls.Config(), ["batch_size=16", *TINY[name]])
+    device = torch.device("cuda")
+    agent = cls(config, OBS_DIM, ACT_DIM, 5.0, device)
+    sampler = agent.make_sampler(agent.prepare_data(dataset.load(data_file)), device, 0)
+    agent.update(sampler.sample(16))  # the first step may set up lazily
+    batch = sampler.sample(16)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        agent.update(batch)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+
+
 # ---------------------------------------------------------------------------------------------
 # shared pieces of the Lagrangian baselines
 

@@ -80,10 +80,10 @@ class Algorithm(ABC):
         return TransitionSampler(data, device, seed)
 
     @abstractmethod
-    def update(self, batch: Batch) -> dict[str, float | torch.Tensor]:
-        """One gradient step. Metric values may be floats or detached 0-d tensors: the training
-        loop averages them and converts only at log time, so a GPU run does not synchronise
-        on every step."""
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One gradient step. Metric values are detached 0-d tensors, never Python floats: the
+        training loop sums them on the device and converts only at its log steps, so a GPU run
+        does not wait for the device on every update (tests/test_algorithms.py checks both)."""
 
     @abstractmethod
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:

@@ -111,7 +111,7 @@ class BCQLag(FixedThresholdAlgorithm):
             proposal = self.vae.decode(batch.obs)
         sa_pi = torch.cat([batch.obs, self.actor(batch.obs, proposal)], dim=1)
         q_r_pi, q_c_pi = actor_values(self.reward_critic, self.cost_critic, sa_pi, c)
-        multiplier = self.pid.update(float(q_c_pi.detach().mean()) - self.cost_threshold)
+        multiplier = self.pid.update(q_c_pi.detach().mean().double() - self.cost_threshold)
         loss_actor = (-q_r_pi + multiplier * q_c_pi).mean()
         self.step("actor", loss_actor)
 

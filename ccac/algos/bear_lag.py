@@ -127,7 +127,7 @@ class BEARLag(FixedThresholdAlgorithm):
         # OSRL's actor reads the critics at the first of the MMD's samples of each state.
         sa_pi = torch.cat([batch.obs, torch.tanh(u_pi[:, 0])], dim=1)
         q_r_pi, q_c_pi = actor_values(self.reward_critic, self.cost_critic, sa_pi, c)
-        multiplier = self.pid.update(float(q_c_pi.detach().mean()) - self.cost_threshold)
+        multiplier = self.pid.update(q_c_pi.detach().mean().double() - self.cost_threshold)
         if c.mmd_weight_update == "adam":
             with torch.no_grad():
                 self.mmd_weight.log_value.clamp_(*LOG_MMD_WEIGHT_RANGE["adam"])
@@ -140,7 +140,7 @@ class BEARLag(FixedThresholdAlgorithm):
             self.step(("actor", "mmd_weight"), loss_actor + loss_mmd_weight)
         else:
             self.step(("actor",), loss_actor)
-            dual_step(self.mmd_weight.log_value, float(mmd.detach().mean()) - c.mmd_threshold,
+            dual_step(self.mmd_weight.log_value, mmd.detach().mean().double() - c.mmd_threshold,
                       c.mmd_weight_lr, LOG_MMD_WEIGHT_RANGE["step"])
 
         polyak_update(self._targets, c.tau)

@@ -252,7 +252,9 @@ class CDTModel(nn.Module):
         # Causal: a token sees itself and earlier ones only. Windows are padded at the end, so
         # no real token ever attends to padding.
         causal = torch.triu(torch.ones(4 * k, 4 * k, dtype=torch.bool, device=obs.device), 1)
-        h = self.transformer(tokens, mask=causal).reshape(b, k, 4, -1)
+        # is_causal=True says what torch would otherwise find out by comparing the mask with
+        # its own, a host synchronisation on every forward pass on a GPU.
+        h = self.transformer(tokens, mask=causal, is_causal=True).reshape(b, k, 4, -1)
         state_tokens = h[:, :, 2]
         cost_logits = self.cost_head(h[:, :, 3]).squeeze(-1)
         if not self.gaussian:
@@ -260,7 +262,7 @@ class CDTModel(nn.Module):
         return self.action_head(state_tokens), self.log_std_head(state_tokens), cost_logits
 
 
-def gaussian_action_loss(mean, log_std, act, mask, temperature: float):
+def gaussian_action_loss(mean, log_std, act, mask, temperature: float | torch.Tensor):
     """OSRL's stochastic CDT loss: -(mean log N(a; mu, sigma) + temperature * mean entropy),
     both means over the valid steps' action dimensions. Returns (loss, entropy)."""
     valid = mask.sum().clamp(min=1) * act.shape[-1]
@@ -372,7 +374,7 @@ class CDT(Algorithm):
         if self.model.gaussian:
             temperature = self.temperature().detach()
             action_loss, entropy = gaussian_action_loss(mean, log_std, batch.act, batch.mask,
-                                                        float(temperature))
+                                                        temperature)
             cost_loss = cost_prediction_loss(cost_logits, batch)
             loss = action_loss + c.cost_loss_weight * cost_loss
             metrics = {"entropy": entropy.detach(), "temperature": temperature}
@@ -384,7 +386,7 @@ class CDT(Algorithm):
         self.optimizer.step()
         if self.model.gaussian:
             # The bonus's weight falls while the entropy is above its target (OSRL's rule).
-            loss_temperature = self.temperature() * float(entropy.detach() - self.target_entropy)
+            loss_temperature = self.temperature() * (entropy.detach() - self.target_entropy)
             self.step(("temperature",), loss_temperature)
         self.scheduler.step()
         return {"loss": loss.detach(), "action_loss": action_loss.detach(),

@@ -152,7 +152,7 @@ class CPQ(FixedThresholdAlgorithm):
                         - ood_weight * (ood_q - ood_threshold))
         self.step(("critics",), loss_critics)
         # OSRL's dual step: w grows while the OOD actions' Q_c is below 1.5 x the threshold.
-        dual_step(self.ood_weight.log_value, ood_threshold - float(ood_q.detach()), c.alpha_lr,
+        dual_step(self.ood_weight.log_value, ood_threshold - ood_q.detach().double(), c.alpha_lr,
                   LOG_OOD_WEIGHT_RANGE)
 
         a_pi, log_prob = self.actor(batch.obs)

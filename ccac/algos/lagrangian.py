@@ -45,41 +45,42 @@ def q_threshold(budget: float, gamma: float, horizon: int) -> float:
     return float(budget) * (1.0 - gamma**horizon) / ((1.0 - gamma) * horizon)
 
 
-@dataclass
 class PIDLagrangian:
     """lambda = max(0, KP max(0, e) + KI I + KD max(0, e - e_prev)) with e the mean violation
     Q_c - threshold of a batch and I = max(0, I + e) its running sum (OSRL's form).
     ``rectified_p=False`` gives Stooke et al.'s proportional term KP e, which can cancel the
     integral while the constraint holds.
 
-    Plain floats: one call per update, on values the caller has detached. The state is saved
-    with a checkpoint through ``state()`` / ``load()``."""
+    The state is 0-d float64 tensors on the violation's device, so an update step never waits
+    for the device (the arithmetic is a Python float's, so a CPU run matches one in floats bit
+    for bit). The state is saved with a checkpoint through ``state()`` / ``load()``."""
 
-    kp: float = 0.1
-    ki: float = 0.003
-    kd: float = 0.001
-    rectified_p: bool = True
-    integral: float = 0.0
-    previous: float = 0.0
-    value: float = 0.0
+    def __init__(self, kp: float = 0.1, ki: float = 0.003, kd: float = 0.001,
+                 rectified_p: bool = True):
+        self.kp, self.ki, self.kd, self.rectified_p = kp, ki, kd, rectified_p
+        zero = torch.zeros((), dtype=torch.float64)
+        self.integral, self.previous, self.value = zero, zero, zero
 
-    def update(self, violation: float) -> float:
-        """Feed one batch's mean Q_c - threshold; returns the new multiplier."""
-        violation = float(violation)
-        self.integral = max(0.0, self.integral + violation)
-        derivative = max(0.0, violation - self.previous)
+    def update(self, violation: torch.Tensor | float) -> torch.Tensor:
+        """Feed one batch's mean Q_c - threshold; returns the new multiplier (0-d float64)."""
+        violation = torch.as_tensor(violation, dtype=torch.float64,
+                                    device=getattr(violation, "device", self.integral.device))
+        self.integral = (self.integral.to(violation.device) + violation).clamp_min(0.0)
+        derivative = (violation - self.previous.to(violation.device)).clamp_min(0.0)
         self.previous = violation
-        proportional = max(0.0, violation) if self.rectified_p else violation
-        self.value = max(0.0, self.kp * proportional + self.ki * self.integral
-                         + self.kd * derivative)
+        proportional = violation.clamp_min(0.0) if self.rectified_p else violation
+        self.value = (self.kp * proportional + self.ki * self.integral
+                      + self.kd * derivative).clamp_min(0.0)
         return self.value
 
     def state(self) -> dict:
         return {"integral": self.integral, "previous": self.previous, "value": self.value}
 
     def load(self, state: dict) -> None:
-        self.integral, self.previous = state["integral"], state["previous"]
-        self.value = state["value"]
+        """Restore ``state()`` (tensors, or the floats of older checkpoints)."""
+        self.integral, self.previous, self.value = (
+            torch.as_tensor(state[key], dtype=torch.float64)
+            for key in ("integral", "previous", "value"))
 
 
 class FixedThresholdAlgorithm(Algorithm):

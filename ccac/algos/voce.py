@@ -128,7 +128,7 @@ class CholeskyGaussianActor(nn.Module):
         """``samples`` actions per state, state-major ``(B * samples, act_dim)`` (row
         i * samples + j is state i), and their log-densities ``(B, samples)``."""
         mean, factor = self(obs.repeat_interleave(samples, 0))
-        dist = MultivariateNormal(mean, scale_tril=factor)
+        dist = MultivariateNormal(mean, scale_tril=factor, validate_args=False)
         actions = dist.sample()
         return actions, dist.log_prob(actions).view(len(obs), samples)
 
@@ -205,8 +205,8 @@ def decoupled_likelihood(actions: torch.Tensor, weights: torch.Tensor, mean: tor
     """MPO's decoupled weighted log-likelihood, mean over ``(N, K)``: the new mean with the
     target covariance plus the target mean with the new covariance, at the E-step's actions
     ``(N, K, act_dim)``."""
-    with_new_mean = MultivariateNormal(mean, scale_tril=target_factor).log_prob(actions)
-    with_new_cov = MultivariateNormal(target_mean, scale_tril=factor).log_prob(actions)
+    with_new_mean = MultivariateNormal(mean, scale_tril=target_factor, validate_args=False).log_prob(actions)
+    with_new_cov = MultivariateNormal(target_mean, scale_tril=factor, validate_args=False).log_prob(actions)
     return (weights * (with_new_mean + with_new_cov)).mean()
 
 
@@ -293,7 +293,9 @@ class VOCE(FixedThresholdAlgorithm):
         return loss, loss_weight, gaps.detach().mean()
 
     # -- the update --------------------------------------------------------------------------------
-    def update(self, batch: Batch) -> dict[str, torch.Tensor | float]:
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One step. The E-step's dual is solved by SciPy's SLSQP on the host, as the authors
+        do, so unlike the other algorithms VOCE waits for the device once per update."""
         c = self.config
         threshold = self.cost_threshold
         not_done = 1.0 - batch.done
@@ -310,7 +312,8 @@ class VOCE(FixedThresholdAlgorithm):
         n, k = c.action_samples, len(batch)
         with torch.no_grad():
             target_mean, target_factor = self.actor_target(batch.obs)
-            actions = MultivariateNormal(target_mean, scale_tril=target_factor).sample((n,))
+            actions = MultivariateNormal(target_mean, scale_tril=target_factor,
+                                         validate_args=False).sample((n,))
             sa = torch.cat([batch.obs.expand(n, -1, -1), actions], 2).reshape(n * k, -1)
             q_r = self.reward_critic_target(sa).min(0).values.view(n, k)
             q_c = self.cost_critic_target(sa).min(0).values.view(n, k)
@@ -337,8 +340,11 @@ class VOCE(FixedThresholdAlgorithm):
         return {"loss_reward_critic": loss_reward.detach(), "loss_cost_critic": loss_cost.detach(),
                 "loss_actor": loss_actor.detach(), "cql_gap_reward": gap_reward,
                 "cql_gap_cost": gap_cost, "cql_weight_reward": self.reward_cql_weight().detach(),
-                "cql_weight_cost": self.cost_cql_weight().detach(), "eta": self.eta,
-                "lambda": self.lam, "q_cost_e_step": q_c_weighted, "q_threshold": threshold}
+                "cql_weight_cost": self.cost_cql_weight().detach(),
+                "eta": torch.tensor(self.eta, dtype=torch.float64),
+                "lambda": torch.tensor(self.lam, dtype=torch.float64),
+                "q_cost_e_step": q_c_weighted,
+                "q_threshold": torch.tensor(threshold, dtype=torch.float64)}
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
