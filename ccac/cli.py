@@ -19,6 +19,11 @@ class CLIError(ValueError):
     """A bad command-line value; reported as ``error: ...`` with exit status 2."""
 
 
+DEVICE_HELP = ("torch device: auto (the first CUDA device if torch can use one, else the CPU; "
+               "the log says which and why, and warns of a GPU torch cannot use), cpu, cuda "
+               "or cuda:N")
+
+
 def _budgets(text: str) -> list[float]:
     parts = text.split(",")
     if any(not part.strip() for part in parts):
@@ -209,7 +214,11 @@ def cmd_diagnose(args) -> None:
                                   cost_excess_by_kappa, critic_report, multiplier_gradients,
                                   run_generator, start_state_cost_values)
 
-    algo, data = load_policy(args.policy), dataset.load(args.data)
+    from ccac.device import resolve_device
+
+    device, device_line = resolve_device(args.device)
+    print(device_line, file=sys.stderr)
+    algo, data = load_policy(args.policy, device), dataset.load(args.data)
     report = critic_report(algo, data, rows=args.rows)
     report.update(cost_excess_by_kappa(algo, data, rows=args.rows))
     report.update(start_state_cost_values(algo, data, args.budgets))
@@ -255,7 +264,7 @@ def cmd_rollout(args) -> None:
     rollout_to_file(policy_dir=args.policy, task_name=args.task, budgets=args.budgets,
                     episodes=args.episodes, seed=args.seed, out=args.out,
                     reference_data=args.reference_data, switch=args.switch,
-                    progress=not args.quiet, trace_out=args.trace_out)
+                    progress=not args.quiet, trace_out=args.trace_out, device=args.device)
 
 
 def cmd_report_table1(args) -> None:
@@ -390,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--generator", default=None, metavar="G.pt",
                    help="generator file from `ccac train-generator` (CCAC's OOD pairs; needed "
                    "unless --set ood_source=offline or none)")
-    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override an algorithm setting (`ccac settings ALGO` lists them)")
     p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
@@ -415,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
     p.add_argument("--data", required=True, help="its training dataset (.parquet)")
     p.add_argument("--rows", type=_positive_int, default=4096, help="transitions to sample")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--budgets", type=_budgets, default=[3.0, 5.0, 7.0, 9.0],
                    help="budgets of the start-state Q_c and classifier reports "
                    "(comma-separated)")
@@ -434,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="gradient steps (default: 200000, the reference M)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a generator setting (see ccac.generator.GeneratorConfig)")
     p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
@@ -455,6 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-data", default=None,
                    help="dataset for the paper's normalisation (default: the policy's training "
                    "data); give the unfiltered dataset under the partial-data filter")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--switch", type=_switch, default=None, metavar="STEP:BUDGET",
                    help="change the remaining budget's target at a time step (Fig. 4)")
     p.add_argument("--trace-out", default=None, metavar="PATH",

@@ -37,6 +37,7 @@ from ccac.config import apply_overrides
 from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
+from ccac.device import resolve_device
 from ccac.io import load_checkpoint, load_weights, save_torch, write_csv, write_text
 from ccac.nets import clamp_straight_through, fused_adam, mlp
 
@@ -415,14 +416,13 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     trained generator (still trainable, on the training device).
     """
     # Imported here: the training loop may come to import this module (the fine-tune option).
-    from ccac.train import (check_resumable, flush_denormals, line_logger, resolve_device,
-                            seed_everything)
+    from ccac.train import check_resumable, flush_denormals, line_logger, seed_everything
 
     config = apply_overrides(GeneratorConfig(), list(overrides))
     if steps <= 0 or log_every <= 0 or (checkpoint_every is not None and checkpoint_every <= 0):
         raise ValueError("steps, log_every and checkpoint_every must be positive")
     data = dataset_io.load(data_path)
-    torch_device = resolve_device(device)
+    torch_device, device_line = resolve_device(device)
     out = Path(out)
     csv_path, text_path = log_paths(out)
 
@@ -466,6 +466,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
             + f"; config {json.dumps(asdict(config))}")
     else:
         log(f"resumed from {resume_from} at step {start_step}")
+    log(device_line)
     write_text(text_path, "\n".join(lines) + "\n")
 
     def save_checkpoint(step: int, elapsed: float) -> None:

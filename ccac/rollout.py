@@ -13,6 +13,7 @@ evaluated with the same seed gets the same start states too.
 from __future__ import annotations
 
 import json
+import sys
 from contextlib import contextmanager
 
 import numpy as np
@@ -25,6 +26,7 @@ from tqdm import tqdm
 from ccac import metrics
 from ccac.algos.base import load_policy, read_run_config, run_file
 from ccac.data import dataset
+from ccac.device import resolve_device
 from ccac.envs import EnvPool
 from ccac.io import atomic_path
 from ccac.tasks import Task, get_task
@@ -198,7 +200,9 @@ def _write_parquet(table: pd.DataFrame, path, metadata: dict) -> None:
 def rollout_to_file(policy_dir, task_name: str, budgets, episodes: int, seed: int, out,
                     reference_data=None, switch=None, progress: bool = True, trace_out=None,
                     device: str = "cpu") -> pd.DataFrame:
-    """Evaluate the policy of a run directory and write one row per episode to ``out``.
+    """Evaluate the policy of a run directory and write one row per episode to ``out``, its
+    networks on ``device`` (``auto`` as ``ccac.device.resolve_device``; a diffusion planner's
+    sampling is most of a rollout's time).
 
     ``reference_data`` is the dataset for the paper's reward range (default: the policy's
     training data; under the partial-data filter give the task's unfiltered dataset).
@@ -216,7 +220,9 @@ def rollout_to_file(policy_dir, task_name: str, budgets, episodes: int, seed: in
     ref_rewards, ref_costs = reference.episode_returns()
     for budget in [*budgets, *([switch[1]] if switch is not None else [])]:
         metrics.paper_reference(ref_rewards, ref_costs, budget)
-    policy = load_policy(policy_dir, device)
+    torch_device, device_line = resolve_device(device)
+    print(device_line, file=sys.stderr, flush=True)
+    policy = load_policy(policy_dir, torch_device)
     result = run_episodes(policy, task, budgets, episodes, seed, switch=switch,
                           trace=trace_out is not None, progress=progress)
     table, steps = result if trace_out is not None else (result, None)

@@ -32,21 +32,13 @@ from tqdm import tqdm
 from ccac.algos.base import Algorithm, get_algorithm
 from ccac.config import apply_overrides
 from ccac.data import dataset
+from ccac.device import resolve_device
 from ccac.io import load_checkpoint, save_torch, write_csv, write_text
 from ccac.tasks import get_task
 
 
 class ResumeError(ValueError):
     pass
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    resolved = torch.device(device)
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} requested but CUDA is not available")
-    return resolved
 
 
 def line_logger(lines: list[str], progress: bool):
@@ -253,7 +245,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
                         ("eval_episodes", eval_episodes)):
         if value is not None and value <= 0:
             raise ValueError(f"{name} must be positive, got {value}")
-    torch_device = resolve_device(device)
+    torch_device, device_line = resolve_device(device)
     out = Path(out_dir)
     with unfinished_run_removed_on_failure(out):
 
@@ -306,6 +298,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
                 f"{len(train_data)} transitions; config {json.dumps(asdict(config))}")
         else:
             log(f"resumed from {checkpoint_path} at step {start_step}")
+        log(device_line)
         (out / "policy.pt").unlink(missing_ok=True)  # an earlier run's; config.json is this one's
         write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
         write_text(out / "train.log", "\n".join(lines) + "\n")

@@ -185,6 +185,17 @@ def test_dry_run_of_the_default_grid(tmp_path):
     assert f"--checkpoint-every {config['train']['checkpoint_every']}" in output
     # The paper's normalisation always takes its reward range from the unfiltered data.
     assert output.count("--reference-data results/data/") == n_runs + n_switch
+    # Every torch stage takes train.device, and holds one `gpu` (--resources gpu=N bounds them).
+    torch_jobs = n_runs + n_generators + n_runs + n_switch
+    assert output.count(f"--device {config['train']['device']} ") == torch_jobs
+    assert output.count("resources: tmpdir=/tmp, gpu=1") == torch_jobs
+
+
+def test_a_cpu_grid_holds_no_gpu(tmp_path):
+    result = dry_run(tmp_path, write_config(tmp_path / "cpu.yaml", **{"train.device": "cpu"}))
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    assert "gpu=1" not in output and "--device cpu " in output
 
 
 def test_dry_run_lists_the_papers_full_grid(tmp_path):

@@ -239,10 +239,21 @@ def set_options(overrides):
     return " ".join(f"--set {shlex.quote(f'{key}={value}')}" for key, value in (overrides or {}).items())
 
 
+def torch_device():
+    """`train.device`, which every torch stage takes (train, train-generator, rollout)."""
+    return config.get("train", {}).get("device", "auto")
+
+
+def gpu_count(wildcards=None):
+    """The `gpu` resource of a torch job: 1 unless the grid runs on the CPU, so
+    `--resources gpu=N` bounds the jobs on N GPUs at once, and Slurm asks for one per job."""
+    return 0 if torch_device() == "cpu" else 1
+
+
 def train_options():
     """Optional `ccac train` flags from the config's train section (omitted when unset)."""
     train = config.get("train", {})
-    options = [f"--device {train.get('device', 'auto')}"]
+    options = [f"--device {torch_device()}"]
     for key, flag in (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every"),
                       ("eval_every", "--eval-every"), ("eval_episodes", "--eval-episodes")):
         if train.get(key) is not None:

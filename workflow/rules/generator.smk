@@ -14,9 +14,11 @@ rule train_generator:
     params:
         steps=config["generator"]["steps"],
         overrides=set_options(config["generator"].get("overrides")),
-        device=config["train"].get("device", "auto"),
+        device=torch_device(),
         checkpoint=generator_checkpoint_option(),
     threads: 1
+    resources:
+        gpu=gpu_count,
     conda:
         "../envs/ccac.yaml"
     shell:

@@ -17,14 +17,17 @@ rule rollout:
         episodes=config["rollout"]["episodes"],
         seed=lambda wildcards: config["rollout"]["seed_offset"] + int(wildcards.seed),
         reference=reference_option,
+        device=torch_device(),
     threads: 1
+    resources:
+        gpu=gpu_count,
     conda:
         "../envs/ccac.yaml"
     shell:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac rollout --policy {params.run_dir:q} --task {wildcards.task} "
         "--budgets {params.budgets} --episodes {params.episodes} --seed {params.seed} "
-        "--out {output:q} {params.reference} --quiet > {log:q} 2>&1"
+        "--out {output:q} {params.reference} --device {params.device} --quiet > {log:q} 2>&1"
 
 
 rule rollout_switch:
@@ -45,11 +48,15 @@ rule rollout_switch:
         episodes=config["rollout"]["episodes"],
         seed=lambda wildcards: config["rollout"]["seed_offset"] + int(wildcards.seed),
         reference=reference_option,
+        device=torch_device(),
     threads: 1
+    resources:
+        gpu=gpu_count,
     conda:
         "../envs/ccac.yaml"
     shell:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac rollout --policy {params.run_dir:q} --task {wildcards.task} {params.switch} "
         "--episodes {params.episodes} --seed {params.seed} --out {output.episodes:q} "
-        "--trace-out {output.trace:q} {params.reference} --quiet > {log:q} 2>&1"
+        "--trace-out {output.trace:q} {params.reference} --device {params.device} --quiet "
+        "> {log:q} 2>&1"

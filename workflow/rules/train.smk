@@ -21,6 +21,8 @@ rule train:
         options=train_options(),
         generator=generator_option,
     threads: 1
+    resources:
+        gpu=gpu_count,
     conda:
         "../envs/ccac.yaml"
     shell:
