@@ -8,7 +8,12 @@ with ``ood_source=offline`` here, so it needs no generator file; ``update_speed.
 with its generator and against naive variants.
 
 Usage: python benchmarks/algorithm_speed.py [--data results/data/BallRun/full.parquet]
-       [--algos bc_safe,cpq] [--steps 10] [--repeats 3] [--threads 1,2]
+       [--algos bc_safe,cpq] [--steps 10] [--repeats 3] [--threads 1,2] [--clock cpu]
+
+Each row also counts one update's operators that launch work and its matrix-product GFLOP:
+on a GPU an update of these small networks is bound by kernel launches, so the count (times
+~10 us a launch in eager PyTorch) estimates its GPU time where no GPU has been measured
+(workflow/costs.yaml, config/README.md).
 
 Everything but CDT and TREBI takes ~5 min on 2 cores. CDT at its reference batch of 2048
 windows takes ~13 s per update on this 2-core CPU (~300 GFLOP per update; 76 GFLOP at batch
@@ -38,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
 
 from ccac.algos.base import get_algorithm
 from ccac.algos.registry import ALGORITHMS
@@ -51,9 +58,39 @@ OVERRIDES = {"ccac": ["ood_source=offline"]}
 ACT_STATES = 10  # states per act call: one per env of a rollout of 10 episodes
 
 
-def time_updates(name: str, data, steps: int, repeats: int) -> tuple[float, float]:
-    """Median ms per update of ``name`` with its default config, and ms per ``act`` call on
-    ``ACT_STATES`` states (a diffusion policy's sampler dominates its rollout)."""
+# Operators that only relabel a tensor's memory (no kernel runs on a GPU).
+NO_KERNEL = {"view", "_unsafe_view", "t", "transpose", "expand", "slice", "select", "unsqueeze",
+             "squeeze", "permute", "detach", "alias", "as_strided", "reshape", "unbind",
+             "split", "split_with_sizes", "chunk", "lift_fresh", "_reshape_alias"}
+
+
+class OperatorCount(TorchDispatchMode):
+    """Counts the operators that launch work (one GPU kernel launch each, roughly)."""
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.overloadpacket.__name__ not in NO_KERNEL:
+            self.count += 1
+        return func(*args, **(kwargs or {}))
+
+
+def count_update(algo, batch) -> tuple[int, float]:
+    """(operators launching work, GFLOP of its matrix products) of one update on ``batch``."""
+    ops, flops = OperatorCount(), FlopCounterMode(display=False)
+    with flops, ops:
+        algo.update(batch)
+    return ops.count, flops.get_total_flops() / 1e9
+
+
+def time_updates(name: str, data, steps: int, repeats: int,
+                 clock=time.perf_counter) -> tuple[float, float, int, float]:
+    """Median ms per update of ``name`` with its default config, ms per ``act`` call on
+    ``ACT_STATES`` states (a diffusion policy's sampler dominates its rollout), and one update's
+    operator count and GFLOP. ``clock=time.process_time`` times CPU seconds, which a busy
+    machine's other processes do not inflate as they do wall time."""
     cls = get_algorithm(name)
     config = apply_overrides(cls.Config(), OVERRIDES.get(name, []))
     torch.manual_seed(0)
@@ -65,10 +102,10 @@ def time_updates(name: str, data, steps: int, repeats: int) -> tuple[float, floa
     blocks = []
     for _ in range(repeats):
         batches = [sampler.sample(config.batch_size) for _ in range(steps)]
-        start = time.perf_counter()
+        start = clock()
         for batch in batches:
             algo.update(batch)
-        blocks.append((time.perf_counter() - start) / steps * 1000)
+        blocks.append((clock() - start) / steps * 1000)
     obs = data.observations[:ACT_STATES]
     kappa = np.full(ACT_STATES, get_task(data.task).eval_budget, dtype=np.float32)
     extra = {}
@@ -77,10 +114,11 @@ def time_updates(name: str, data, steps: int, repeats: int) -> tuple[float, floa
         extra = {"env_ids": np.arange(ACT_STATES)}
     act_times = []
     for _ in range(repeats + 1):
-        start = time.perf_counter()
+        start = clock()
         algo.act(obs, kappa, **extra)
-        act_times.append((time.perf_counter() - start) * 1000)
-    return statistics.median(blocks), statistics.median(act_times[1:])
+        act_times.append((clock() - start) * 1000)
+    ops, gflop = count_update(algo, sampler.sample(config.batch_size))
+    return statistics.median(blocks), statistics.median(act_times[1:]), ops, gflop
 
 
 def main() -> int:
@@ -90,7 +128,11 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall: elapsed time (an idle machine); cpu: CPU seconds of this "
+                        "process, for a machine other jobs share (at one thread)")
     args = parser.parse_args()
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
     if not Path(args.data).is_file():
         print(f"error: {args.data}: no such dataset (run the workflow, or give --data)",
               file=sys.stderr)
@@ -98,21 +140,22 @@ def main() -> int:
     data = dataset.load(args.data)
     threads = [int(t) for t in args.threads.split(",")]
     print(f"{args.data}: {data.task}, {len(data)} transitions; median of {args.repeats} x "
-          f"{args.steps} updates, CPU")
+          f"{args.steps} updates, CPU, {args.clock} clock")
     print(f"{'algorithm':<11} {'batch':>5} " + " ".join(f"{f'{n} thr ms':>10}" for n in threads)
-          + f" {'default steps':>14} {'hours':>7} {'act ms':>7}")
+          + f" {'default steps':>14} {'hours':>7} {'act ms':>7} {'ops':>6} {'GFLOP':>7}")
     for name in args.algos.split(","):
         cls = get_algorithm(name)
         results, act_ms = [], []
         for n in threads:
             torch.set_num_threads(n)
-            update, act = time_updates(name, data, args.steps, args.repeats)
+            update, act, ops, gflop = time_updates(name, data, args.steps, args.repeats, clock)
             results.append(update)
             act_ms.append(act)
         hours = cls.default_steps * min(results) / 1000 / 3600
         print(f"{name:<11} {cls.Config().batch_size:>5} "
               + " ".join(f"{ms:>10.1f}" for ms in results)
-              + f" {cls.default_steps:>14,} {hours:>7.1f} {min(act_ms):>7.1f}", flush=True)
+              + f" {cls.default_steps:>14,} {hours:>7.1f} {min(act_ms):>7.1f} {ops:>6} "
+              f"{gflop:>7.2f}", flush=True)
     return 0
 
 

@@ -85,9 +85,13 @@ TINY = CollectConfig(n_envs=2, steps_per_epoch=400, minibatch_size=200, update_e
 
 
 @pytest.mark.slow
-def test_collect_writes_a_valid_reproducible_dataset(tmp_path):
+def test_collect_writes_a_valid_reproducible_dataset(tmp_path, capsys):
     task = get_task("BallRun")
     first = collect(task, steps=1200, seed=3, out=tmp_path / "a.parquet", config=TINY, progress=False)
+    # A quiet collection (the workflow's, into its log) still reports how far it has got.
+    progress = [line for line in capsys.readouterr().out.splitlines()
+                if line.startswith("collect BallRun: ")]
+    assert progress and progress[-1].startswith("collect BallRun: 1200/1200 steps (100%)")
     again = collect(task, steps=1200, seed=3, out=tmp_path / "b.parquet", config=TINY, progress=False)
     loaded = dataset.load(tmp_path / "a.parquet")
     assert loaded.n_episodes == 12  # 1200 steps of 100-step episodes, below 1.5 x capacity

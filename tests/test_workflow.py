@@ -191,6 +191,53 @@ def test_dry_run_of_the_default_grid(tmp_path):
     assert output.count("resources: tmpdir=/tmp, gpu=1") == torch_jobs
 
 
+def test_job_time_limits_follow_steps_and_measured_costs(tmp_path):
+    """Each training and generator job's `runtime` (Slurm's time limit, minutes) is its steps
+    times workflow/costs.yaml's measured ms per update, times the margin, plus start-up."""
+    import math
+
+    costs = yaml.safe_load((REPO / "workflow" / "costs.yaml").read_text())
+    config = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    result = dry_run(tmp_path, DEFAULT_CONFIG)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    limits = {}
+    for block in output.split("\n\n"):
+        rule = re.search(r"rule (\w+):", block)
+        runtime = re.search(r"resources: .*runtime=(\d+)", block)
+        method = re.search(r"method=(\w+)", block)
+        if rule and runtime:
+            limits.setdefault((rule.group(1), method.group(1) if method else None),
+                              set()).add(int(runtime.group(1)))
+
+    def expected(work_ms):
+        return math.ceil(costs["start_minutes"] + costs["margin"] * work_ms / 60000)
+
+    for name, entry in config["methods"].items():
+        work = entry["steps"] * costs["update_ms"][entry["algo"]]
+        assert limits[("train", name)] == {expected(work)}, name
+    work = config["generator"]["steps"] * costs["generator_update_ms"]
+    assert limits[("train_generator", None)] == {expected(work)}
+    work = config["data"]["collect"]["steps"]["BallRun"] * costs["collect_step_ms"]["BallRun"]
+    assert limits[("dataset_collect_run", None)] == {expected(work)}
+
+
+def test_periodic_evaluation_is_set_per_method(tmp_path):
+    """A method's own `eval_every` replaces train.eval_every for it alone; Fig. 9 then plots
+    the methods that have curves."""
+    config = write_config(tmp_path / "curves.yaml", **{"train.eval_every": None}, methods={
+        "bc_safe": {"algo": "bc_safe", "steps": 10, "overrides": {}},
+        "bc_safe_curve": {"algo": "bc_safe", "steps": 10, "eval_every": 5, "overrides": {}}})
+    result = dry_run(tmp_path, config)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    lines = [line for line in output.splitlines() if "ccac train --algo bc_safe " in line]
+    assert lines and all(("--eval-every 5" in line) == ("/bc_safe_curve/" in line)
+                         for line in lines)
+    fig9 = output[output.index("rule fig9_training_curves"):].split("\n\n")[0]
+    assert "bc_safe_curve" in fig9 and "/bc_safe/" not in fig9
+
+
 def test_a_cpu_grid_holds_no_gpu(tmp_path):
     result = dry_run(tmp_path, write_config(tmp_path / "cpu.yaml", **{"train.device": "cpu"}))
     output = result.stdout + result.stderr

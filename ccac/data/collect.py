@@ -234,7 +234,9 @@ def collect(task: Task, steps: int, seed: int, out: str | Path, config: CollectC
     shape = (horizon_steps, n_envs)
     log_rows = []
     started = time.time()
-    bar = _progress_bar(epochs * horizon_steps * n_envs, progress, task.name)
+    total_steps = epochs * horizon_steps * n_envs
+    report_every = max(1, epochs // 20)
+    bar = _progress_bar(total_steps, progress, task.name)
     try:
         for epoch in range(epochs):
             limit = cost_limit_at((epoch + 0.5) / epochs, limit_start, limit_end, config)
@@ -305,6 +307,13 @@ def collect(task: Task, steps: int, seed: int, out: str | Path, config: CollectC
                    "episode_cost": episode_cost, "episodes_seen": buffer.seen,
                    "buffer_size": len(buffer.episodes), "seconds": time.time() - started, **metrics}
             log_rows.append(row)
+            if not progress and ((epoch + 1) % report_every == 0 or epoch + 1 == epochs):
+                # A quiet run (the workflow's, into a log file) says how far it is, ~20 times.
+                print(f"collect {task.name}: {row['env_steps']}/{total_steps} steps "
+                      f"({100 * (epoch + 1) / epochs:.0f}%), {row['seconds'] / 60:.1f} min; "
+                      f"cost limit {limit:.0f}, lambda {multiplier:.2f}, episode reward "
+                      f"{episode_reward:.0f}, cost {episode_cost:.1f}; "
+                      f"{len(buffer.episodes)} episodes kept", flush=True)
             bar.set_postfix(limit=f"{limit:.0f}", lam=f"{multiplier:.2f}", R=f"{episode_reward:.0f}",
                             C=f"{episode_cost:.1f}", kept=len(buffer.episodes))
     finally:

@@ -12,38 +12,36 @@ keep-going: true            # a failed job leaves no output; the rest of the gri
 latency-wait: 60            # seconds to wait for a job's outputs on a shared file system
 rerun-incomplete: true
 printshellcmds: true
+# A job killed at its time limit (or preempted) is submitted again, up to twice. Training and
+# generator jobs resume from their checkpoint (train.checkpoint_every), and each attempt's
+# time limit is the estimate times the attempt's number (workflow/rules/common.smk).
+retries: 2
 
-# Per job unless a rule is named below: mem_mb in MiB, runtime in minutes.
+# Per job unless the rule sizes it: mem_mb in MiB, runtime in minutes. The torch rules
+# (train, train_generator, rollout, rollout_switch) and the collection size their runtime from
+# their steps and the measured costs in workflow/costs.yaml; they hold one GPU unless
+# `train.device` is cpu. --cpus-per-task is each job's threads (set-threads below).
 default-resources:
   mem_mb: 2000
   runtime: 30
-  cpus_per_task: 1
 
-# Threads are what a job's torch uses (OMP_NUM_THREADS); on Slurm they become --cpus-per-task.
+# Threads of a job: OMP_NUM_THREADS of its torch, and its --cpus-per-task on Slurm.
 set-threads:
   train: 4
   train_generator: 4
 
-# The training rules ask for one GPU each (`ccac train --device auto` takes CUDA when the job
-# has one). The paper's schedules (200k steps) take about 3.5 h per CCAC run on a CPU.
 set-resources:
   dataset_collect_run:
     mem_mb: 4000
-    runtime: 240
   dataset_raw:
     mem_mb: 8000
-    runtime: 30
   dataset_filter:
     mem_mb: 4000
-    runtime: 30
   train_generator:
     mem_mb: 8000
-    runtime: 240
-    gpu: 1
   train:
     mem_mb: 16000
-    runtime: 720
-    gpu: 1
   rollout:
     mem_mb: 4000
-    runtime: 60
+  rollout_switch:
+    mem_mb: 4000

@@ -4,10 +4,12 @@
 #
 #   bash tests/slurm/smoke-grid.sh [WORKDIR]      # outputs under WORKDIR/results/
 #
-# Not part of .ci/run: it needs root, and installing Slurm plus the grid's 60 jobs (43 of them
-# Slurm jobs, each waiting for the executor's status checks) take about 8 minutes. The
-# profile is used from a copy scaled to this machine (one thread per job, no GPU); the rest
-# of it (keep-going, memory and runtime per rule) is as written.
+# Not part of .ci/run: it needs root, and installing Slurm plus the grid's jobs (each waiting
+# for the executor's status checks) take about 10 minutes. The profile is used from a copy
+# scaled to this machine (the training rules at 2 threads); the rest of it (retries,
+# keep-going, memory per rule, the rules' own runtimes) is as written. It checks that each
+# train job was submitted with its threads as --cpus-per-task, and that a job killed at its
+# time limit is retried and resumes from its checkpoint.
 set -euo pipefail
 
 repo=$(cd "$(dirname "$0")/../.." && pwd)
@@ -65,26 +67,29 @@ sinfo
 
 # --- the smoke grid through Slurm ----------------------------------------------------------------
 # The cluster profile as written, scaled to this machine: no GPU (Slurm here has none to give),
-# one thread per job, job states from squeue (no accounting database), no account.
+# the training rules at 2 threads (this node's cores), job states from squeue (no accounting
+# database), no account.
 profile="$work/profile"
 mkdir -p "$profile"
-python - "$repo/profiles/slurm/config.yaml" "$profile/config.yaml" <<'PY'
+python - "$repo/profiles/slurm/config.yaml" "$profile/config.yaml" "$cpus" <<'PY'
 import sys
 
 import yaml
 
 profile = yaml.safe_load(open(sys.argv[1]))
-for resources in profile["set-resources"].values():
-    resources.pop("gpu", None)
-profile["set-threads"] = {rule: 1 for rule in profile["set-threads"]}
+threads = min(2, int(sys.argv[3]))
+profile["set-threads"] = {rule: threads for rule in profile["set-threads"]}
 profile.update({"slurm-status-command": "squeue", "slurm-no-account": True,
                 "slurm-keep-successful-logs": True,
                 "slurm-init-seconds-before-status-checks": 5})
 yaml.safe_dump(profile, open(sys.argv[2], "w"))
 PY
+threads=$(python -c "import yaml; print(yaml.safe_load(open('$profile/config.yaml'))['set-threads']['train'])")
 start=$(date +%s)
+# --verbose: the executor logs each sbatch call, which the checks below read.
 snakemake --snakefile "$repo/Snakefile" --directory "$work" all \
-    --configfile "$repo/config/smoke.yaml" --profile "$profile" --jobs "$cpus"
+    --configfile "$repo/config/smoke.yaml" --profile "$profile" --jobs "$cpus" --verbose \
+    > "$work/smoke.log" 2>&1 || { tail -50 "$work/smoke.log"; exit 1; }
 echo "smoke grid under Slurm: $(( $(date +%s) - start )) s"
 
 for path in tables/table1.csv tables/table1.md tables/table1.tex \
@@ -94,3 +99,58 @@ done
 jobs=$(find "$work/.snakemake/slurm_logs" -name '*.log' | wc -l)
 test "$jobs" -gt 0 || { echo "no Slurm job logs: nothing ran through Slurm" >&2; exit 1; }
 echo "ok: $jobs Slurm jobs; outputs under $work/results"
+
+# Each training job asked Slurm for its threads as CPUs, and no GPU (train.device is cpu here).
+train_calls=$(grep "sbatch call:" "$work/smoke.log" | grep -c "rule_train_wildcards" || true)
+test "$train_calls" -gt 0 || { echo "no sbatch call of a train job in the log" >&2; exit 1; }
+if grep "sbatch call:" "$work/smoke.log" | grep "rule_train_wildcards" \
+        | grep -v -q -- "--cpus-per-task=$threads"; then
+    echo "a train job was not submitted with --cpus-per-task=$threads:" >&2
+    grep "sbatch call:" "$work/smoke.log" | grep "rule_train_wildcards" | head -3 >&2
+    exit 1
+fi
+! grep "sbatch call:" "$work/smoke.log" | grep -q -- "--gpus" \
+    || { echo "a job of a CPU grid asked for a GPU" >&2; exit 1; }
+echo "ok: $train_calls train jobs submitted with --cpus-per-task=$threads and no GPU"
+
+# --- a job killed at its time limit is retried and resumes ---------------------------------------
+# One longer BC-safe run that checkpoints every 2000 steps, under a cost table that gives every
+# job a 1-minute limit per attempt (CCAC_COSTS): Slurm stops the first attempt at its limit, the
+# profile's retries submit it again with 2 minutes, and that attempt resumes from the checkpoint.
+cat > "$work/retry-grid.yaml" <<'YAML'
+methods:
+  bc_safe_long:
+    algo: bc_safe
+    tasks: [BallRun]
+    filters: [full]
+    steps: 30000
+    eval_every: null
+    overrides: {}
+train:
+  checkpoint_every: 2000
+YAML
+python - "$repo/workflow/costs.yaml" "$work/retry-costs.yaml" <<'PY'
+import sys
+
+import yaml
+
+costs = yaml.safe_load(open(sys.argv[1]))
+costs.update(margin=0.0, start_minutes=1)
+yaml.safe_dump(costs, open(sys.argv[2], "w"))
+PY
+run="results/runs/BallRun/bc_safe_long/full-p1.0/seed0"
+start=$(date +%s)
+CCAC_COSTS="$work/retry-costs.yaml" snakemake --snakefile "$repo/Snakefile" --directory "$work" \
+    "$run/policy.pt" --configfile "$repo/config/smoke.yaml" "$work/retry-grid.yaml" \
+    --profile "$profile" --jobs 1 --verbose > "$work/retry.log" 2>&1 \
+    || { tail -50 "$work/retry.log"; exit 1; }
+echo "retried run under Slurm: $(( $(date +%s) - start )) s"
+grep "sbatch call:" "$work/retry.log" | grep "rule_train_wildcards" | grep -o -- " -t [0-9]*" \
+    | tr '\n' ' ' | tee "$work/retry-limits.txt"; echo
+grep -q -- "-t 1" "$work/retry-limits.txt" && grep -q -- "-t 2" "$work/retry-limits.txt" \
+    || { echo "expected a 1-minute attempt and a 2-minute retry" >&2; exit 1; }
+grep -q "resumed from .*checkpoint.pt at step" "$work/$run/train.log" \
+    || { echo "the retry did not resume from the checkpoint" >&2; exit 1; }
+test -s "$work/$run/policy.pt" || { echo "the retried run did not finish" >&2; exit 1; }
+grep "resumed from" "$work/$run/train.log"
+echo "ok: killed at its 1-minute limit, retried with 2 minutes, resumed, finished"

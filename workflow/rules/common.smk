@@ -1,10 +1,13 @@
 # Helpers shared by the rules: the experiment grid, per-task settings and input functions.
 # Rules call the `ccac` command line; the package never knows about Snakemake.
 
+import math
 import os
 import shlex
 import sys
 from pathlib import Path
+
+import yaml
 
 from ccac.algos.registry import BUDGET_ADAPTIVE
 from ccac.tasks import TASKS, get_task
@@ -250,16 +253,93 @@ def gpu_count(wildcards=None):
     return 0 if torch_device() == "cpu" else 1
 
 
-def train_options():
-    """Optional `ccac train` flags from the config's train section (omitted when unset)."""
+# ---------------------------------------------------------------------------------------------
+# Job sizes: runtimes (minutes) from each job's steps and the measured costs of workflow/costs.yaml
+
+
+# A site whose CPUs or limits differ can point CCAC_COSTS at its own copy of the table.
+COSTS_FILE = os.environ.get("CCAC_COSTS") or os.path.join(workflow.basedir, "workflow",
+                                                          "costs.yaml")
+with open(COSTS_FILE) as _costs_file:
+    COSTS = yaml.safe_load(_costs_file)
+
+
+def _minutes(milliseconds, attempt):
+    """A job's time limit: the measured work times the margin for a slower CPU, plus start-up;
+    each retry of a job killed at its limit gets the limit again on top (it resumes from its
+    checkpoint, so the retry finishes what is left)."""
+    margin, floor = COSTS["margin"], COSTS["start_minutes"]
+    return int(math.ceil((floor + margin * milliseconds / 60000) * attempt))
+
+
+def _rollout_ms(algo, task, budgets, episodes):
+    """One rollout's work: every budget's episodes step together through the horizon."""
+    horizon = get_task(task).horizon
+    act = COSTS["act_ms"][algo] * math.ceil(episodes / 10)
+    return budgets * horizon * (act + episodes * COSTS["env_step_ms"][task])
+
+
+def train_runtime(wildcards, attempt):
+    entry = config["methods"][wildcards.method]
+    steps = int(entry["steps"])
+    work = steps * COSTS["update_ms"][entry["algo"]]
+    every = method_eval_every(wildcards.method)
+    if every:
+        budgets = len(config["train"].get("eval_budgets") or [None])
+        episodes = int(config["train"].get("eval_episodes") or 5)
+        work += (steps // every) * _rollout_ms(entry["algo"], wildcards.task, budgets, episodes)
+    return _minutes(work, attempt)
+
+
+def generator_runtime(wildcards, attempt):
+    return _minutes(int(config["generator"]["steps"]) * COSTS["generator_update_ms"], attempt)
+
+
+def collect_runtime(wildcards, attempt):
+    return _minutes(collect_steps(wildcards) * COSTS["collect_step_ms"][wildcards.task], attempt)
+
+
+def rollout_runtime(wildcards, attempt):
+    algo = config["methods"][wildcards.method]["algo"]
+    budgets = len(rollout_budgets(wildcards).split(","))
+    work = _rollout_ms(algo, wildcards.task, budgets, int(config["rollout"]["episodes"]))
+    return _minutes(work, attempt)
+
+
+def switch_runtime(wildcards, attempt):
+    algo = config["methods"][wildcards.method]["algo"]
+    return _minutes(_rollout_ms(algo, wildcards.task, 1, int(config["rollout"]["episodes"])),
+                    attempt)
+
+
+def method_eval_every(method):
+    """Steps between a method's periodic evaluations: its own `eval_every` if it sets one
+    (null: none), else `train.eval_every`."""
+    entry = config["methods"][method]
+    return entry["eval_every"] if "eval_every" in entry else config["train"].get("eval_every")
+
+
+def curve_methods():
+    """The methods with periodic evaluations (Fig. 9's training curves)."""
+    return [m for m in METHODS if method_eval_every(m)]
+
+
+def train_options(wildcards):
+    """Optional `ccac train` flags from the config's train section and the method's
+    `eval_every` (omitted when unset)."""
     train = config.get("train", {})
     options = [f"--device {torch_device()}"]
-    for key, flag in (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every"),
-                      ("eval_every", "--eval-every"), ("eval_episodes", "--eval-episodes")):
+    for key, flag in (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every")):
         if train.get(key) is not None:
             options.append(f"{flag} {int(train[key])}")
-    if train.get("eval_budgets"):
-        options.append("--eval-budgets " + ",".join(f"{float(b):g}" for b in train["eval_budgets"]))
+    every = method_eval_every(wildcards.method)
+    if every:
+        options.append(f"--eval-every {int(every)}")
+        if train.get("eval_episodes") is not None:
+            options.append(f"--eval-episodes {int(train['eval_episodes'])}")
+        if train.get("eval_budgets"):
+            options.append("--eval-budgets "
+                           + ",".join(f"{float(b):g}" for b in train["eval_budgets"]))
     return " ".join(options)
 
 
@@ -386,14 +466,16 @@ def table4_rollouts():
 
 
 def fig9_run_dirs():
+    """The runs on the whole dataset of every method with periodic evaluations."""
     return [f"results/runs/{t}/{m}/full-p{fraction_label(1.0)}/seed{s}"
-            for t, m, s in task_method_seeds(METHODS, "full")]
+            for t, m, s in task_method_seeds(curve_methods(), "full")]
 
 
 def convergence_run_dirs():
-    """CCAC's runs on the whole dataset, for its convergence figure (with train.eval_every)."""
+    """CCAC's runs on the whole dataset with periodic evaluations, for its convergence figure."""
+    curves = set(curve_methods())
     return [f"results/runs/{t}/{m}/full-p{fraction_label(1.0)}/seed{s}"
-            for t, m, s in task_method_seeds(ccac_methods(), "full")]
+            for t, m, s in task_method_seeds([m for m in ccac_methods() if m in curves], "full")]
 
 
 def experiment_targets():
@@ -417,7 +499,7 @@ def experiment_targets():
         targets.append("results/figures/fig5-ood-source.png")
     if any(_override(m, "reward_critic", "bellman") == "iql" for m in ccac_methods()):
         targets.append("results/tables/table6.md")
-    if config["train"].get("eval_every"):
+    if curve_methods():
         targets.append("results/figures/fig9-training-curves.png")
         if convergence_run_dirs():
             targets.append("results/figures/ccac-convergence.png")

@@ -13,6 +13,8 @@ rule dataset_collect_run:
         seed=lambda wildcards: config["data"]["seed"] + int(wildcards.run),
         overrides=set_options(config["data"]["collect"].get("overrides")),
     threads: config["data"]["collect"]["threads"]
+    resources:
+        runtime=collect_runtime,
     conda:
         "../envs/ccac.yaml"
     shell:

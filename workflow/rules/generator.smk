@@ -19,6 +19,7 @@ rule train_generator:
     threads: 1
     resources:
         gpu=gpu_count,
+        runtime=generator_runtime,
     conda:
         "../envs/ccac.yaml"
     shell:

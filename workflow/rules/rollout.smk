@@ -21,6 +21,7 @@ rule rollout:
     threads: 1
     resources:
         gpu=gpu_count,
+        runtime=rollout_runtime,
     conda:
         "../envs/ccac.yaml"
     shell:
@@ -52,6 +53,7 @@ rule rollout_switch:
     threads: 1
     resources:
         gpu=gpu_count,
+        runtime=switch_runtime,
     conda:
         "../envs/ccac.yaml"
     shell:

@@ -18,11 +18,12 @@ rule train:
         steps=lambda wildcards: method_setting(wildcards, "steps"),
         budget=lambda wildcards: method_setting(wildcards, "budget", eval_budget(wildcards.task)),
         overrides=lambda wildcards: set_options(method_setting(wildcards, "overrides")),
-        options=train_options(),
+        options=train_options,
         generator=generator_option,
     threads: 1
     resources:
         gpu=gpu_count,
+        runtime=train_runtime,
     conda:
         "../envs/ccac.yaml"
     shell:

@@ -96,6 +96,12 @@ properties:
           type: array
           items: {type: number, exclusiveMinimum: 0, maximum: 1}
           uniqueItems: true
+        eval_every:
+          description: >-
+            Steps between this method's periodic evaluations, in place of train.eval_every
+            (null = none for this method), e.g. a cheap baseline's curve beside a long run.
+          type: [integer, "null"]
+          minimum: 1
         overrides: {$ref: "#/$defs/overrides"}
 
   data:

@@ -1,0 +1,170 @@
+"""What a grid asks of a machine: jobs, steps, memory, CPU-hours and GPU-hours per method.
+
+Expands a grid file as the workflow does (tasks x a method's tasks, filters, fractions and
+seeds; one generator per CCAC dataset and seed; one collection per task and run) and prices
+each job with the measured costs in workflow/costs.yaml:
+
+- CPU-hours: steps x the one-thread ms per update (training), per generator step, per
+  environment step (collection), and each rollout's act calls and environment steps;
+- GPU-hours: no GPU has been measured, so these are estimates: an update of these small
+  networks is bound by kernel launches, ops x ``gpu_launch_us``, or by its matrix products at
+  ``gpu_tflops``, whichever is longer; environments step on the CPU either way, and a
+  diffusion planner's rollout is left unpriced on a GPU (its act calls were not counted);
+- memory: what profiles/slurm/config.yaml requests per job of the rule.
+
+Usage: python benchmarks/grid_cost.py [config/paper.yaml] [--markdown]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import yaml
+
+from ccac.tasks import get_task
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load(path: Path) -> dict:
+    return yaml.safe_load(path.read_text())
+
+
+def runs(grid: dict):
+    """(task, method, filter, fraction, seed) of every training run, as the workflow lists them."""
+    for name, entry in grid["methods"].items():
+        for task in grid["tasks"]:
+            if task not in entry.get("tasks", grid["tasks"]):
+                continue
+            for data in entry.get("filters", grid["filters"]):
+                if data not in grid["filters"]:
+                    continue
+                for fraction in entry.get("fractions", grid["fractions"]):
+                    if fraction in grid["fractions"]:
+                        for seed in grid["seeds"]:
+                            yield task, name, data, float(fraction), seed
+
+
+def needs_generator(entry: dict) -> bool:
+    overrides = entry.get("overrides") or {}
+    return entry["algo"] == "ccac" and (
+        str(overrides.get("ood_source", "cvae")) not in ("offline", "none")
+        or str(overrides.get("policy_ood", False)).lower() in ("true", "1"))
+
+
+def rollout_budgets(grid: dict, task: str) -> int:
+    spec = get_task(task)
+    chosen = ((grid["rollout"].get("task_budgets") or {}).get(task) or spec.sweep_budgets
+              or grid["rollout"]["budgets"])
+    return len({float(b) for b in chosen} | {float(spec.eval_budget)})
+
+
+# Settings that change what an update costs: an entry that sets one is still priced at the
+# measured default sizes, and its row says so.
+SIZE_SETTINGS = {"batch_size", "hidden_dim", "embed_dim", "layers", "heads", "width",
+                 "plan_samples", "samples", "critics", "horizon", "diffusion_steps"}
+
+
+def resized(entry: dict) -> bool:
+    """Whether the entry sets a size other than its algorithm's default."""
+    from ccac.algos.base import get_algorithm
+
+    defaults = get_algorithm(entry["algo"]).Config()
+    return any(key in SIZE_SETTINGS and str(value) != str(getattr(defaults, key, value))
+               for key, value in (entry.get("overrides") or {}).items())
+
+
+def gpu_update_ms(costs: dict, ops: float, gflop: float) -> float:
+    return max(ops * costs["gpu_launch_us"] / 1000, gflop / costs["gpu_tflops"])
+
+
+def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
+    """One row per method (plus the generators and the collection): jobs, steps per job,
+    memory requested per job, CPU-hours and estimated GPU-hours of training and of rollouts."""
+    memory = {rule: spec.get("mem_mb") for rule, spec in profile["set-resources"].items()}
+    rows: dict[str, dict] = defaultdict(lambda: defaultdict(float))
+    generators = set()
+    episodes = int(grid["rollout"]["episodes"])
+    for task, name, data, fraction, seed in runs(grid):
+        entry = grid["methods"][name]
+        algo, steps = entry["algo"], int(entry["steps"])
+        row = rows[name]
+        row.update(method=name, algo=algo, steps=steps, mem_mb=memory.get("train"),
+                   resized=resized(entry))
+        row["jobs"] = int(row["jobs"]) + 1
+        row["train_cpu_h"] += steps * costs["update_ms"][algo] / 3.6e6
+        row["train_gpu_h"] += steps * gpu_update_ms(costs, costs["update_ops"][algo],
+                                                    costs["update_gflop"][algo]) / 3.6e6
+        # The evaluation rollouts: every budget's episodes step together through the horizon.
+        horizon = get_task(task).horizon
+        steps_per_rollout = rollout_budgets(grid, task) * horizon
+        act_ms = costs["act_ms"][algo] * math.ceil(episodes / 10)
+        env_ms = episodes * costs["env_step_ms"][task]
+        row["rollout_cpu_h"] += steps_per_rollout * (act_ms + env_ms) / 3.6e6
+        if needs_generator(entry):
+            generators.add((task, data, fraction, seed))
+    table = [dict(row) for row in rows.values()]
+    if generators:
+        steps = int(grid["generator"]["steps"])
+        table.append({"method": "(generators)", "algo": "ccac", "steps": steps,
+                      "jobs": len(generators), "mem_mb": memory.get("train_generator"),
+                      "train_cpu_h": len(generators) * steps * costs["generator_update_ms"] / 3.6e6,
+                      "train_gpu_h": len(generators) * steps * gpu_update_ms(
+                          costs, costs["generator_update_ops"], costs["generator_update_gflop"])
+                      / 3.6e6, "rollout_cpu_h": 0.0})
+    collect = grid["data"]["collect"]
+    n_runs = int(collect.get("runs", 1))
+    collect_h = sum(n_runs * int((collect.get("steps") or {}).get(task, collect["default_steps"]))
+                    * costs["collect_step_ms"][task] / 3.6e6 for task in grid["tasks"])
+    table.append({"method": "(collection)", "algo": "-", "steps": None,
+                  "jobs": n_runs * len(grid["tasks"]), "mem_mb": memory.get("dataset_collect_run"),
+                  "train_cpu_h": collect_h, "train_gpu_h": None, "rollout_cpu_h": 0.0})
+    for row in table:
+        row["rollout_gpu_h"] = None if row["algo"] in ("fisor", "trebi", "-") else (
+            # On a GPU the act calls shrink, the environments' steps do not.
+            row["rollout_cpu_h"])
+    return table
+
+
+def markdown(table: list[dict]) -> str:
+    def hours(value):
+        return "-" if value is None else (f"{value:,.0f}" if value >= 10 else f"{value:.1f}")
+
+    lines = ["| method | algorithm | runs | steps per run | memory requested | training CPU-h "
+             "| training GPU-h (est.) | rollouts CPU-h |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in table:
+        steps = "-" if row["steps"] is None else f"{row['steps']:,}"
+        mem = "-" if row["mem_mb"] is None else f"{row['mem_mb'] / 1000:g} GB"
+        name = row["method"] + (" (priced at the default sizes)" if row.get("resized") else "")
+        lines.append(f"| {name} | {row['algo']} | {row['jobs']:,} | {steps} | {mem} | "
+                     f"{hours(row['train_cpu_h'])} | {hours(row['train_gpu_h'])} | "
+                     f"{hours(row['rollout_cpu_h'])} |")
+    total_cpu = sum(row["train_cpu_h"] + row["rollout_cpu_h"] for row in table)
+    total_gpu = sum(row["train_gpu_h"] or 0.0 for row in table)
+    lines.append(f"| all | | {sum(row['jobs'] for row in table):,} | | | "
+                 f"{hours(sum(row['train_cpu_h'] for row in table))} | {hours(total_gpu)} | "
+                 f"{hours(sum(row['rollout_cpu_h'] for row in table))} |")
+    lines.append("")
+    lines.append(f"CPU-hours in all: {total_cpu:,.0f} (one thread each); GPU-hours, estimated, "
+                 f"{total_gpu:,.0f} for the training (rollouts stay on the CPU's environments).")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("grid", nargs="?", default=str(ROOT / "config" / "paper.yaml"))
+    parser.add_argument("--costs", default=str(ROOT / "workflow" / "costs.yaml"))
+    parser.add_argument("--profile", default=str(ROOT / "profiles" / "slurm" / "config.yaml"))
+    args = parser.parse_args()
+    print(markdown(price(load(Path(args.grid)), load(Path(args.costs)),
+                         load(Path(args.profile)))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+# What each kind of job costs, as measured: the workflow sizes cluster time limits from it
+# (workflow/rules/common.smk: runtime = start_minutes + margin x work, times the attempt), and
+# benchmarks/grid_cost.py turns it into a grid's CPU- and GPU-hours (config/README.md).
+#
+# CPU figures: one thread, BallRun's sizes, each algorithm's default (reference) settings, on a
+# 2-core AMD EPYC (torch 2.13.0 CPU build), from
+#   python benchmarks/algorithm_speed.py --threads 1 --clock cpu --steps 5 --repeats 2
+# run on 2026-12-19 while two one-thread training jobs used both cores (CPU time of the
+# benchmark process; an idle core gives somewhat less: CCAC's offline-OOD update took 53 ms
+# idle against 87 ms here). CCAC's entries are the reference recipe's, idle, from
+# benchmarks/update_speed.py (docs/findings.md, section 3). A 2-core Intel Xeon at 2.0 GHz
+# took 1.5-3x these; `margin` covers that.
+
+margin: 3.0          # time limit = this x the measured work (a slower CPU, a busy node)
+start_minutes: 10    # plus this, per job: imports, loading data, writing outputs
+
+# ms per training update at one CPU thread.
+update_ms:
+  bc_safe: 6.1
+  bcq_lag: 343.1
+  bear_lag: 283.6
+  ccac: 199.0        # the recipe step: policy update plus the generator's fine-tuning step
+  cdt: 27054.6       # the reference transformer at batch 2048 (the default grid's small one ~0.2 s)
+  coptidice: 30.6
+  cpq: 217.1
+  cql_saute: 257.3
+  fisor: 484.2
+  trebi: 343.6
+  voce: 1279.8
+
+# ms of one generator pre-training step at one thread (docs/findings.md, section 3).
+generator_update_ms: 116.6
+
+# ms of one `act` call on 10 states (one rollout step of 10 episodes) at one thread; the
+# diffusion planners (FISOR, TREBI) sample at every step.
+act_ms:
+  bc_safe: 0.2
+  bcq_lag: 0.3
+  bear_lag: 0.1
+  ccac: 0.2
+  cdt: 18.1
+  coptidice: 0.1
+  cpq: 0.3
+  cql_saute: 0.3
+  fisor: 64.2
+  trebi: 90531.6
+  voce: 0.3
+
+# One update's operators that launch work and its matrix-product GFLOP (algorithm_speed.py's
+# ops and GFLOP columns; CCAC's recipe: the policy update with offline OOD pairs, 417 ops and
+# 4.26 GFLOP, plus a generator step, 178 ops and 3.57 GFLOP, and its decoded pairs, about 8.43
+# GFLOP in all). No GPU has been measured: benchmarks/grid_cost.py estimates a GPU update as
+# launch-bound, ops x gpu_launch_us, or FLOP-bound at gpu_tflops, whichever is longer.
+update_ops:
+  bc_safe: 78
+  bcq_lag: 574
+  bear_lag: 653
+  ccac: 650
+  cdt: 901
+  coptidice: 542
+  cpq: 668
+  cql_saute: 409
+  fisor: 1184
+  trebi: 2222
+  voce: 1696
+update_gflop:
+  bc_safe: 0.21
+  bcq_lag: 14.52
+  bear_lag: 14.54
+  ccac: 8.43
+  cdt: 305.20
+  coptidice: 1.44
+  cpq: 9.36
+  cql_saute: 10.11
+  fisor: 22.56
+  trebi: 7.51
+  voce: 45.85
+generator_update_ops: 178
+generator_update_gflop: 3.57
+gpu_launch_us: 10      # eager PyTorch's cost per operator on a GPU, launch and Python together
+gpu_tflops: 20         # a sustained float32 rate of a data-centre GPU on these small matrices
+
+# CPU ms per environment step of `ccac collect` at one thread (simulation and the online
+# learner's updates; benchmarks/collect_speed.py, docs/tasks.md). Rollouts step the same
+# simulators, so these bound a rollout's environment time too.
+collect_step_ms:
+  BallRun: 0.6
+  BallCircle: 0.6
+  CarRun: 2.4
+  CarCircle: 2.4
+  DroneRun: 3.0
+  DroneCircle: 3.0
+  AntRun: 4.0
+  AntCircle: 4.0
+  HopperVelocity: 2.0
+  HalfCheetahVelocity: 2.0
+env_step_ms:
+  BallRun: 0.6
+  BallCircle: 0.6
+  CarRun: 2.4
+  CarCircle: 2.4
+  DroneRun: 3.0
+  DroneCircle: 3.0
+  AntRun: 4.0
+  AntCircle: 4.0
+  HopperVelocity: 2.0
+  HalfCheetahVelocity: 2.0
