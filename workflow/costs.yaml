@@ -80,28 +80,33 @@ generator_update_gflop: 3.57
 gpu_launch_us: 10      # eager PyTorch's cost per operator on a GPU, launch and Python together
 gpu_tflops: 20         # a sustained float32 rate of a data-centre GPU on these small matrices
 
-# CPU ms per environment step of `ccac collect` at one thread (simulation and the online
-# learner's updates; benchmarks/collect_speed.py, docs/tasks.md). Rollouts step the same
-# simulators, so these bound a rollout's environment time too.
+# ms per environment step of `ccac collect` at one thread (simulation and the online learner's
+# updates; docs/tasks.md, "Collection cost"). Measured: BallRun 0.58 (the default grid's
+# 1M-step collection, 582 s, AMD), CarCircle 2.43 (1M steps in 40.5 min), HopperVelocity 0.68
+# and HalfCheetahVelocity 0.45 (1.5M and 2M steps in 17 and 15 min, Intel). Estimates until
+# benchmarks/collect_speed.py measures them: BallCircle as BallRun, CarRun as CarCircle, Drone
+# and Ant above Car.
 collect_step_ms:
-  BallRun: 0.6
+  BallRun: 0.58
   BallCircle: 0.6
-  CarRun: 2.4
-  CarCircle: 2.4
+  CarRun: 2.43
+  CarCircle: 2.43
   DroneRun: 3.0
   DroneCircle: 3.0
   AntRun: 4.0
   AntCircle: 4.0
-  HopperVelocity: 2.0
-  HalfCheetahVelocity: 2.0
+  HopperVelocity: 0.68
+  HalfCheetahVelocity: 0.45
+# ms per environment step in a rollout (benchmarks/rollout_speed.py, raw simulator, Intel:
+# BallRun 0.55, HopperVelocity 0.38, HalfCheetahVelocity 0.20); the others as their collection.
 env_step_ms:
-  BallRun: 0.6
-  BallCircle: 0.6
-  CarRun: 2.4
-  CarCircle: 2.4
+  BallRun: 0.55
+  BallCircle: 0.55
+  CarRun: 2.43
+  CarCircle: 2.43
   DroneRun: 3.0
   DroneCircle: 3.0
   AntRun: 4.0
   AntCircle: 4.0
-  HopperVelocity: 2.0
-  HalfCheetahVelocity: 2.0
+  HopperVelocity: 0.38
+  HalfCheetahVelocity: 0.20
