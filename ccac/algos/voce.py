@@ -205,8 +205,10 @@ def decoupled_likelihood(actions: torch.Tensor, weights: torch.Tensor, mean: tor
     """MPO's decoupled weighted log-likelihood, mean over ``(N, K)``: the new mean with the
     target covariance plus the target mean with the new covariance, at the E-step's actions
     ``(N, K, act_dim)``."""
-    with_new_mean = MultivariateNormal(mean, scale_tril=target_factor, validate_args=False).log_prob(actions)
-    with_new_cov = MultivariateNormal(target_mean, scale_tril=factor, validate_args=False).log_prob(actions)
+    with_new_mean = MultivariateNormal(mean, scale_tril=target_factor,
+                                       validate_args=False).log_prob(actions)
+    with_new_cov = MultivariateNormal(target_mean, scale_tril=factor,
+                                      validate_args=False).log_prob(actions)
     return (weights * (with_new_mean + with_new_cov)).mean()
 
 

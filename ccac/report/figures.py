@@ -53,7 +53,7 @@ def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.Path
             ax.axvline(budget, color="black", linestyle="--", linewidth=1,
                        label=f"budget {budget:g}")
             ax.legend(loc="lower right", fontsize="small")
-        ax.set_title(f"{label} ({data.n_episodes} trajectories)", fontsize="medium")
+        ax.set_title(f"{label}: {data.n_episodes} trajectories", fontsize="medium")
         ax.set_xlabel("cost return")
         ax.set_ylabel("reward return")
         if same_task:

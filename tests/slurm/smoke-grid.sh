@@ -84,7 +84,8 @@ profile.update({"slurm-status-command": "squeue", "slurm-no-account": True,
                 "slurm-init-seconds-before-status-checks": 5})
 yaml.safe_dump(profile, open(sys.argv[2], "w"))
 PY
-threads=$(python -c "import yaml; print(yaml.safe_load(open('$profile/config.yaml'))['set-threads']['train'])")
+threads=$(python -c "import sys, yaml; print(yaml.safe_load(open(sys.argv[1]))['set-threads']['train'])" \
+    "$profile/config.yaml")
 start=$(date +%s)
 # --verbose: the executor logs each sbatch call, which the checks below read.
 snakemake --snakefile "$repo/Snakefile" --directory "$work" all \
