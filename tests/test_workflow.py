@@ -510,7 +510,9 @@ def test_dsrl_file_is_imported_instead_of_collected(tmp_path):
     dsrl_file.write_bytes(b"")  # only its presence matters to the dry run
     workdir = tmp_path / "work"
     workdir.mkdir()
-    result = dry_run(workdir, DEFAULT_CONFIG, dsrl_dir=dsrl_dir)
+    grid = write_config(tmp_path / "two-tasks.yaml", base=DEFAULT_CONFIG,
+                        tasks=["BallRun", "BallCircle"])
+    result = dry_run(workdir, grid, dsrl_dir=dsrl_dir)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     assert (f"ccac dataset import {dsrl_file} results/data/BallRun/full.parquet "
