@@ -5,7 +5,7 @@
 #   bash tests/slurm/smoke-grid.sh [WORKDIR]      # outputs under WORKDIR/results/
 #
 # Not part of .ci/run: it needs root, and installing Slurm plus the grid's jobs (each waiting
-# for the executor's status checks) take about 10 minutes. The profile is used from a copy
+# for the executor's status checks) take about 30 minutes. The profile is used from a copy
 # scaled to this machine (the training rules at 2 threads); the rest of it (retries,
 # keep-going, memory per rule, the rules' own runtimes) is as written. It checks that each
 # train job was submitted with its threads as --cpus-per-task, and that a job killed at its
