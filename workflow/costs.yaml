@@ -81,32 +81,31 @@ gpu_launch_us: 10      # eager PyTorch's cost per operator on a GPU, launch and 
 gpu_tflops: 20         # a sustained float32 rate of a data-centre GPU on these small matrices
 
 # ms per environment step of `ccac collect` at one thread (simulation and the online learner's
-# updates; docs/tasks.md, "Collection cost"). Measured: BallRun 0.58 (the default grid's
-# 1M-step collection, 582 s, AMD), CarCircle 2.43 (1M steps in 40.5 min), HopperVelocity 0.68
-# and HalfCheetahVelocity 0.45 (1.5M and 2M steps in 17 and 15 min, Intel). Estimates until
-# benchmarks/collect_speed.py measures them: BallCircle as BallRun, CarRun as CarCircle, Drone
-# and Ant above Car.
+# updates; docs/tasks.md, "Collection cost"): benchmarks/collect_speed.py on the 2-core AMD EPYC
+# (2026-12-19, CPU time), BallRun from the default grid's collection (1M steps in 582 s),
+# CarCircle from a 120000-step collection (3.3 min), HopperVelocity and HalfCheetahVelocity
+# from their 1.5M and 2M-step collections on the Intel Xeon (17 and 15 min).
 collect_step_ms:
   BallRun: 0.58
-  BallCircle: 0.6
-  CarRun: 2.43
-  CarCircle: 2.43
-  DroneRun: 3.0
-  DroneCircle: 3.0
-  AntRun: 4.0
-  AntCircle: 4.0
+  BallCircle: 0.64
+  CarRun: 1.04
+  CarCircle: 1.65
+  DroneRun: 0.44
+  DroneCircle: 0.65
+  AntRun: 1.36
+  AntCircle: 1.46
   HopperVelocity: 0.68
   HalfCheetahVelocity: 0.45
 # ms per environment step in a rollout (benchmarks/rollout_speed.py, raw simulator, Intel:
 # BallRun 0.55, HopperVelocity 0.38, HalfCheetahVelocity 0.20); the others as their collection.
 env_step_ms:
   BallRun: 0.55
-  BallCircle: 0.55
-  CarRun: 2.43
-  CarCircle: 2.43
-  DroneRun: 3.0
-  DroneCircle: 3.0
-  AntRun: 4.0
-  AntCircle: 4.0
+  BallCircle: 0.64
+  CarRun: 1.04
+  CarCircle: 1.65
+  DroneRun: 0.44
+  DroneCircle: 0.65
+  AntRun: 1.36
+  AntCircle: 1.46
   HopperVelocity: 0.38
   HalfCheetahVelocity: 0.20
