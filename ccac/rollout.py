@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from contextlib import contextmanager
 
 import numpy as np
@@ -95,7 +96,7 @@ def _run_budget(policy, pool: EnvPool, budget: float, switch, step_rows: list | 
 
 def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
                  switch: tuple[int, float] | None = None, trace: bool = False,
-                 progress: bool = False, pool: EnvPool | None = None):
+                 progress: bool = False, pool: EnvPool | None = None, on_budget=None):
     """Roll ``policy`` out for ``episodes`` episodes at each budget.
 
     ``policy`` is anything with ``act(obs (n, obs_dim), kappa (n,)) -> (n, act_dim)``.
@@ -111,7 +112,7 @@ def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
 
     ``pool``: an EnvPool of ``episodes`` envs of ``task`` made with ``seed``, to reuse across
     calls (making a Bullet env takes tens of ms); it is left open. By default one is made
-    and closed.
+    and closed. ``on_budget(budget, done, total)`` is called as each budget's episodes end.
     """
     task = get_task(task) if isinstance(task, str) else task
     if switch is not None and (switch[0] < 0 or switch[1] < 0):
@@ -125,7 +126,9 @@ def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
     episode_rows, step_rows = [], ([] if trace else None)
     try:
         with single_threaded_torch():
-            for budget in tqdm(list(budgets), desc=f"rollout {task.name}", disable=not progress):
+            budgets = list(budgets)
+            for done, budget in enumerate(tqdm(budgets, desc=f"rollout {task.name}",
+                                               disable=not progress), 1):
                 budget = float(budget)
                 # Policies that sample at act time (BCQ-Lag's proposals) draw from torch's
                 # global generator: seed it per budget, in a fork so the caller's stream is
@@ -143,6 +146,8 @@ def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
                     if switch is not None:
                         row.update(switch_step=int(switch[0]), switch_budget=float(switch[1]))
                     episode_rows.append(row)
+                if on_budget is not None:
+                    on_budget(budget, done, len(budgets))
     finally:
         if own_pool:
             pool.close()
@@ -223,8 +228,17 @@ def rollout_to_file(policy_dir, task_name: str, budgets, episodes: int, seed: in
     torch_device, device_line = resolve_device(device)
     print(device_line, file=sys.stderr, flush=True)
     policy = load_policy(policy_dir, torch_device)
+    started = time.perf_counter()
+
+    def report(budget, done, total):
+        # A quiet rollout (the workflow's, into a log file) says how far it has got: a
+        # diffusion planner's takes minutes per budget.
+        print(f"rollout {task.name}: budget {budget:g} done ({done}/{total}), "
+              f"{(time.perf_counter() - started) / 60:.1f} min", flush=True)
+
     result = run_episodes(policy, task, budgets, episodes, seed, switch=switch,
-                          trace=trace_out is not None, progress=progress)
+                          trace=trace_out is not None, progress=progress,
+                          on_budget=None if progress else report)
     table, steps = result if trace_out is not None else (result, None)
     table = add_metrics(table, reference, task)
     table.insert(0, "algorithm", run["algorithm"])

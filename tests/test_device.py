@@ -93,3 +93,5 @@ def test_every_torch_stage_logs_its_device(tmp_path, make_dataset, no_cuda, monk
         capture_output=True, text=True)
     assert rollout.returncode == 0, rollout.stderr
     assert "device: cpu (as requested)" in rollout.stderr
+    # Quiet, as under the workflow, it still says how far it has got.
+    assert "rollout BallRun: budget 5 done (1/1)" in rollout.stdout
