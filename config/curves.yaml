@@ -15,7 +15,7 @@ filters: [full]
 
 methods:
   ccac_curves:                # the reference recipe under its own name: its runs are longer
-    algo: ccac                # than the default grid's `ccac`, so they live beside them
+    algo: ccac                # than the other grids' `ccac`, so they live beside them
     steps: 50000
     overrides: {}
 

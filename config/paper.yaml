@@ -36,8 +36,8 @@ methods:
     steps: 100000
     overrides: {batch_size: 2048, embed_dim: 128, layers: 3, heads: 8}
   # Fig. 5's OOD-source ablation and Table 6's IQL reward critic: the reference recipe with
-  # one setting changed, on the whole dataset. (The default grid's `ccac_tuned`, chosen at
-  # 4000 steps, is not part of the paper's grid.)
+  # one setting changed, on the whole dataset. (`ccac_tuned` of config/compare.yaml, chosen
+  # at 4000 steps, is not part of the paper's grid.)
   ccac_offline:
     algo: ccac
     filters: [full]

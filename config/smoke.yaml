@@ -12,7 +12,7 @@ methods:
     algo: ccac                # generator fine-tuned beside the policy
     steps: 50
     overrides: {}
-  ccac_tuned:                 # the default grid's nine departures, generator frozen
+  ccac_tuned:                 # compare.yaml's nine departures, generator frozen
     algo: ccac
     tasks: [BallRun]          # the variants run on one task: every algorithm runs on both
     filters: [full]
