@@ -645,3 +645,15 @@ def test_a_failed_job_leaves_no_output_and_the_rest_keeps_going(tmp_path):
                                ).read_text()
     assert not (results / "tables/table1.csv").exists()
     assert not list(results.rglob("*.tmp*"))
+
+
+def test_the_papers_cost_table_is_what_grid_cost_prints():
+    """config/README.md's table of what the paper grid asks is benchmarks/grid_cost.py's output
+    for the committed grid and costs, so neither drifts from the other."""
+    result = subprocess.run([sys.executable, str(REPO / "benchmarks" / "grid_cost.py"),
+                             str(REPO / "config" / "paper.yaml")],
+                            capture_output=True, text=True, cwd=REPO)
+    assert result.returncode == 0, result.stderr
+    readme = (REPO / "config" / "README.md").read_text()
+    table = [line for line in result.stdout.splitlines() if line.startswith("|")]
+    assert len(table) > 10 and all(line in readme for line in table)
