@@ -137,8 +137,8 @@ def plot_budget_switch(curves, out: str | os.PathLike) -> None:
 
 
 def plot_cost_values(summary, out: str | os.PathLike) -> None:
-    """The paper's Fig. 6: mean Q_c of in-distribution pairs (solid) and of the generator's
-    flagged OOD pairs (dashed) against the budget, one panel per task, one colour per method
+    """The paper's Fig. 6: mean Q_c of in-distribution pairs (solid, dots) and of the
+    generator's flagged OOD pairs (dashed, crosses) against the budget, one panel per task, one colour per method
     (band +- one std over seeds), with the threshold line Q_c = kappa that the OOD pairs
     should lie above and a policy's choices below.
 
@@ -156,9 +156,10 @@ def plot_cost_values(summary, out: str | os.PathLike) -> None:
         for method, lines in of_task.groupby("method", sort=False):
             lines = lines.sort_values("budget")
             colour = None
-            for kind, style in (("ind", "-"), ("ood", "--")):
+            # Marker and line both tell the two apart, so a point on its own still reads.
+            for kind, style, marker in (("ind", "-", "o"), ("ood", "--", "x")):
                 line = _band(ax, lines["budget"], lines, f"{kind}_q_cost", linestyle=style,
-                             marker="o", color=colour, label=f"{method} {kind.upper()}")
+                             marker=marker, color=colour, label=f"{method} {kind.upper()}")
                 colour = line.get_color()
         budgets = sorted(of_task["budget"].unique())
         ax.plot(budgets, budgets, color="black", linestyle=":", linewidth=1,
