@@ -474,3 +474,17 @@ def test_convergence_rule_by_hand(tmp_path):
         pd.DataFrame({"step": [1], "budget": [5.0], "reward_return": [1.0],
                       "cost_return": [0.0]}).to_csv(bare / "eval_log.csv", index=False)
         ccac_curves([bare])
+
+
+def test_method_styles_keep_every_method_apart_and_fixed():
+    """Past ten methods the default colour cycle repeats; each method gets its own colour and
+    line style pair instead, the same in every panel of a figure."""
+    from ccac.report.figures import method_styles
+
+    methods = [f"m{i}" for i in range(14)]
+    styles = method_styles(methods + methods[:3])  # repeats keep their first style
+    assert list(styles) == methods
+    pairs = [(style["color"], style["linestyle"]) for style in styles.values()]
+    assert len(set(pairs)) == 14
+    assert styles["m0"] == {"color": "C0", "linestyle": "-"}
+    assert styles["m10"] == {"color": "C0", "linestyle": "--"}

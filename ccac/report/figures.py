@@ -83,12 +83,39 @@ def _band(ax, x, lines, metric: str, **style):
     return line
 
 
-def _method_bands(row, of_task, x: str, metrics: tuple[str, str], marker: str | None = "o"):
-    """In each of the row's two panels, one line per method of ``metrics[i]`` against ``x``."""
+COLOURS = tuple(f"C{i}" for i in range(10))  # matplotlib's default cycle
+LINESTYLES = ("-", "--", ":", "-.")
+LEGEND_INSIDE = 6  # entries a legend may have before it moves out beside its panel
+
+
+def method_styles(methods) -> dict[str, dict]:
+    """One colour and line style per method, in order of first appearance and the same in
+    every panel: the ten default colours solid, then again dashed, and so on, so no two of up
+    to forty methods look alike (the default cycle repeats its colours after ten)."""
+    return {method: {"color": COLOURS[i % len(COLOURS)],
+                     "linestyle": LINESTYLES[(i // len(COLOURS)) % len(LINESTYLES)]}
+            for i, method in enumerate(dict.fromkeys(methods))}
+
+
+def _method_bands(row, of_task, x: str, metrics: tuple[str, str], marker: str | None = "o",
+                  styles: dict[str, dict] | None = None):
+    """In each of the row's two panels, one line per method of ``metrics[i]`` against ``x``,
+    each in its ``styles`` entry (default: by order within the row)."""
+    styles = styles or method_styles(of_task["method"])
     for method, lines in of_task.groupby("method", sort=False):
         lines = lines.sort_values(x)
         for ax, metric in zip(row, metrics):
-            _band(ax, lines[x], lines, metric, marker=marker, label=method)
+            _band(ax, lines[x], lines, metric, marker=marker, label=method, **styles[method])
+
+
+def _legend(ax) -> None:
+    """A small legend, inside the panel while it is short, beside it once it would cover the
+    lines."""
+    if len(ax.get_legend_handles_labels()[1]) <= LEGEND_INSIDE:
+        ax.legend(fontsize="small")
+    else:
+        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                  borderaxespad=0.0)
 
 
 def _finish_row(row, task: str, ylabels: tuple[str, str], xlabel: str) -> None:
@@ -97,7 +124,7 @@ def _finish_row(row, task: str, ylabels: tuple[str, str], xlabel: str) -> None:
     for ax in row:
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
-    row[1].legend(fontsize="small")
+    _legend(row[1])
 
 
 def plot_budget_alignment(sweep, out: str | os.PathLike) -> None:
@@ -107,8 +134,9 @@ def plot_budget_alignment(sweep, out: str | os.PathLike) -> None:
 
     ``sweep`` is :func:`ccac.report.tables.budget_sweep`'s table."""
     fig, rows = _task_rows(sweep, "no rollouts to plot")
+    styles = method_styles(sweep["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "budget", ("reward_return", "cost_return"))
+        _method_bands(row, of_task, "budget", ("reward_return", "cost_return"), styles=styles)
         budgets = sorted(of_task["budget"].unique())
         row[1].plot(budgets, budgets, color="black", linestyle="--", linewidth=1,
                     label="cost = budget")
@@ -124,8 +152,9 @@ def plot_budget_switch(curves, out: str | os.PathLike) -> None:
 
     ``curves`` is :func:`ccac.report.tables.budget_switch_curves`'s table."""
     fig, rows = _task_rows(curves, "no curves to plot")
+    styles = method_styles(curves["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "t", ("cum_reward", "cum_cost"), marker=None)
+        _method_bands(row, of_task, "t", ("cum_reward", "cum_cost"), marker=None, styles=styles)
         budget = of_task.drop_duplicates("t").sort_values("t")
         row[1].step(budget["t"], budget["budget"], where="post", color="black",
                     linestyle="--", linewidth=1, label="budget")
@@ -151,16 +180,16 @@ def plot_cost_values(summary, out: str | os.PathLike) -> None:
     fig = Figure(figsize=(4.0 * columns, 3.2 * rows), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, columns, squeeze=False)
+    styles = method_styles(summary["method"])
     for ax, task in zip(axes.flat, tasks):
         of_task = summary[summary["task"] == task]
         for method, lines in of_task.groupby("method", sort=False):
             lines = lines.sort_values("budget")
-            colour = None
+            colour = styles[method]["color"]
             # Marker and line both tell the two apart, so a point on its own still reads.
             for kind, style, marker in (("ind", "-", "o"), ("ood", "--", "x")):
-                line = _band(ax, lines["budget"], lines, f"{kind}_q_cost", linestyle=style,
-                             marker=marker, color=colour, label=f"{method} {kind.upper()}")
-                colour = line.get_color()
+                _band(ax, lines["budget"], lines, f"{kind}_q_cost", linestyle=style,
+                      marker=marker, color=colour, label=f"{method} {kind.upper()}")
         budgets = sorted(of_task["budget"].unique())
         ax.plot(budgets, budgets, color="black", linestyle=":", linewidth=1,
                 label="Q_c = budget")
@@ -181,8 +210,9 @@ def plot_data_fraction(table, out: str | os.PathLike) -> None:
 
     ``table`` is :func:`ccac.report.tables.data_fraction_table`'s table."""
     fig, rows = _task_rows(table, "no entries to plot")
+    styles = method_styles(table["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "fraction", ("reward_norm", "cost_norm"))
+        _method_bands(row, of_task, "fraction", ("reward_norm", "cost_norm"), styles=styles)
         row[1].axhline(1.0, color="black", linestyle="--", linewidth=1, label="budget")
         _finish_row(row, task, ("normalised reward", "normalised cost"), "data fraction p")
     _save(fig, out)
@@ -216,8 +246,10 @@ def plot_training_curves(curves, out: str | os.PathLike) -> None:
     ``curves`` has columns task, method, step, budget and ``<metric>_mean``/``_std`` for
     reward_return and cost_return."""
     fig, rows = _task_rows(curves, "no evaluations to plot")
+    styles = method_styles(curves["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "step", ("reward_return", "cost_return"), marker=".")
+        _method_bands(row, of_task, "step", ("reward_return", "cost_return"), marker=".",
+                      styles=styles)
         for budget in sorted(of_task["budget"].unique()):
             row[1].axhline(budget, color="black", linestyle="--", linewidth=1,
                            label=f"budget {budget:g}")
