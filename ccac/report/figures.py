@@ -281,9 +281,13 @@ def plot_ccac_convergence(curves, out: str | os.PathLike) -> None:
             row[1].plot(lines["step"], lines["reward_norm"], marker=".", color=line.get_color())
             row[2].plot(lines["step"], lines["lambda_a"], color=line.get_color())
             row[2].plot(lines["step"], lines["lambda_c"], color=line.get_color(), linestyle=":")
-            if "ood_share" in lines:
+            if "ood_share" in lines and lines["ood_share"].notna().any():
                 row[3].plot(lines["step"], lines["ood_share"], marker=".",
                             color=line.get_color())
+        if not row[3].lines:  # an entry without a generator (e.g. ood_source: none)
+            row[3].text(0.5, 0.5, "no generated pairs", ha="center", va="center",
+                        transform=row[3].transAxes, color="grey")
+            row[3].set_xlim(row[0].get_xlim())
         common = of_run.drop_duplicates("step").sort_values("step")
         for critic, label in (("cost", "Q_c"), ("reward", "Q_r")):
             (line,) = row[4].plot(common["step"], common[f"q_{critic}_data"], label=label)
