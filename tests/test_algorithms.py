@@ -134,16 +134,16 @@ def record_read_backs(monkeypatch) -> list[tuple[str, str, str]]:
     return calls
 
 
-def trained_agent(name, data_file, steps=2):
+def trained_agent(name, data_file, steps=2, device=torch.device("cpu")):
+    """A tiny agent of ``name`` after ``steps`` updates on ``data_file``, with its sampler."""
     from ccac.config import apply_overrides
     from ccac.data import dataset
 
     cls = get_algorithm(name)
     config = apply_overrides(cls.Config(), ["batch_size=16", *TINY[name]])
     torch.manual_seed(0)
-    agent = cls(config, OBS_DIM, ACT_DIM, 5.0, torch.device("cpu"))
-    sampler = agent.make_sampler(agent.prepare_data(dataset.load(data_file)),
-                                 torch.device("cpu"), 0)
+    agent = cls(config, OBS_DIM, ACT_DIM, 5.0, device)
+    sampler = agent.make_sampler(agent.prepare_data(dataset.load(data_file)), device, 0)
     for _ in range(steps):
         agent.update(sampler.sample(16))
     return agent, sampler
@@ -184,15 +184,8 @@ def test_the_training_loop_reads_metrics_back_only_at_its_log_steps(data_file, t
 @pytest.mark.parametrize("name", sorted(set(ALGORITHMS) - {"voce"}))
 def test_a_cuda_update_never_synchronises(name, data_file):
     """Where a GPU exists: torch's own sync check, set to fail on any synchronising call."""
-    from ccac.config import apply_overrides
-    from ccac.data import dataset
-
-    cls = get_algorithm(name)
-    config = apply_overrides(cls.Config(), ["batch_size=16", *TINY[name]])
-    device = torch.device("cuda")
-    agent = cls(config, OBS_DIM, ACT_DIM, 5.0, device)
-    sampler = agent.make_sampler(agent.prepare_data(dataset.load(data_file)), device, 0)
-    agent.update(sampler.sample(16))  # the first step may set up lazily
+    agent, sampler = trained_agent(name, data_file, steps=1,  # the first step sets up lazily
+                                   device=torch.device("cuda"))
     batch = sampler.sample(16)
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
