@@ -85,14 +85,15 @@ def count_update(algo, batch) -> tuple[int, float]:
     return ops.count, flops.get_total_flops() / 1e9
 
 
-def time_updates(name: str, data, steps: int, repeats: int,
-                 clock=time.perf_counter) -> tuple[float, float, int, float]:
+def time_updates(name: str, data, steps: int, repeats: int, clock=time.perf_counter,
+                 settings: list[str] | None = None) -> tuple[float, float, int, float]:
     """Median ms per update of ``name`` with its default config, ms per ``act`` call on
     ``ACT_STATES`` states (a diffusion policy's sampler dominates its rollout), and one update's
     operator count and GFLOP. ``clock=time.process_time`` times CPU seconds, which a busy
-    machine's other processes do not inflate as they do wall time."""
+    machine's other processes do not inflate as they do wall time. ``settings`` (``key=value``)
+    resize it, as a grid entry's overrides do."""
     cls = get_algorithm(name)
-    config = apply_overrides(cls.Config(), OVERRIDES.get(name, []))
+    config = apply_overrides(cls.Config(), OVERRIDES.get(name, []) + list(settings or []))
     torch.manual_seed(0)
     algo = cls(config, data.obs_dim, data.act_dim, get_task(data.task).eval_budget, "cpu")
     train_data = algo.prepare_data(data)
@@ -131,6 +132,9 @@ def main() -> int:
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="wall: elapsed time (an idle machine); cpu: CPU seconds of this "
                         "process, for a machine other jobs share (at one thread)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a setting of the algorithms measured (repeatable), to price a grid "
+                        "entry whose overrides resize it (its `costs` in the grid file)")
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     if not Path(args.data).is_file():
@@ -148,11 +152,13 @@ def main() -> int:
         results, act_ms = [], []
         for n in threads:
             torch.set_num_threads(n)
-            update, act, ops, gflop = time_updates(name, data, args.steps, args.repeats, clock)
+            update, act, ops, gflop = time_updates(name, data, args.steps, args.repeats, clock,
+                                                   args.set)
             results.append(update)
             act_ms.append(act)
         hours = cls.default_steps * min(results) / 1000 / 3600
-        print(f"{name:<11} {cls.Config().batch_size:>5} "
+        batch_size = apply_overrides(cls.Config(), args.set).batch_size
+        print(f"{name:<11} {batch_size:>5} "
               + " ".join(f"{ms:>10.1f}" for ms in results)
               + f" {cls.default_steps:>14,} {hours:>7.1f} {min(act_ms):>7.1f} {ops:>6} "
               f"{gflop:>7.2f}", flush=True)

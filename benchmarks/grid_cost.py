@@ -93,16 +93,17 @@ def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
         entry = grid["methods"][name]
         algo, steps = entry["algo"], int(entry["steps"])
         row = rows[name]
+        own = entry.get("costs") or {}  # an entry's own measured costs, where resized
         row.update(method=name, algo=algo, steps=steps, mem_mb=memory.get("train"),
-                   resized=resized(entry))
+                   resized=resized(entry) and "update_ms" not in own)
         row["jobs"] = int(row["jobs"]) + 1
-        row["train_cpu_h"] += steps * costs["update_ms"][algo] / 3.6e6
+        row["train_cpu_h"] += steps * own.get("update_ms", costs["update_ms"][algo]) / 3.6e6
         row["train_gpu_h"] += steps * gpu_update_ms(costs, costs["update_ops"][algo],
                                                     costs["update_gflop"][algo]) / 3.6e6
         # The evaluation rollouts: every budget's episodes step together through the horizon.
         horizon = get_task(task).horizon
         steps_per_rollout = rollout_budgets(grid, task) * horizon
-        act_ms = costs["act_ms"][algo] * math.ceil(episodes / 10)
+        act_ms = own.get("act_ms", costs["act_ms"][algo]) * math.ceil(episodes / 10)
         env_ms = episodes * costs["env_step_ms"][task]
         row["rollout_cpu_h"] += steps_per_rollout * (act_ms + env_ms) / 3.6e6
         if needs_generator(entry):

@@ -29,13 +29,15 @@ methods:                      # under their own names: longer runs than the grid
   voce_negated_cost_curves: {algo: voce, steps: 1000, overrides: {cost_cql: negated}}
   # TREBI plans each step with 64 windows of a 4-million-weight U-Net: 14 s per state on one
   # core, so its evaluations here plan with a smaller model (docs/new-baselines.md).
-  trebi_curves: {algo: trebi, steps: 1500, overrides: {width: 16, plan_samples: 4}}
+  trebi_curves: {algo: trebi, steps: 1500, overrides: {width: 16, plan_samples: 4},
+                 costs: {update_ms: 157.9, act_ms: 3402.5}}  # measured at these sizes
   cdt_curves:
     algo: cdt
     steps: 2500
     # The reference transformer (batch 2048) costs ~13 s per update on a 2-core CPU: the
     # default grid's smaller one (0.38 s at one thread).
     overrides: {batch_size: 128, embed_dim: 64, layers: 2, heads: 4}
+    costs: {update_ms: 145.2, act_ms: 4.5}  # measured at these sizes (algorithm_speed.py --set)
 
 data:
   seed: 0

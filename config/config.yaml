@@ -39,6 +39,9 @@ methods:
     # The reference transformer (batch 2048, width 128, 3 blocks) costs ~13 s per update on
     # a 2-core CPU; this one ~0.13 s (AMD, 2 threads), 0.38 s (Intel, 1 thread).
     overrides: {batch_size: 128, embed_dim: 64, layers: 2, heads: 4}
+    # Its own measured costs (benchmarks/algorithm_speed.py --algos cdt --threads 1 --clock cpu
+    # with these four --set's), so its time limit and queue place are not the reference's.
+    costs: {update_ms: 145.2, act_ms: 4.5}
 
 data:
   seed: 0

@@ -214,12 +214,47 @@ def test_job_time_limits_follow_steps_and_measured_costs(tmp_path):
         return math.ceil(costs["start_minutes"] + costs["margin"] * work_ms / 60000)
 
     for name, entry in config["methods"].items():
-        work = entry["steps"] * costs["update_ms"][entry["algo"]]
-        assert limits[("train", name)] == {expected(work)}, name
+        # A resized entry (the default grid's small CDT) is priced at its own measured cost.
+        update_ms = entry.get("costs", {}).get("update_ms", costs["update_ms"][entry["algo"]])
+        assert limits[("train", name)] == {expected(entry["steps"] * update_ms)}, name
     work = config["generator"]["steps"] * costs["generator_update_ms"]
     assert limits[("train_generator", None)] == {expected(work)}
     work = config["data"]["collect"]["steps"]["BallRun"] * costs["collect_step_ms"]["BallRun"]
     assert limits[("dataset_collect_run", None)] == {expected(work)}
+
+
+def test_the_longest_chain_of_work_is_scheduled_first(tmp_path):
+    """Priorities are estimated minutes: a training job's own, a generator's plus the longest
+    CCAC run waiting on it, so `-j2` starts the generator-then-CCAC chain before the baselines
+    and the grid does not end on one long job with a core idle."""
+    config = write_config(tmp_path / "grid.yaml", **{"train.eval_every": None}, methods={
+        "bc_safe": {"algo": "bc_safe", "steps": 1000, "overrides": {}},
+        "ccac": {"algo": "ccac", "steps": 1000, "overrides": {}},
+        "ccac_offline": {"algo": "ccac", "steps": 3000, "overrides": {"ood_source": "offline"}},
+        "small_cdt": {"algo": "cdt", "steps": 1000, "costs": {"update_ms": 60.0},
+                      "overrides": {"embed_dim": 64}}})
+    result = dry_run(tmp_path, config)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    priority, runtime = {}, {}
+    for block in output.split("\n\n"):
+        rule = re.search(r"rule (\w+):", block)
+        found = re.search(r"priority: (\d+)", block)
+        limit = re.search(r"runtime=(\d+)", block)
+        if rule and limit and rule.group(1) in ("train", "train_generator"):
+            method = re.search(r"method=(\w+)", block)
+            key = (rule.group(1), method.group(1) if method else None)
+            priority[key] = int(found.group(1)) if found else 0
+            runtime[key] = int(limit.group(1))
+    for key in [k for k in priority if k[0] == "train"]:
+        assert priority[key] == runtime[key], key
+    # The offline-OOD entry needs no generator, so only `ccac` waits on it.
+    assert priority[("train_generator", None)] == (runtime[("train_generator", None)]
+                                                   + runtime[("train", "ccac")])
+    assert priority[("train_generator", None)] > max(priority[("train", "ccac")],
+                                                     priority[("train", "bc_safe")])
+    # Priced at its own cost: 10 min start-up + 3 x 1000 x 60 ms.
+    assert runtime[("train", "small_cdt")] == 13
 
 
 def test_periodic_evaluation_is_set_per_method(tmp_path):

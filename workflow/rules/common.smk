@@ -6,6 +6,7 @@ import os
 import shlex
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import yaml
 
@@ -272,22 +273,28 @@ def _minutes(milliseconds, attempt):
     return int(math.ceil((floor + margin * milliseconds / 60000) * attempt))
 
 
-def _rollout_ms(algo, task, budgets, episodes):
+def method_cost(method, key):
+    """ms of one update (`update_ms`) or one `act` call (`act_ms`): the method's own `costs`
+    where its overrides resize it, else the measured figure of its algorithm."""
+    entry = config["methods"][method]
+    return (entry.get("costs") or {}).get(key, COSTS[key][entry["algo"]])
+
+
+def _rollout_ms(method, task, budgets, episodes):
     """One rollout's work: every budget's episodes step together through the horizon."""
     horizon = get_task(task).horizon
-    act = COSTS["act_ms"][algo] * math.ceil(episodes / 10)
+    act = method_cost(method, "act_ms") * math.ceil(episodes / 10)
     return budgets * horizon * (act + episodes * COSTS["env_step_ms"][task])
 
 
 def train_runtime(wildcards, attempt):
-    entry = config["methods"][wildcards.method]
-    steps = int(entry["steps"])
-    work = steps * COSTS["update_ms"][entry["algo"]]
+    steps = int(config["methods"][wildcards.method]["steps"])
+    work = steps * method_cost(wildcards.method, "update_ms")
     every = method_eval_every(wildcards.method)
     if every:
         budgets = len(config["train"].get("eval_budgets") or [None])
         episodes = int(config["train"].get("eval_episodes") or 5)
-        work += (steps // every) * _rollout_ms(entry["algo"], wildcards.task, budgets, episodes)
+        work += (steps // every) * _rollout_ms(wildcards.method, wildcards.task, budgets, episodes)
     return _minutes(work, attempt)
 
 
@@ -300,16 +307,30 @@ def collect_runtime(wildcards, attempt):
 
 
 def rollout_runtime(wildcards, attempt):
-    algo = config["methods"][wildcards.method]["algo"]
     budgets = len(rollout_budgets(wildcards).split(","))
-    work = _rollout_ms(algo, wildcards.task, budgets, int(config["rollout"]["episodes"]))
+    work = _rollout_ms(wildcards.method, wildcards.task, budgets,
+                       int(config["rollout"]["episodes"]))
     return _minutes(work, attempt)
 
 
 def switch_runtime(wildcards, attempt):
-    algo = config["methods"][wildcards.method]["algo"]
-    return _minutes(_rollout_ms(algo, wildcards.task, 1, int(config["rollout"]["episodes"])),
-                    attempt)
+    episodes = int(config["rollout"]["episodes"])
+    return _minutes(_rollout_ms(wildcards.method, wildcards.task, 1, episodes), attempt)
+
+
+# Longest chain first: a job's priority is the estimated minutes of its own work plus the longest
+# training run waiting on it. Without it, `-j2` on a laptop starts the short baseline runs first
+# and leaves the long generator-then-CCAC chain to run alone at the end, one core idle.
+def train_priority(wildcards):
+    return train_runtime(wildcards, 1)
+
+
+def generator_priority(wildcards):
+    runs = [SimpleNamespace(task=wildcards.task, filter=wildcards.filter,
+                            fraction=wildcards.fraction, seed=wildcards.seed, method=method)
+            for method in METHODS]
+    waiting = [train_runtime(run, 1) for run in runs if generator_input(run)]
+    return generator_runtime(wildcards, 1) + max(waiting, default=0)
 
 
 def method_eval_every(method):

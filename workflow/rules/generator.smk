@@ -16,6 +16,7 @@ rule train_generator:
         overrides=set_options(config["generator"].get("overrides")),
         device=torch_device(),
         checkpoint=generator_checkpoint_option(),
+    priority: generator_priority
     threads: 1
     resources:
         gpu=gpu_count,

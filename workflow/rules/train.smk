@@ -20,6 +20,7 @@ rule train:
         overrides=lambda wildcards: set_options(method_setting(wildcards, "overrides")),
         options=train_options,
         generator=generator_option,
+    priority: train_priority
     threads: 1
     resources:
         gpu=gpu_count,

@@ -102,6 +102,16 @@ properties:
             (null = none for this method), e.g. a cheap baseline's curve beside a long run.
           type: [integer, "null"]
           minimum: 1
+        costs:
+          description: >-
+            Measured costs of this entry where its overrides change its size (one thread, ms),
+            in place of workflow/costs.yaml's for its algorithm: the job's time limit and its
+            place in the queue follow them.
+          type: object
+          additionalProperties: false
+          properties:
+            update_ms: {type: number, exclusiveMinimum: 0}
+            act_ms: {type: number, exclusiveMinimum: 0}
         overrides: {$ref: "#/$defs/overrides"}
 
   data:
