@@ -302,13 +302,20 @@ def cmd_report_fig9(args) -> None:
 def cmd_report_convergence(args) -> None:
     from ccac.io import write_text
     from ccac.report.figures import plot_ccac_convergence
-    from ccac.report.tables import ccac_curves, convergence_check, render_convergence_markdown
+    from ccac.report.tables import (
+        ccac_curves,
+        convergence_check,
+        critic_health_check,
+        render_convergence_markdown,
+        render_critic_health_markdown,
+    )
 
     curves = ccac_curves(args.runs)
-    check = convergence_check(curves)
+    text = (render_convergence_markdown(convergence_check(curves)) + "\n\n"
+            + render_critic_health_markdown(critic_health_check(curves)))
     _write_figure(curves, args.table_out, args.out, plot_ccac_convergence)
-    write_text(args.check_out, render_convergence_markdown(check) + "\n")
-    print(render_convergence_markdown(check))
+    write_text(args.check_out, text + "\n")
+    print(text)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -476,6 +476,52 @@ def test_convergence_rule_by_hand(tmp_path):
         ccac_curves([bare])
 
 
+def test_spearman_by_hand():
+    from ccac.report.tables import spearman
+
+    assert spearman([3, 5, 7, 9], [1, 2, 3, 4]) == pytest.approx(1.0)
+    assert spearman([3, 5, 7, 9], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # Ranks of y with a tie: 1, 2.5, 2.5, 4; against 1, 2, 3, 4: r = 4.5 / sqrt(5 x 4.5).
+    assert spearman([3, 5, 7, 9], [0, 2, 2, 8]) == pytest.approx(4.5 / math.sqrt(5 * 4.5))
+    assert math.isnan(spearman([3, 5, 7, 9], [0, 0, 0, 0]))
+
+
+def test_critic_health_rule_by_hand(tmp_path):
+    """Alive: Q_c within 50% of the data's discounted cost-to-go (12 in these logs, so within
+    [6, 18]) at every evaluation from step 5000; follows: within budget at 5, 7 and 9 at the
+    last step and Spearman >= 0.8 over the budgets."""
+    from ccac.report.tables import (
+        ccac_curves,
+        critic_health_check,
+        render_critic_health_markdown,
+    )
+
+    steps = [2500, 5000, 7500, 10000]
+    budgets = (3.0, 5.0, 7.0, 9.0)
+    root = tmp_path / "BallRun"
+    runs = [
+        # Q_c below the band at 2500 (not judged), then inside it; cost rises with the budget.
+        _ccac_eval_log(root / "alive" / "full-p1.0" / "seed0", steps, budgets,
+                       [1.0, 6.0, 12.0, 18.0], [5.0] * 4, lambda b, i: b - 1.0),
+        # Dies at 7500 (5.9 < 6); cost 0 everywhere: within budget, Spearman undefined.
+        _ccac_eval_log(root / "dead" / "full-p1.0" / "seed0", steps, budgets,
+                       [16.0, 10.0, 5.9, 0.1], [5.0] * 4, lambda b, i: 0.0),
+        # Alive, but over budget at 7 at the last step although the order is right.
+        _ccac_eval_log(root / "over" / "full-p1.0" / "seed0", steps, budgets,
+                       [12.0] * 4, [5.0] * 4, lambda b, i: b + 0.5 if b == 7.0 else b - 1),
+    ]
+    check = critic_health_check(ccac_curves(runs)).set_index("method")
+    assert check.loc["alive", "alive"] and check.loc["alive", "follows"]
+    assert check.loc["alive", "spearman"] == pytest.approx(1.0)
+    assert check.loc["alive", "costs_last"] == "2/4/6/8"
+    assert not check.loc["dead", "alive"] and check.loc["dead", "left_band_at"] == 7500
+    assert not check.loc["dead", "follows"] and math.isnan(check.loc["dead", "spearman"])
+    assert check.loc["over", "alive"] and not check.loc["over", "follows"]
+    text = render_critic_health_markdown(check.reset_index())
+    assert "| BallRun | dead | no (left at 7500) |" in text
+    assert "undefined" in text
+
+
 def test_method_styles_keep_every_method_apart_and_fixed():
     """Past ten methods the default colour cycle repeats; each method gets its own colour and
     line style pair instead, the same in every panel of a figure."""

@@ -741,6 +741,85 @@ def convergence_check(curves: pd.DataFrame, rule: ConvergenceRule = ConvergenceR
                                       "q_reward_range", "cost_trend", "converged"])
 
 
+@dataclass(frozen=True)
+class CriticHealthRule:
+    """Whether a CCAC curve's cost critic is alive and its policy follows the budget
+    (docs/findings.md, section 8, states it before the runs):
+
+    * alive: at every evaluation from ``alive_from`` on, Q_c on the data is within
+      ``band`` of the data's discounted cost-to-go (|Q_c - to-go| <= band x to-go);
+    * follows: at the last evaluation the mean cost is within the budget at every budget in
+      ``within_budgets``, and the Spearman correlation of cost with budget over all budgets is
+      at least ``min_spearman`` (undefined, the same cost at every budget: not following)."""
+
+    alive_from: int = 5000
+    band: float = 0.5
+    within_budgets: tuple[float, ...] = (5.0, 7.0, 9.0)
+    min_spearman: float = 0.8
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> float:
+    """Spearman's rank correlation (average ranks for ties); NaN when either side is constant."""
+    rx, ry = pd.Series(x).rank().to_numpy(), pd.Series(y).rank().to_numpy()
+    if np.ptp(rx) == 0 or np.ptp(ry) == 0:
+        return float("nan")
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def critic_health_check(curves: pd.DataFrame, rule: CriticHealthRule = CriticHealthRule()
+                        ) -> pd.DataFrame:
+    """The rule per task and method of :func:`ccac_curves`' table: the first evaluation from
+    ``alive_from`` whose Q_c left the band (None: none did), the last evaluation's cost per
+    budget and their Spearman correlation with the budget, and the two verdicts."""
+    out = []
+    for (task, method), of_run in curves.groupby(["task", "method"], sort=False):
+        common = of_run.drop_duplicates("step").set_index("step").sort_index()
+        judged = common[common.index >= rule.alive_from]
+        gap = (judged["q_cost_data"] - judged["mc_cost_data"]).abs()
+        outside = judged.index[gap > rule.band * judged["mc_cost_data"]]
+        last = int(common.index.max())
+        final = of_run[of_run["step"] == last].sort_values("budget")
+        budgets, costs = final["budget"].to_numpy(float), final["cost_return"].to_numpy(float)
+        rho = spearman(budgets, costs)
+        within = all(cost <= budget for budget, cost in zip(budgets, costs)
+                     if any(math.isclose(budget, b) for b in rule.within_budgets))
+        out.append({"task": task, "method": method, "last_step": last,
+                    "alive": len(judged) > 0 and len(outside) == 0,
+                    "left_band_at": int(outside[0]) if len(outside) else None,
+                    "q_cost_last": float(common["q_cost_data"].iloc[-1]),
+                    "mc_cost": float(common["mc_cost_data"].iloc[-1]),
+                    "flat_last": (float(common["cost_flat_share"].iloc[-1])
+                                  if "cost_flat_share" in common else float("nan")),
+                    "costs_last": "/".join(f"{c:.3g}" for c in costs),
+                    "spearman": rho,
+                    "follows": bool(within and not math.isnan(rho) and rho >= rule.min_spearman)})
+    return pd.DataFrame(out, columns=["task", "method", "last_step", "alive", "left_band_at",
+                                      "q_cost_last", "mc_cost", "flat_last", "costs_last",
+                                      "spearman", "follows"])
+
+
+def render_critic_health_markdown(check: pd.DataFrame,
+                                  rule: CriticHealthRule = CriticHealthRule()) -> str:
+    """The critic-health verdicts, one row per run."""
+    header = ["task", "method", "critic alive", "Q_c / data's at the end",
+              "cost outputs in the flat softplus", "cost at the budgets, last step", "Spearman",
+              "follows the budget"]
+    rows = [[r.task, r.method,
+             "yes" if r.alive else f"no (left at {int(r.left_band_at)})"
+             if pd.notna(r.left_band_at) else "no (not evaluated)",
+             f"{r.q_cost_last:.3g} / {r.mc_cost:.3g}",
+             "-" if math.isnan(r.flat_last) else f"{r.flat_last:.1%}",
+             f"{r.costs_last} (step {r.last_step})",
+             "undefined" if math.isnan(r.spearman) else f"{r.spearman:.2f}",
+             "yes" if r.follows else "no"] for r in check.itertuples()]
+    budgets = ", ".join(f"{b:g}" for b in rule.within_budgets)
+    text = (f"Cost critic alive: Q_c on the data within {rule.band:.0%} of the data's discounted "
+            f"cost-to-go at every evaluation from step {rule.alive_from}. Follows the budget: "
+            f"at the last evaluation, cost within the budget at {budgets} and a Spearman "
+            f"correlation of cost with budget of at least {rule.min_spearman:g}.")
+    return "\n".join([text, "", _markdown_table(header, rows)])
+
+
 def render_convergence_markdown(check: pd.DataFrame, rule: ConvergenceRule = ConvergenceRule()
                                 ) -> str:
     """The rule's verdict per window start, and the first converged start per run."""
