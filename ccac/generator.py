@@ -39,11 +39,12 @@ from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
 from ccac.device import resolve_device
 from ccac.io import load_checkpoint, load_weights, save_torch, write_csv, write_text
-from ccac.nets import clamp_straight_through, fused_adam, mlp
+from ccac.nets import KappaScale, clamp_straight_through, fused_adam, mlp
 
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
 DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/ccac.md)
+KAPPA_INPUTS = ("raw", "normalised", "log")
 
 
 class GeneratorError(ValueError):
@@ -65,6 +66,7 @@ class GeneratorConfig:
     ood_threshold: float = 0.5  # classifier score above which a pair counts as OOD
     holdout_fraction: float = 0.05  # share of episodes held out (never trained on) for metrics
     holdout_transitions: int = 4096  # at most this many held-out transitions per evaluation
+    kappa_input: str = "raw"  # networks' kappa input: raw (reference) | normalised (/ max) | log
 
     def __post_init__(self):
         for name in ("latent_dim", "hidden_dim", "hidden_layers", "batch_size"):
@@ -81,6 +83,9 @@ class GeneratorConfig:
             raise ValueError("beta must be >= 0; cvae_lr, classifier_lr and latent_clip > 0")
         if not 0.0 < self.ood_threshold < 1.0:
             raise ValueError(f"ood_threshold must be in (0, 1), got {self.ood_threshold}")
+        if self.kappa_input not in KAPPA_INPUTS:
+            raise ValueError(f"kappa_input must be one of {', '.join(KAPPA_INPUTS)}, got "
+                             f"{self.kappa_input!r}")
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -91,6 +96,17 @@ def _column(kappa: torch.Tensor | float, rows: int, like: torch.Tensor) -> torch
     """kappa as a ``(rows, 1)`` input column; a scalar or one-element budget is broadcast."""
     kappa = torch.as_tensor(kappa, dtype=like.dtype, device=like.device).reshape(-1)
     return kappa.expand(rows).reshape(rows, 1)
+
+
+def _kappa_scale(config: GeneratorConfig) -> KappaScale | None:
+    """The input scaling of ``kappa_input``; None for raw kappa, so a raw generator's weights
+    are exactly those of a file written before the setting existed."""
+    return None if config.kappa_input == "raw" else KappaScale(log=config.kappa_input == "log")
+
+
+def _kappa_feature(scale: KappaScale | None, kappa, rows: int, like: torch.Tensor):
+    column = _column(kappa, rows, like)
+    return column if scale is None else scale(column)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -114,6 +130,7 @@ class CVAE(nn.Module):
         # One linear output split into (mean, log-std): the same as two heads on a shared trunk.
         self.encoder = mlp(sa_dim + 1, 2 * config.latent_dim, config.hidden)
         self.decoder = mlp(config.latent_dim + 1, sa_dim, config.hidden)
+        self.kappa_scale = _kappa_scale(config)
         state_min = torch.as_tensor(state_min, dtype=torch.float32).reshape(obs_dim)
         state_max = torch.as_tensor(state_max, dtype=torch.float32).reshape(obs_dim)
         self.register_buffer("sa_low", torch.cat([state_min, -torch.ones(act_dim)]))
@@ -121,7 +138,7 @@ class CVAE(nn.Module):
 
     def encode(self, s, a, kappa) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean, log-std) of q(z | s, a, kappa), each ``(B, latent_dim)``."""
-        x = torch.cat([s, a, _column(kappa, s.shape[0], s)], dim=1)
+        x = torch.cat([s, a, _kappa_feature(self.kappa_scale, kappa, s.shape[0], s)], dim=1)
         mean, log_std = self.encoder(x).chunk(2, dim=1)
         return mean, log_std.clamp(self.log_std_min, self.log_std_max)
 
@@ -131,7 +148,8 @@ class CVAE(nn.Module):
         The clamp passes the gradient straight through, as the reference's in-place clamp
         does: a reconstruction outside the box is still pulled towards its target (a plain
         clamp gives it no gradient, so a decoder output that overshoots stays there)."""
-        sa = self.decoder(torch.cat([z, _column(kappa, z.shape[0], z)], dim=1))
+        sa = self.decoder(torch.cat([z, _kappa_feature(self.kappa_scale, kappa, z.shape[0], z)],
+                                    dim=1))
         if not torch.is_grad_enabled():
             return sa.clamp(self.sa_low, self.sa_high)
         return clamp_straight_through(sa, self.sa_low, self.sa_high)
@@ -149,10 +167,12 @@ class Classifier(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, config: GeneratorConfig):
         super().__init__()
         self.net = mlp(obs_dim + act_dim + 1, 1, config.hidden)
+        self.kappa_scale = _kappa_scale(config)
 
     def logits(self, s, a, kappa_bar) -> torch.Tensor:
         """``(B,)`` pre-sigmoid scores; ``kappa_bar`` is ``(B,)`` or one budget for all rows."""
-        return self.net(torch.cat([s, a, _column(kappa_bar, s.shape[0], s)], dim=1)).squeeze(1)
+        feature = _kappa_feature(self.kappa_scale, kappa_bar, s.shape[0], s)
+        return self.net(torch.cat([s, a, feature], dim=1)).squeeze(1)
 
     def forward(self, s, a, kappa_bar) -> torch.Tensor:
         return torch.sigmoid(self.logits(s, a, kappa_bar))
@@ -239,9 +259,15 @@ class Generator(nn.Module):
     @classmethod
     def for_dataset(cls, data: Dataset, config: GeneratorConfig = GeneratorConfig()
                     ) -> Generator:
-        """A fresh generator whose decoder bounds are the dataset's state min/max."""
-        return cls(data.obs_dim, data.act_dim, data.observations.min(axis=0),
-                   data.observations.max(axis=0), config, task=data.task)
+        """A fresh generator whose decoder bounds are the dataset's state min/max (and, unless
+        ``kappa_input`` is raw, whose kappa input maps the dataset's largest kappa to 1)."""
+        generator = cls(data.obs_dim, data.act_dim, data.observations.min(axis=0),
+                        data.observations.max(axis=0), config, task=data.task)
+        kappa_max = float(np.max(data.kappa, initial=0.0))
+        for scale in (generator.cvae.kappa_scale, generator.classifier.kappa_scale):
+            if scale is not None:
+                scale.set_from_max(kappa_max)
+        return generator
 
     @property
     def state_min(self) -> torch.Tensor:

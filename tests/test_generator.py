@@ -234,6 +234,72 @@ def test_classifier_labels_by_hand():
     assert loss.item() == pytest.approx(expected, rel=1e-6)
 
 
+LARGE_COSTS = [[25.0 * (k % 3)] * 10 for k in range(30)]  # kappa up to 500, as on CarCircle
+
+
+@pytest.mark.parametrize("kappa_input", ["normalised", "log"])
+def test_kappa_input_rescales_what_the_networks_see_and_is_saved(tmp_path, make_dataset,
+                                                                 kappa_input):
+    """With kappa_input set, encoder, decoder and classifier see kappa / max (or log1p(kappa)
+    / log1p(max)) of the training data, and the scale travels in the generator's file; raw kappa
+    (the reference) keeps the weights of a file written before the setting existed."""
+    data = make_dataset(LARGE_COSTS)
+    kappa_max = float(data.kappa.max())
+    assert kappa_max == 500.0
+    torch.manual_seed(0)
+    scaled = Generator.for_dataset(data, replace(SMALL, kappa_input=kappa_input))
+    raw = Generator.for_dataset(data, SMALL)
+    assert set(raw.state_dict()) == set(scaled.state_dict()) - {
+        "cvae.kappa_scale.scale", "classifier.kappa_scale.scale"}
+    raw.load_state_dict({k: v for k, v in scaled.state_dict().items() if "kappa_scale" not in k})
+
+    kappa = torch.tensor([0.0, 3.0, 120.0, 500.0])
+    seen = kappa / kappa_max if kappa_input == "normalised" else (torch.log1p(kappa)
+                                                                 / math.log1p(kappa_max))
+    s, a = torch.rand(4, OBS_DIM), torch.rand(4, ACT_DIM) * 2 - 1
+    z = torch.randn(4, SMALL.latent_dim)
+    for got, want in ((scaled.cvae.encode(s, a, kappa), raw.cvae.encode(s, a, seen)),
+                      ((scaled.cvae.decode(z, kappa),), (raw.cvae.decode(z, seen),)),
+                      ((scaled.classifier(s, a, kappa),), (raw.classifier(s, a, seen),))):
+        for x, y in zip(got, want):
+            torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+    # The labels compare raw budgets whatever the networks see.
+    assert ood_labels(kappa, torch.tensor(100.0)).tolist() == [0.0, 0.0, 1.0, 1.0]
+
+    path = tmp_path / "G.pt"
+    save_generator(scaled, path)
+    loaded = load_generator(path)
+    assert loaded.config.kappa_input == kappa_input
+    torch.testing.assert_close(loaded.classifier(s, a, kappa), scaled.classifier(s, a, kappa))
+
+
+def test_kappa_input_must_be_known():
+    with pytest.raises(ValueError, match="kappa_input must be one of raw, normalised, log"):
+        GeneratorConfig(kappa_input="scaled")
+
+
+def test_raw_budgets_of_hundreds_put_the_first_kl_at_the_log_std_clamp(make_dataset):
+    """Why the training KL on CarCircle read ~1e6 while the held-out KL read ~3: a fresh
+    encoder fed raw kappa of hundreds (CarCircle's data reach 250-500, BallRun's about 100)
+    puts log-std near its clamp of 15, so the first batches' KL is of order exp(2 x 15) and
+    dominates the mean logged over their interval. Budgets mapped into [0, 1] start near 1."""
+    data = make_dataset(LARGE_COSTS)
+    sampler = TransitionSampler(data, torch.device("cpu"), 0)
+    batch = sampler.sample(256)
+    first_kl = {}
+    for kappa_input in ("raw", "normalised"):
+        torch.manual_seed(0)
+        config = GeneratorConfig(kappa_input=kappa_input, batch_size=256)  # the reference sizes
+        generator = Generator.for_dataset(data, config)
+        with torch.no_grad():
+            mean, log_std = generator.cvae.encode(batch.obs, batch.act, batch.kappa)
+        first_kl[kappa_input] = float(gaussian_kl(mean, log_std).mean())
+        if kappa_input == "raw":
+            assert float(log_std.max()) > 10.0
+    assert first_kl["raw"] > 1e4
+    assert first_kl["normalised"] < 1.0
+
+
 def test_trainer_step_changes_both_networks_and_keeps_optimizer_state(learnable_data):
     generator = Generator.for_dataset(learnable_data, SMALL)
     trainer = GeneratorTrainer(generator)
