@@ -45,6 +45,9 @@ FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
 DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/ccac.md)
 KAPPA_INPUTS = ("raw", "normalised", "log")
+# Above this largest budget the training log notes that raw kappa can make the KL spike: on
+# CarCircle's data (up to ~250) it did; on BallRun's (up to ~90) it did not.
+RAW_KAPPA_WARNING = 150.0
 
 
 class GeneratorError(ValueError):
@@ -490,6 +493,12 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
             + (f"{held_data.n_episodes} episodes ({len(holdout)} transitions evaluated)"
                if held_data is not None else "nothing")
             + f"; config {json.dumps(asdict(config))}")
+        kappa_max = float(np.max(data.kappa, initial=0.0))
+        if config.kappa_input == "raw" and kappa_max > RAW_KAPPA_WARNING:
+            log(f"note: the data's kappa reaches {kappa_max:g} and the networks see it raw (the "
+                "reference): batches with the largest budgets can put the encoder's log-std "
+                "near its clamp, so the logged training KL may spike far above the held-out KL; "
+                "kappa_input=normalised maps kappa into [0, 1] (docs/findings.md, section 9)")
     else:
         log(f"resumed from {resume_from} at step {start_step}")
     log(device_line)

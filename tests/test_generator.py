@@ -300,6 +300,17 @@ def test_raw_budgets_of_hundreds_put_the_first_kl_at_the_log_std_clamp(make_data
     assert first_kl["normalised"] < 1.0
 
 
+def test_training_log_notes_raw_budgets_of_hundreds(tmp_path, make_dataset):
+    path = tmp_path / "large.parquet"
+    dataset.save(make_dataset(LARGE_COSTS), path)
+    for kappa_input, noted in (("raw", True), ("normalised", False)):
+        out = tmp_path / f"{kappa_input}.pt"
+        train_generator(path, out, steps=1, progress=False,
+                        overrides=SMALL_SETTINGS + [f"kappa_input={kappa_input}"])
+        text = log_paths(out)[1].read_text()
+        assert ("the data's kappa reaches 500 and the networks see it raw" in text) == noted
+
+
 def test_trainer_step_changes_both_networks_and_keeps_optimizer_state(learnable_data):
     generator = Generator.for_dataset(learnable_data, SMALL)
     trainer = GeneratorTrainer(generator)
