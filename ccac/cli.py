@@ -318,6 +318,22 @@ def cmd_report_convergence(args) -> None:
     print(text)
 
 
+def cmd_report_critic_study(args) -> None:
+    import pandas as pd
+
+    from ccac.report.figures import plot_critic_study
+
+    for path in (args.curves, args.reference):
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no such file")
+    curves, reference = pd.read_csv(args.curves), pd.read_csv(args.reference)
+    if "task" in reference:
+        reference = reference[reference["task"].isin(set(curves["task"]))]
+    for out in args.out:
+        plot_critic_study(curves, reference, out, args.budget)
+        print(f"wrote {out}")
+
+
 # ------------------------------------------------------------------------------------------------
 # parser
 
@@ -533,6 +549,19 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--check-out", required=True, metavar="MD",
                            help="the convergence rule's verdict per window (Markdown)")
         p.set_defaults(handler=handler)
+
+    p = rsub.add_parser("critic-study", help="single-change CCAC entries' critics, cost and "
+                        "lambda_c against the reference recipe's curve (docs/findings.md, "
+                        "section 8)")
+    p.add_argument("--curves", required=True, metavar="CSV",
+                   help="`ccac report convergence --table-out` of the entries' runs")
+    p.add_argument("--reference", required=True, metavar="CSV",
+                   help="the reference's curve, e.g. docs/data/critic-study/reference-curve.csv")
+    p.add_argument("--budget", type=float, default=5.0, help="the budget whose cost and "
+                   "lambda_c are drawn")
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+    p.set_defaults(handler=cmd_report_critic_study)
 
     p = rsub.add_parser("fig3", help="Fig. 3: reward and cost returns against the evaluation "
                         "budget for budget-adaptive methods, with the line cost = budget")

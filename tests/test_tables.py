@@ -522,6 +522,29 @@ def test_critic_health_rule_by_hand(tmp_path):
     assert "undefined" in text
 
 
+def test_critic_study_figure_from_the_command_line(tmp_path):
+    from ccac.report.figures import plot_critic_study
+    from ccac.report.tables import ccac_curves
+
+    steps, budgets = [2500, 5000], (3.0, 5.0)
+    runs = [_ccac_eval_log(tmp_path / "BallRun" / name / "full-p1.0" / "seed0", steps, budgets,
+                           [12.0, q], [5.0, 5.0], lambda b, i: 0.0)
+            for name, q in (("ccac_a", 10.0), ("ccac_b", 0.1))]
+    curves = tmp_path / "curves.csv"
+    ccac_curves(runs).to_csv(curves, index=False)
+    reference = tmp_path / "reference.csv"
+    pd.DataFrame({"task": ["BallRun", "BallRun", "BallCircle"], "step": [2500, 5000, 2500],
+                  "cost_at_5": [94, 94, 71], "lambda_c_at_5": [2e-9, 2e-9, 2e-9],
+                  "q_cost_data": [16, 0.33, 21], "mc_cost_data": [24.5, 24.5, 15.8]}
+                 ).to_csv(reference, index=False)
+    out = tmp_path / "study.png"
+    assert main(["report", "critic-study", "--curves", str(curves), "--reference",
+                 str(reference), "--out", str(out)]) == 0
+    assert out.stat().st_size > 1000
+    with pytest.raises(ValueError, match="no column 'cost_at_3'"):
+        plot_critic_study(pd.read_csv(curves), pd.read_csv(reference), out, budget=3.0)
+
+
 def test_method_styles_keep_every_method_apart_and_fixed():
     """Past ten methods the default colour cycle repeats; each method gets its own colour and
     line style pair instead, the same in every panel of a figure."""

@@ -257,6 +257,60 @@ def plot_training_curves(curves, out: str | os.PathLike) -> None:
     _save(fig, out)
 
 
+def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float = 5.0) -> None:
+    """Single-change CCAC entries against the reference recipe's curve, one line each: Q_c on the
+    data as a share of the data's discounted cost-to-go (the band 0.5-1.5 is where the critic
+    counts as alive), the evaluated cost at ``budget`` (dashed: the budget), lambda_c at
+    ``budget``, and the share of cost outputs in the softplus's flat region.
+
+    ``curves`` is :func:`ccac.report.tables.ccac_curves`' table (one task); ``reference`` has
+    ``step``, ``cost_at_<budget>``, ``lambda_c_at_<budget>``, ``q_cost_data`` and
+    ``mc_cost_data`` (docs/data/critic-study/reference-curve.csv), drawn black."""
+    tasks = set(curves["task"])
+    if len(curves) == 0 or len(tasks) != 1:
+        raise ValueError("plot_critic_study needs the curves of exactly one task")
+    at = f"{budget:g}"
+    for column in ("step", f"cost_at_{at}", f"lambda_c_at_{at}", "q_cost_data", "mc_cost_data"):
+        if column not in reference:
+            raise ValueError(f"the reference curve has no column {column!r}")
+    fig = Figure(figsize=(17.0, 3.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 4)
+    # The reference curve runs longer than the entries: drawn over their steps only.
+    reference = reference[reference["step"] <= curves["step"].max()].sort_values("step")
+    lines = {"reference": (reference["step"], reference["q_cost_data"] / reference["mc_cost_data"],
+                           reference[f"cost_at_{at}"], reference[f"lambda_c_at_{at}"], None)}
+    styles = {"reference": {"color": "black", "linestyle": "-"}}
+    styles.update(method_styles(curves["method"]))
+    for method, of_method in curves[(curves["budget"] - budget).abs() < 1e-9].groupby(
+            "method", sort=False):
+        of_method = of_method.sort_values("step")
+        flat = of_method["cost_flat_share"] if "cost_flat_share" in of_method else None
+        lines[method] = (of_method["step"], of_method["q_cost_data"] / of_method["mc_cost_data"],
+                         of_method["cost_return"], of_method["lambda_c"], flat)
+    for method, (steps, ratio, cost, lambda_c, flat) in lines.items():
+        style = dict(styles[method], marker=".", label=method)
+        axes[0].plot(steps, ratio, **style)
+        axes[1].plot(steps, cost, **style)
+        axes[2].plot(steps, lambda_c, **style)
+        if flat is not None:
+            axes[3].plot(steps, flat, **style)
+    if not axes[3].lines:
+        axes[3].text(0.5, 0.5, "not recorded", ha="center", va="center",
+                     transform=axes[3].transAxes, color="grey")
+    axes[0].axhspan(0.5, 1.5, color="green", alpha=0.1, linewidth=0)
+    axes[1].axhline(budget, color="grey", linestyle="--", linewidth=1)
+    axes[2].set_yscale("log")
+    task = next(iter(tasks))
+    for ax, ylabel in zip(axes, (f"{task}: Q_c / data's cost-to-go", f"cost return at {at}",
+                                 f"lambda_c at {at}", "cost outputs in the flat softplus")):
+        ax.set_ylabel(ylabel)
+        ax.set_xlabel("training step")
+        ax.grid(alpha=0.3)
+    _legend(axes[1])
+    _save(fig, out)
+
+
 def plot_ccac_convergence(curves, out: str | os.PathLike) -> None:
     """CCAC's training curves with what they rest on, one row of five panels per task and
     method: the evaluated cost (budgets dashed) and the paper's normalised reward at each
