@@ -1,6 +1,6 @@
 # The default grid: what `snakemake -j2 all` runs, sized to finish within three hours on a
-# 2-core laptop-class CPU (about 2.5-3 h from its jobs' measured costs). Every key is documented in config/README.md and
-# checked against workflow/schemas/config.schema.yaml (unknown keys are an error). A grid file
+# 2-core laptop-class CPU (2 h 31 min from a fresh clone on a 2-core AMD EPYC; what it gave:
+# docs/default-grid.md). Every key is documented in config/README.md and checked against workflow/schemas/config.schema.yaml (unknown keys are an error). A grid file
 # given with --configfile replaces this one whole.
 #
 # What it holds and why: one task, BallRun, the one whose reference CCAC training curve has been
@@ -21,7 +21,7 @@ filters: [full]
 methods:
   ccac:                       # the reference recipe: every setting at its default, the
     algo: ccac                # generator pre-trained and then fine-tuned beside the policy
-    steps: 15000              # the paper: 200000; BallRun's cost has entered its cheap phase here
+    steps: 15000              # the paper: 200000; BallRun's curve entered its cheap phase here
     overrides: {}
   bc_safe:
     algo: bc_safe
