@@ -1,7 +1,8 @@
 # The default grid: what `snakemake -j2 all` runs, sized to finish within three hours on a
 # 2-core laptop-class CPU (2 h 31 min from a fresh clone on a 2-core AMD EPYC; what it gave:
-# docs/default-grid.md). Every key is documented in config/README.md and checked against workflow/schemas/config.schema.yaml (unknown keys are an error). A grid file
-# given with --configfile replaces this one whole.
+# docs/default-grid.md). Every key is documented in config/README.md and checked against
+# workflow/schemas/config.schema.yaml (unknown keys are an error). A grid file given with
+# --configfile replaces this one whole.
 #
 # What it holds and why: one task, BallRun, the one whose reference CCAC training curve has been
 # measured (docs/findings.md, section 1: its cost settles in a cheap phase from about 15000
