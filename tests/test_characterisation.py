@@ -6,9 +6,9 @@ a SHA-256 digest and the sum of every parameter and buffer afterwards
 (`tests/data/characterisation.json`). CCAC's update was checked equal to its authors' code
 (docs/findings.md, section 4), so the fixture carries that check forward.
 
-On the CPU that wrote the fixture (its model is recorded) every digest must match bit for bit.
-Elsewhere float32 kernels may sum in another order, so only the metrics and sums are compared,
-at a tolerance loose enough for that. After a deliberate change, rewrite the fixture with
+On the CPU that wrote the fixture (its model and feature flags are recorded) and its torch,
+every digest and metric must match bit for bit. Elsewhere float32 kernels may sum in another
+order, so only the first update's metrics are compared, to 1e-4. After a deliberate change, rewrite the fixture with
 `CCAC_WRITE_CHARACTERISATION=1 .venv/bin/python -m pytest tests/test_characterisation.py` and
 say why in the commit.
 """
@@ -149,11 +149,8 @@ def test_three_updates_compute_what_they_computed(entry, fixture):
         assert changed == [], f"not bit-identical: {changed[:5]}"
         assert got["updates"] == want["updates"]
     else:
-        # Another CPU's float32 kernels: an Adam step on a near-zero gradient may go the other
-        # way (a difference of 2 x the learning rate), so this is a coarse check only.
-        for mine, theirs in zip(got["updates"], want["updates"]):
-            for key in theirs:
-                assert np.isclose(mine[key], theirs[key], rtol=1e-2, atol=1e-4), key
-        for key, value in got["tensors"].items():
-            assert np.isclose(value["abs_sum"], want["tensors"][key]["abs_sum"],
-                              rtol=1e-2, atol=1e-3), key
+        # Another CPU's float32 kernels sum in another order; once Adam has stepped, a
+        # near-zero gradient may step the other way (2 x the learning rate apart), so only the
+        # first update's metrics, from the seeded weights, are compared, and closely.
+        for key, value in want["updates"][0].items():
+            assert np.isclose(got["updates"][0][key], value, rtol=1e-4, atol=1e-6), key
