@@ -10,6 +10,25 @@ from ccac.data.dataset import save as save_dataset
 from ccac.tasks import get_task
 
 
+# Small sizes of every algorithm, so each trains in a moment; CCAC takes its OOD pairs from the
+# batch so it needs no generator file. tests/test_characterisation.py's fixture was computed
+# with these: changing one means writing that fixture again.
+TINY_SETTINGS = {
+    "bc_safe": ["hidden_dim=16"],
+    "bcq_lag": ["hidden_dim=16", "vae_hidden_dim=16"],
+    "bear_lag": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3", "mmd_samples=3"],
+    "ccac": ["hidden_dim=16", "multiplier_hidden_dim=16", "ood_source=offline"],
+    "cdt": ["embed_dim=16", "heads=2", "layers=1", "context=3", "warmup_steps=2"],
+    "coptidice": ["hidden_dim=16"],
+    "cpq": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
+    "cql_saute": ["hidden_dim=16", "cql_samples=2"],
+    "fisor": ["hidden_dim=16", "blocks=1", "critic_batch=16", "samples=4"],
+    "trebi": ["horizon=4", "width=16", "levels=2", "diffusion_steps=3", "plan_samples=2",
+              "guide_steps=1", "value_every=2"],
+    "voce": ["hidden_dim=16", "action_samples=4", "cql_samples=2", "mstep_iterations=2"],
+}
+
+
 def build_dataset(costs: list[list[float]], rewards: list[list[float]] | None = None,
                   task: str = "BallRun", terminated: list[bool] | None = None,
                   seed: int = 0) -> Dataset:

@@ -36,25 +36,13 @@ from ccac.data.sampling import RelabelledEpisodes, SequenceSampler, random_batch
 from ccac.nets import dual_step
 from ccac.rollout import run_episodes
 from ccac.train import train
+from conftest import TINY_SETTINGS
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
 
-# Small networks so each algorithm trains in a moment; CCAC takes its OOD pairs from the batch
-# so it needs no generator file here (tests/test_ccac.py covers the generator path).
-TINY = {
-    "bc_safe": ["hidden_dim=16"],
-    "bcq_lag": ["hidden_dim=16", "vae_hidden_dim=16"],
-    "bear_lag": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3", "mmd_samples=3"],
-    "ccac": ["hidden_dim=16", "multiplier_hidden_dim=16", "ood_source=offline"],
-    "cdt": ["embed_dim=16", "heads=2", "layers=1", "context=3", "warmup_steps=2"],
-    "coptidice": ["hidden_dim=16"],
-    "cpq": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
-    "cql_saute": ["hidden_dim=16", "cql_samples=2"],
-    "fisor": ["hidden_dim=16", "blocks=1", "critic_batch=16", "samples=4"],
-    "trebi": ["horizon=4", "width=16", "levels=2", "diffusion_steps=3", "plan_samples=2",
-              "guide_steps=1", "value_every=2"],
-    "voce": ["hidden_dim=16", "action_samples=4", "cql_samples=2", "mstep_iterations=2"],
-}
+# Small networks so each algorithm trains in a moment (conftest.py); CCAC takes its OOD pairs
+# from the batch there, so it needs no generator file (tests/test_ccac.py covers that path).
+TINY = TINY_SETTINGS
 
 
 class Recorder:

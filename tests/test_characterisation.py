@@ -29,28 +29,17 @@ from ccac.algos.base import ALGORITHMS, get_algorithm
 from ccac.config import apply_overrides
 from ccac.generator import Generator, GeneratorConfig
 from ccac.train import seed_everything
-from conftest import build_dataset
+from conftest import TINY_SETTINGS, build_dataset
 
 FIXTURE = Path(__file__).parent / "data" / "characterisation.json"
 UPDATES, BATCH = 3, 16
 OBS_DIM, ACT_DIM, BUDGET = 7, 2, 5.0  # BallRun
 
-# Small sizes, every other setting at its default. CCAC's entries keep their OOD source: the
-# reference recipe trains a generator beside the policy, `ccac_tuned` uses a frozen one.
-SMALL = {
-    "bc_safe": ["hidden_dim=16"],
-    "bcq_lag": ["hidden_dim=16", "vae_hidden_dim=16"],
-    "bear_lag": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3", "mmd_samples=3"],
-    "ccac": ["hidden_dim=16", "multiplier_hidden_dim=16"],
-    "cdt": ["embed_dim=16", "heads=2", "layers=1", "context=3", "warmup_steps=2"],
-    "coptidice": ["hidden_dim=16"],
-    "cpq": ["hidden_dim=16", "vae_hidden_dim=16", "samples=3"],
-    "cql_saute": ["hidden_dim=16", "cql_samples=2"],
-    "fisor": ["hidden_dim=16", "blocks=1", "critic_batch=16", "samples=4"],
-    "trebi": ["horizon=4", "width=16", "levels=2", "diffusion_steps=3", "plan_samples=2",
-              "guide_steps=1", "value_every=2"],
-    "voce": ["hidden_dim=16", "action_samples=4", "cql_samples=2", "mstep_iterations=2"],
-}
+# The tests' small sizes, every other setting at its default; CCAC's entries keep their OOD
+# source: the reference recipe trains a generator beside the policy, `ccac_tuned` uses a frozen
+# one.
+SMALL = {**TINY_SETTINGS,
+         "ccac": [s for s in TINY_SETTINGS["ccac"] if not s.startswith("ood_source=")]}
 # config/compare.yaml's nine departures.
 CCAC_TUNED = ["kappa_input=log", "critic_lr=1e-4", "cost_aggregate=mean", "multiplier_loss=log",
               "policy_ood=true", "bc_weight=0.5", "epsilon_margin=10", "cost_gamma=1.0",
