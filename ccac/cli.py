@@ -323,9 +323,6 @@ def cmd_report_critic_study(args) -> None:
 
     from ccac.report.figures import plot_critic_study
 
-    for path in (args.curves, args.reference):
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"{path}: no such file")
     curves, reference = pd.read_csv(args.curves), pd.read_csv(args.reference)
     if "task" in reference:
         reference = reference[reference["task"].isin(set(curves["task"]))]

@@ -36,13 +36,12 @@ from ccac.data.sampling import RelabelledEpisodes, SequenceSampler, random_batch
 from ccac.nets import dual_step
 from ccac.rollout import run_episodes
 from ccac.train import train
-from conftest import TINY_SETTINGS
+from conftest import TINY_SETTINGS as TINY
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
 
-# Small networks so each algorithm trains in a moment (conftest.py); CCAC takes its OOD pairs
-# from the batch there, so it needs no generator file (tests/test_ccac.py covers that path).
-TINY = TINY_SETTINGS
+# TINY: small networks so each algorithm trains in a moment (conftest.py); CCAC takes its OOD
+# pairs from the batch there, so it needs no generator file (tests/test_ccac.py covers that path).
 
 
 class Recorder:

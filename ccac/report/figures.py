@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 
 from ccac.data.dataset import Dataset
 from ccac.io import atomic_path
+from ccac.report.tables import CriticHealthRule
 from ccac.tasks import get_task
 
 FIGURE_FORMATS = {".png": "png", ".pdf": "pdf"}
@@ -257,10 +258,11 @@ def plot_training_curves(curves, out: str | os.PathLike) -> None:
     _save(fig, out)
 
 
-def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float = 5.0) -> None:
+def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float = 5.0,
+                      rule: CriticHealthRule = CriticHealthRule()) -> None:
     """Single-change CCAC entries against the reference recipe's curve, one line each: Q_c on the
-    data as a share of the data's discounted cost-to-go (the band 0.5-1.5 is where the critic
-    counts as alive), the evaluated cost at ``budget`` (dashed: the budget), lambda_c at
+    data as a share of the data's discounted cost-to-go (shaded: the rule's band, where the
+    critic counts as alive), the evaluated cost at ``budget`` (dashed: the budget), lambda_c at
     ``budget``, and the share of cost outputs in the softplus's flat region.
 
     ``curves`` is :func:`ccac.report.tables.ccac_curves`' table (one task); ``reference`` has
@@ -298,7 +300,7 @@ def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float =
     if not axes[3].lines:
         axes[3].text(0.5, 0.5, "not recorded", ha="center", va="center",
                      transform=axes[3].transAxes, color="grey")
-    axes[0].axhspan(0.5, 1.5, color="green", alpha=0.1, linewidth=0)
+    axes[0].axhspan(1 - rule.band, 1 + rule.band, color="green", alpha=0.1, linewidth=0)
     axes[1].axhline(budget, color="grey", linestyle="--", linewidth=1)
     axes[2].set_yscale("log")
     task = next(iter(tasks))
