@@ -214,7 +214,7 @@ def cmd_diagnose(args) -> None:
                                   cost_excess_by_kappa, critic_report, multiplier_gradients,
                                   run_generator, start_state_cost_values)
 
-    from ccac.device import resolve_device
+    from ccac.runtime import resolve_device
 
     device, device_line = resolve_device(args.device)
     print(device_line, file=sys.stderr)

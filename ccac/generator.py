@@ -23,7 +23,6 @@ each under a temporary name and renamed, so ``G.pt`` exists only for finished ru
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -31,15 +30,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from tqdm import tqdm
 
 from ccac.config import apply_overrides
 from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
-from ccac.device import resolve_device
-from ccac.io import load_checkpoint, load_weights, save_torch, write_csv, write_text
+from ccac.io import load_weights, save_torch
 from ccac.nets import KappaScale, clamp_straight_through, fused_adam, mlp
+from ccac.runtime import TrainingLoop, flush_denormals, resolve_device, seed_everything
 
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
@@ -444,16 +442,16 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     the same command resumes from it (on a CPU the result equals an unbroken run). Returns the
     trained generator (still trainable, on the training device).
     """
-    # Imported here: the training loop may come to import this module (the fine-tune option).
-    from ccac.train import check_resumable, flush_denormals, line_logger, seed_everything
-
     config = apply_overrides(GeneratorConfig(), list(overrides))
-    if steps <= 0 or log_every <= 0 or (checkpoint_every is not None and checkpoint_every <= 0):
-        raise ValueError("steps, log_every and checkpoint_every must be positive")
-    data = dataset_io.load(data_path)
-    torch_device, device_line = resolve_device(device)
     out = Path(out)
     csv_path, text_path = log_paths(out)
+    run = {"data_resolved": str(Path(data_path).resolve()), "seed": seed,
+           "config": asdict(config)}
+    loop = TrainingLoop(desc="generator", steps=steps, log_every=log_every,
+                        checkpoint_every=checkpoint_every, checkpoint_path=checkpoint_path(out),
+                        csv_path=csv_path, text_path=text_path, run=run, progress=progress)
+    data = dataset_io.load(data_path)
+    torch_device, device_line = resolve_device(device)
 
     flush_denormals()
     seed_everything(seed)
@@ -466,26 +464,15 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     rng.manual_seed(seed + 1)  # a stream apart from the sampler's
     holdout = None if held_data is None else HoldoutSet(held_data, config, torch_device, seed + 2)
 
-    lines: list[str] = []
-    rows: list[dict] = []
-    sums: dict[str, torch.Tensor | float] = {}
-    count, start_step, elapsed_before = 0, 0, 0.0
-    run = {"data_resolved": str(Path(data_path).resolve()), "seed": seed,
-           "config": asdict(config)}
-    resume_from = checkpoint_path(out)
-    state = load_checkpoint(resume_from) if checkpoint_every else None
-    if state is not None:
-        check_resumable(resume_from, state["run"], run, state["step"], steps)
-        generator.load_state_dict(state["weights"])
-        trainer.load_state_dict(state["optimizers"])
-        sampler.set_state(state["sampler"])
-        rng.set_state(state["rng"])
-        start_step, elapsed_before = state["step"], state["elapsed_s"]
-        rows, lines, sums, count = (state["log_rows"], state["log_lines"], state["log_sums"],
-                                    state["log_count"])
-    log = line_logger(lines, progress)
+    saved = loop.restore()
+    if saved is not None:
+        generator.load_state_dict(saved["weights"])
+        trainer.load_state_dict(saved["optimizers"])
+        sampler.set_state(saved["sampler"])
+        rng.set_state(saved["rng"])
+    log = loop.log
 
-    if start_step == 0:
+    if not loop.resumed:
         log(f"generator on {data_path} (task {data.task}, seed {seed}, device {torch_device}, "
             f"{steps} steps)")
         log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
@@ -500,48 +487,20 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
                 "near its clamp, so the logged training KL may spike far above the held-out KL; "
                 "kappa_input=normalised maps kappa into [0, 1] (docs/findings.md, section 9)")
     else:
-        log(f"resumed from {resume_from} at step {start_step}")
+        log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
     log(device_line)
-    write_text(text_path, "\n".join(lines) + "\n")
+    loop.write_text_log()
 
-    def save_checkpoint(step: int, elapsed: float) -> None:
-        # Tensors, numbers, strings and lists only: loadable with weights_only=True.
-        state = {"run": run, "step": step, "elapsed_s": elapsed,
-                 "weights": generator.state_dict(), "optimizers": trainer.state_dict(),
-                 "sampler": sampler.get_state(), "rng": rng.get_state(), "log_rows": rows,
-                 "log_lines": lines, "log_sums": {k: float(v) for k, v in sums.items()},
-                 "log_count": count}
-        save_torch(state, resume_from)
-
-    started = time.perf_counter()
-    bar = tqdm(total=steps, initial=start_step, disable=not progress, desc="generator",
-               dynamic_ncols=True)
-    for step in range(start_step + 1, steps + 1):
-        metrics = trainer.update(sampler.sample(config.batch_size), rng)
-        for key, value in metrics.items():
-            sums[key] = sums.get(key, 0.0) + value
-        count += 1
-        bar.update(1)
-        if step % log_every == 0 or step == steps:
-            means = {key: float(total) / count for key, total in sums.items()}
-            if holdout is not None:
-                means.update(holdout.evaluate(generator))
-            elapsed = elapsed_before + time.perf_counter() - started
-            rows.append({"step": step, "time_s": round(elapsed, 3), **means})
-            sums, count = {}, 0
-            log(f"step {step}/{steps}  " + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
-                + f"  ({elapsed:.1f} s)")
-            bar.set_postfix(means)
-            write_csv(csv_path, rows)
-            write_text(text_path, "\n".join(lines) + "\n")
-        if checkpoint_every and (step % checkpoint_every == 0 or step == steps):
-            save_checkpoint(step, elapsed_before + time.perf_counter() - started)
-    bar.close()
+    loop.run_steps(lambda: trainer.update(sampler.sample(config.batch_size), rng),
+                   lambda: {"weights": generator.state_dict(), "optimizers": trainer.state_dict(),
+                            "sampler": sampler.get_state(), "rng": rng.get_state()},
+                   log_metrics=None if holdout is None else lambda: holdout.evaluate(generator))
+    rows = loop.rows
 
     save_generator(generator, out, data_path=data_path, seed=seed, steps=steps,
                    final=rows[-1] if rows else {})
     log(f"wrote {out}")
-    write_text(text_path, "\n".join(lines) + "\n")
+    loop.write_text_log()
     return generator
 
 

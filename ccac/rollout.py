@@ -27,7 +27,7 @@ from tqdm import tqdm
 from ccac import metrics
 from ccac.algos.base import load_policy, read_run_config, run_file
 from ccac.data import dataset
-from ccac.device import resolve_device
+from ccac.runtime import resolve_device
 from ccac.envs import EnvPool
 from ccac.io import atomic_path
 from ccac.tasks import Task, get_task
@@ -206,7 +206,7 @@ def rollout_to_file(policy_dir, task_name: str, budgets, episodes: int, seed: in
                     reference_data=None, switch=None, progress: bool = True, trace_out=None,
                     device: str = "cpu") -> pd.DataFrame:
     """Evaluate the policy of a run directory and write one row per episode to ``out``, its
-    networks on ``device`` (``auto`` as ``ccac.device.resolve_device``; a diffusion planner's
+    networks on ``device`` (``auto`` as ``ccac.runtime.resolve_device``; a diffusion planner's
     sampling is most of a rollout's time).
 
     ``reference_data`` is the dataset for the paper's reward range (default: the policy's

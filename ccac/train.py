@@ -20,88 +20,20 @@ from __future__ import annotations
 import json
 import random
 import sys
-import time
 from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ccac.algos.base import Algorithm, get_algorithm
 from ccac.config import apply_overrides
 from ccac.data import dataset
-from ccac.device import resolve_device
-from ccac.io import load_checkpoint, save_torch, write_csv, write_text
+from ccac.io import save_torch, write_csv, write_text
+from ccac.runtime import (TrainingLoop, flush_denormals, plain, resolve_device,
+                          seed_everything)
 from ccac.tasks import get_task
-
-
-class ResumeError(ValueError):
-    pass
-
-
-def line_logger(lines: list[str], progress: bool):
-    """A ``log(message)`` that keeps every line (for the run's text log) and prints it: through
-    tqdm beside a progress bar, else plainly, so a quiet run's redirected output (e.g. a
-    Snakemake log) has it too."""
-
-    def log(message: str) -> None:
-        lines.append(message)
-        if progress:
-            tqdm.write(message)
-        else:
-            print(message, flush=True)
-
-    return log
-
-
-def flush_denormals() -> None:
-    """Treat denormal floats as zero on the CPU. A multiplier at its lower clamp backpropagates
-    gradients around 1e-39, and matmuls over denormals run ~100x slower (557 ms instead of
-    3 ms for 512 x 512 here): a CCAC run slowed from 90 to 180 ms per step."""
-    torch.set_flush_denormal(True)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)  # also seeds every CUDA device
-
-
-def _rng_state() -> dict:
-    """The global generators' states as tensors and plain values, so a checkpoint loads with
-    ``weights_only=True`` (no pickled numpy objects)."""
-    kind, keys, position, has_gauss, gauss = np.random.get_state()
-    version, internal, gauss_next = random.getstate()
-    state = {"torch": torch.get_rng_state(),
-             "numpy": {"kind": str(kind), "keys": torch.from_numpy(keys.astype(np.int64)),
-                       "position": int(position), "has_gauss": int(has_gauss),
-                       "gauss": float(gauss)},
-             "random": {"version": int(version), "internal": list(internal),
-                        "gauss_next": gauss_next}}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    numpy_state = state["numpy"]
-    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32),
-                         numpy_state["position"], numpy_state["has_gauss"],
-                         numpy_state["gauss"]))
-    python_state = state["random"]
-    random.setstate((python_state["version"], tuple(python_state["internal"]),
-                     python_state["gauss_next"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _plain(value):
-    """``value`` with numpy scalars and str subclasses (torch's version) as plain Python
-    values, which ``weights_only`` loading accepts."""
-    return json.loads(json.dumps(value, default=float))
 
 
 # What a run writes before policy.pt; a failed run without a checkpoint removes them.
@@ -205,20 +137,6 @@ RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved",
                "generator_resolved")
 
 
-def check_resumable(path: Path, saved: dict, current: dict, step: int, steps: int,
-                    keys=None) -> None:
-    """ResumeError unless the checkpoint at ``path`` (of the run described by ``saved``, at
-    ``step``) continues the run ``current`` asks for: the same ``keys`` (default: all of
-    ``current``'s) and no further than ``steps``."""
-    mismatched = [key for key in (current if keys is None else keys)
-                  if saved.get(key) != current[key]]
-    if mismatched:
-        raise ResumeError(f"{path} belongs to a different run ({', '.join(mismatched)} "
-                          "differ); delete it or choose another --out")
-    if step > steps:
-        raise ResumeError(f"{path} is at step {step}, beyond --steps {steps}")
-
-
 def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
           budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
           device: str = "auto", progress: bool = True, log_every: int = 1000,
@@ -271,86 +189,53 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
                         "train_episodes": train_data.n_episodes,
                         "train_transitions": len(train_data)},
         }
+        loop = TrainingLoop(desc=cls.name, steps=steps, log_every=log_every,
+                            checkpoint_every=checkpoint_every,
+                            checkpoint_path=out / "checkpoint.pt",
+                            csv_path=out / "train_log.csv", text_path=out / "train.log",
+                            run=run, resume_keys=RESUME_KEYS, progress=progress)
+        eval_rows: list[dict] = []
+        saved = loop.restore()
+        if saved is not None:
+            agent.load_state_dict(saved["algo"])
+            sampler.set_state(saved["sampler"])
+            eval_rows = saved["eval_rows"]
 
-        start_step, elapsed_before, rows, lines, eval_rows = 0, 0.0, [], [], []
-        # Metric sums since the last log row; checkpointed so a resumed row averages the same steps.
-        sums: dict[str, float | torch.Tensor] = {}
-        count = 0
-        checkpoint_path = out / "checkpoint.pt"
-        checkpoint = load_checkpoint(checkpoint_path) if checkpoint_every else None
-        if checkpoint is not None:
-            check_resumable(checkpoint_path, checkpoint["run"], run, checkpoint["step"], steps,
-                            RESUME_KEYS)
-            agent.load_state_dict(checkpoint["algo"])
-            sampler.set_state(checkpoint["sampler"])
-            _set_rng_state(checkpoint["rng"])
-            start_step, elapsed_before = checkpoint["step"], checkpoint["elapsed_s"]
-            rows, lines = checkpoint["log_rows"], checkpoint["log_lines"]
-            sums, count = checkpoint["log_sums"], checkpoint["log_count"]
-            eval_rows = checkpoint.get("eval_rows", [])
-
-        log = line_logger(lines, progress)
-
-        if start_step == 0:
+        log = loop.log
+        if not loop.resumed:
             log(f"{cls.name} on {data_path} (task {task.name}, budget {budget:g}, seed {seed}, "
                 f"device {torch_device})")
             log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
                 f"{len(train_data)} transitions; config {json.dumps(asdict(config))}")
         else:
-            log(f"resumed from {checkpoint_path} at step {start_step}")
+            log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
         log(device_line)
         (out / "policy.pt").unlink(missing_ok=True)  # an earlier run's; config.json is this one's
         write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
-        write_text(out / "train.log", "\n".join(lines) + "\n")
-
-        def save_checkpoint(step: int, elapsed: float) -> None:
-            save_torch({"step": step, "elapsed_s": elapsed, "run": _plain(run),
-                         "algo": agent.state_dict(optimizers=True), "sampler": sampler.get_state(),
-                         "rng": _rng_state(), "log_rows": _plain(rows), "log_lines": lines,
-                         "log_sums": {key: float(value) for key, value in sums.items()},
-                         "log_count": count, "eval_rows": _plain(eval_rows)},
-                        checkpoint_path)
+        loop.write_text_log()
 
         evaluate = None
         if eval_every:
             evaluate = PeriodicEvaluation(task, eval_budgets or [budget], eval_episodes,
                                           seed=EVAL_SEED_OFFSET + seed, data=data)
 
-        started = time.perf_counter()
-        bar = tqdm(total=steps, initial=start_step, disable=not progress, desc=cls.name,
-                   dynamic_ncols=True)
-        for step in range(start_step + 1, steps + 1):
-            metrics = agent.update(sampler.sample(config.batch_size))
-            for key, value in metrics.items():
-                sums[key] = sums.get(key, 0.0) + value
-            count += 1
-            bar.update(1)
-            if step % log_every == 0 or step == steps:
-                elapsed = elapsed_before + time.perf_counter() - started
-                means = {key: float(total) / count for key, total in sums.items()}
-                rows.append({"step": step, "time_s": round(elapsed, 3), **means})
-                sums, count = {}, 0
-                log(f"step {step}/{steps}  " + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
-                    + f"  ({elapsed:.1f} s)")
-                bar.set_postfix(means)
-                write_csv(out / "train_log.csv", rows)
-                write_text(out / "train.log", "\n".join(lines) + "\n")
+        def after_step(step: int) -> None:
             if evaluate is not None and (step % eval_every == 0 or step == steps):
-                eval_rows += evaluate(agent, step)
+                eval_rows.extend(evaluate(agent, step))
                 last = eval_rows[-1]
-                log(f"eval at step {step}: budget {last['budget']:g}  reward {last['reward_return']:.1f}"
-                    f"  cost {last['cost_return']:.2f}")
+                log(f"eval at step {step}: budget {last['budget']:g}  "
+                    f"reward {last['reward_return']:.1f}  cost {last['cost_return']:.2f}")
                 write_csv(out / "eval_log.csv", eval_rows)
-            if checkpoint_every and (step % checkpoint_every == 0 or step == steps):
-                save_checkpoint(step, elapsed_before + time.perf_counter() - started)
-        bar.close()
+
+        loop.run_steps(lambda: agent.update(sampler.sample(config.batch_size)),
+                       lambda: {"algo": agent.state_dict(optimizers=True),
+                                "sampler": sampler.get_state(), "eval_rows": plain(eval_rows)},
+                       after_step=after_step)
         if evaluate is not None:
             evaluate.close()
             write_csv(out / "eval_log.csv", eval_rows)
-        # Again here: a run resumed from its final checkpoint takes no step above.
-        write_csv(out / "train_log.csv", rows)
 
         save_torch(agent.state_dict(optimizers=False), out / "policy.pt")
         log(f"wrote {out / 'policy.pt'}")
-        write_text(out / "train.log", "\n".join(lines) + "\n")
+        loop.write_text_log()
         return agent

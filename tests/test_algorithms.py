@@ -162,7 +162,7 @@ def test_the_training_loop_reads_metrics_back_only_at_its_log_steps(data_file, t
     monkeypatch.undo()
     rows = pd.read_csv(tmp_path / "run" / "train_log.csv")
     metrics = [column for column in rows.columns if column not in ("step", "time_s")]
-    in_loop = [call for call in calls if call[1] == "ccac/train.py"]
+    in_loop = [call for call in calls if call[1] == "ccac/runtime.py"]
     # One conversion per metric and log row (2 rows of 6 steps), not one per step.
     assert len(rows) == 2 and len(in_loop) == 2 * len(metrics), in_loop
 

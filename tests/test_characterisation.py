@@ -28,7 +28,7 @@ import torch
 from ccac.algos.base import ALGORITHMS, get_algorithm
 from ccac.config import apply_overrides
 from ccac.generator import Generator, GeneratorConfig
-from ccac.train import seed_everything
+from ccac.runtime import seed_everything
 from conftest import TINY_SETTINGS, build_dataset
 
 FIXTURE = Path(__file__).parent / "data" / "characterisation.json"

@@ -1,12 +1,12 @@
-"""Which device a stage runs on, and that it says so (ccac.device)."""
+"""Which device a stage runs on, and that it says so (ccac.runtime)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from ccac import device as device_module
-from ccac.device import resolve_device, visible_gpu
+from ccac import runtime as device_module
+from ccac.runtime import resolve_device, visible_gpu
 
 
 @pytest.fixture

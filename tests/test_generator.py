@@ -30,7 +30,7 @@ from ccac.generator import (
     split_episodes,
     train_generator,
 )
-from ccac.train import ResumeError
+from ccac.runtime import ResumeError
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
 SMALL = GeneratorConfig(latent_dim=8, hidden_dim=32, batch_size=64)

@@ -1,0 +1,280 @@
+"""What every training stage needs around its update: the device, seeding, the log, and a loop
+that checkpoints and resumes.
+
+* ``resolve_device("auto")`` takes the first CUDA device when torch can use one, else the CPU,
+  and returns a one-line reason with it, which every torch stage (train, train-generator,
+  rollout, diagnose) writes to its log. A GPU that torch cannot use is the silent failure this
+  guards against: a job holding a GPU node with a CPU build of torch installed would otherwise
+  train on the CPU without a word, so that case is a warning naming the cause.
+* ``seed_everything`` seeds torch, numpy and ``random``; ``flush_denormals`` keeps tiny
+  gradients from slowing CPU matmuls.
+* :class:`TrainingLoop` runs ``steps`` updates with a progress bar, averages their metrics over
+  each log interval into a CSV and a text log, and with ``checkpoint_every`` saves and restores
+  everything the loop owns (step, elapsed time, the log so far, the global random generators)
+  beside what the stage adds (weights, optimisers, samplers). ``ccac train`` and
+  ``ccac train-generator`` are this loop around different updates.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import random
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ccac.io import load_checkpoint, save_torch, write_csv, write_text
+
+# ---------------------------------------------------------------------------------------------
+# The device
+
+INSTALL_HINT = ("install a CUDA build of torch into the project's environment (README, "
+                "'On a GPU machine')")
+
+
+def visible_gpu() -> str | None:
+    """What shows an NVIDIA GPU to this process without asking torch (a driver's device node,
+    its /proc entry, or nvidia-smi on PATH), or None. CUDA_VISIBLE_DEVICES set to nothing
+    (or -1) hides every GPU, as it does from CUDA."""
+    if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
+        return None
+    for pattern in ("/dev/nvidia[0-9]*", "/proc/driver/nvidia/gpus/*"):
+        found = sorted(glob.glob(pattern))
+        if found:
+            return found[0]
+    return shutil.which("nvidia-smi")
+
+
+def resolve_device(device: str) -> tuple[torch.device, str]:
+    """The torch device for ``device`` (``auto``, ``cpu``, ``cuda`` or ``cuda:N``) and a line
+    saying which was chosen and why; a GPU torch cannot use makes that line a warning. A CUDA
+    device asked for by name that torch cannot use is an error."""
+    cuda = torch.cuda.is_available()
+    if device == "auto":
+        if cuda:
+            return torch.device("cuda"), (f"device: cuda (auto: CUDA available, "
+                                          f"{torch.cuda.get_device_name(0)})")
+        gpu = visible_gpu()
+        if gpu is None:
+            return torch.device("cpu"), "device: cpu (auto: no CUDA device)"
+        if torch.version.cuda is None:
+            why = f"the installed torch {torch.__version__} is a CPU build; {INSTALL_HINT}"
+        else:
+            why = (f"torch {torch.__version__} (CUDA {torch.version.cuda}) cannot use it: "
+                   "check the driver and CUDA_VISIBLE_DEVICES")
+        return torch.device("cpu"), (f"warning: device: cpu, although a GPU is present ({gpu}): "
+                                     f"{why}")
+    try:
+        resolved = torch.device(device)
+    except RuntimeError as error:
+        raise ValueError(f"device {device!r}: {error}") from None
+    if resolved.type == "cuda" and not cuda:
+        if torch.version.cuda is None:
+            raise ValueError(f"device {device!r} requested, but the installed torch "
+                             f"{torch.__version__} is a CPU build; {INSTALL_HINT}")
+        raise ValueError(f"device {device!r} requested but CUDA is not available")
+    return resolved, f"device: {resolved} (as requested)"
+
+
+# ---------------------------------------------------------------------------------------------
+# Seeds and numerics
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)  # also seeds every CUDA device
+
+
+def flush_denormals() -> None:
+    """Treat denormal floats as zero on the CPU. A multiplier at its lower clamp backpropagates
+    gradients around 1e-39, and matmuls over denormals run about 100x slower."""
+    torch.set_flush_denormal(True)
+
+
+def rng_state() -> dict:
+    """The global generators' states as tensors and plain values, so a checkpoint loads with
+    ``weights_only=True`` (no pickled numpy objects)."""
+    kind, keys, position, has_gauss, gauss = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    state = {"torch": torch.get_rng_state(),
+             "numpy": {"kind": str(kind), "keys": torch.from_numpy(keys.astype(np.int64)),
+                       "position": int(position), "has_gauss": int(has_gauss),
+                       "gauss": float(gauss)},
+             "random": {"version": int(version), "internal": list(internal),
+                        "gauss_next": gauss_next}}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    numpy_state = state["numpy"]
+    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32),
+                         numpy_state["position"], numpy_state["has_gauss"],
+                         numpy_state["gauss"]))
+    python_state = state["random"]
+    random.setstate((python_state["version"], tuple(python_state["internal"]),
+                     python_state["gauss_next"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def plain(value):
+    """``value`` with numpy scalars and str subclasses (torch's version) as plain Python
+    values, which ``weights_only`` loading accepts."""
+    return json.loads(json.dumps(value, default=float))
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging
+
+
+def line_logger(lines: list[str], progress: bool) -> Callable[[str], None]:
+    """A ``log(message)`` that keeps every line (for the run's text log) and prints it: through
+    tqdm beside a progress bar, else plainly, so a quiet run's redirected output (e.g. a
+    Snakemake log) has it too."""
+
+    def log(message: str) -> None:
+        lines.append(message)
+        if progress:
+            tqdm.write(message)
+        else:
+            print(message, flush=True)
+
+    return log
+
+
+# ---------------------------------------------------------------------------------------------
+# Resuming
+
+
+class ResumeError(ValueError):
+    pass
+
+
+def check_resumable(path: Path, saved: dict, current: dict, step: int, steps: int,
+                    keys=None) -> None:
+    """ResumeError unless the checkpoint at ``path`` (of the run described by ``saved``, at
+    ``step``) continues the run ``current`` asks for: the same ``keys`` (default: all of
+    ``current``'s) and no further than ``steps``."""
+    mismatched = [key for key in (current if keys is None else keys)
+                  if saved.get(key) != current[key]]
+    if mismatched:
+        raise ResumeError(f"{path} belongs to a different run ({', '.join(mismatched)} "
+                          "differ); delete it or choose another --out")
+    if step > steps:
+        raise ResumeError(f"{path} is at step {step}, beyond --steps {steps}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+
+
+class TrainingLoop:
+    """``steps`` calls of an update, logged and checkpointed; resumable.
+
+    ``run`` describes the run (what config.json holds); a checkpoint resumes only a run whose
+    ``resume_keys`` of it are equal (default: every key). The loop's own state is the step,
+    the elapsed time, the log rows and lines so far and the metric sums of the open log
+    interval, so a resumed row averages the same steps as an unbroken run's, and the global
+    random generators. The stage's state (weights, optimisers, its sampler) is what
+    ``stage_state()`` returns, saved under the checkpoint's ``stage`` key.
+
+    Use: build the stage's objects (which may draw from the seeded generators), then
+    ``restore()``: None on a fresh start, else the checkpointed stage state to load; then
+    ``run(update, stage_state)``.
+    """
+
+    def __init__(self, *, desc: str, steps: int, log_every: int, checkpoint_every: int | None,
+                 checkpoint_path: Path, csv_path: Path, text_path: Path, run: dict,
+                 resume_keys=None, progress: bool = True):
+        for name, value in (("steps", steps), ("log_every", log_every),
+                            ("checkpoint_every", checkpoint_every)):
+            if value is not None and value <= 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        self.desc, self.steps, self.log_every = desc, steps, log_every
+        self.checkpoint_every, self.checkpoint_path = checkpoint_every, checkpoint_path
+        self.csv_path, self.text_path, self.run = csv_path, text_path, run
+        self.resume_keys, self.progress = resume_keys, progress
+        self.start_step, self.elapsed_before = 0, 0.0
+        self.rows: list[dict] = []
+        self.lines: list[str] = []
+        self.sums: dict[str, float | torch.Tensor] = {}
+        self.count = 0
+        self.log = line_logger(self.lines, progress)
+
+    def restore(self) -> dict | None:
+        """Resume from the checkpoint if there is one (checked to continue this run): the
+        loop's state and the global generators are restored, the stage's state returned."""
+        state = load_checkpoint(self.checkpoint_path) if self.checkpoint_every else None
+        if state is None:
+            return None
+        check_resumable(self.checkpoint_path, state["run"], self.run, state["step"],
+                        self.steps, self.resume_keys)
+        self.start_step, self.elapsed_before = state["step"], state["elapsed_s"]
+        self.rows, self.sums, self.count = state["log_rows"], state["log_sums"], state["log_count"]
+        self.lines[:] = state["log_lines"]
+        set_rng_state(state["rng"])
+        return state["stage"]
+
+    @property
+    def resumed(self) -> bool:
+        return self.start_step > 0
+
+    def write_text_log(self) -> None:
+        write_text(self.text_path, "\n".join(self.lines) + "\n")
+
+    def _save(self, step: int, elapsed: float, stage: dict) -> None:
+        # Tensors, numbers, strings and lists only: loadable with weights_only=True.
+        save_torch({"run": plain(self.run), "step": step, "elapsed_s": elapsed,
+                    "rng": rng_state(), "log_rows": plain(self.rows), "log_lines": self.lines,
+                    "log_sums": {key: float(value) for key, value in self.sums.items()},
+                    "log_count": self.count, "stage": stage}, self.checkpoint_path)
+
+    def run_steps(self, update: Callable[[], dict], stage_state: Callable[[], dict],
+                  log_metrics: Callable[[], dict] | None = None,
+                  after_step: Callable[[int], None] | None = None) -> None:
+        """From the first step not yet taken to ``steps``: ``update()`` returns the step's
+        metrics (0-d tensors are summed on their device and read back only at log steps);
+        ``log_metrics()`` adds evaluated figures to each log row (a held-out loss);
+        ``after_step(step)`` runs after the step's logging, before its checkpoint."""
+        started = time.perf_counter()
+        bar = tqdm(total=self.steps, initial=self.start_step, disable=not self.progress,
+                   desc=self.desc, dynamic_ncols=True)
+        for step in range(self.start_step + 1, self.steps + 1):
+            for key, value in update().items():
+                self.sums[key] = self.sums.get(key, 0.0) + value
+            self.count += 1
+            bar.update(1)
+            if step % self.log_every == 0 or step == self.steps:
+                means = {key: float(total) / self.count for key, total in self.sums.items()}
+                if log_metrics is not None:
+                    means.update(log_metrics())
+                elapsed = self.elapsed_before + time.perf_counter() - started
+                self.rows.append({"step": step, "time_s": round(elapsed, 3), **means})
+                self.sums, self.count = {}, 0
+                self.log(f"step {step}/{self.steps}  "
+                         + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
+                         + f"  ({elapsed:.1f} s)")
+                bar.set_postfix(means)
+                write_csv(self.csv_path, self.rows)
+                self.write_text_log()
+            if after_step is not None:
+                after_step(step)
+            if self.checkpoint_every and (step % self.checkpoint_every == 0
+                                          or step == self.steps):
+                self._save(step, self.elapsed_before + time.perf_counter() - started,
+                           stage_state())
+        bar.close()
+        # Again here: a run resumed from its final checkpoint takes no step above.
+        if self.rows:
+            write_csv(self.csv_path, self.rows)
