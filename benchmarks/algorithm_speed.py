@@ -47,12 +47,12 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from ccac.algos.base import get_algorithm
-from ccac.algos.registry import ALGORITHMS
+from ccac.algos.registry import ALGORITHMS, DEFAULT_STEPS
 from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.tasks import get_task
 
-OVERRIDES = {"ccac": ["ood_source=offline"]}
+OVERRIDES = {name: ["ood_source=offline"] for name in ("ccac", "ccac_variant", "ccac_tuned")}
 
 
 ACT_STATES = 10  # states per act call: one per env of a rollout of 10 episodes
@@ -156,11 +156,11 @@ def main() -> int:
                                                    args.set)
             results.append(update)
             act_ms.append(act)
-        hours = cls.default_steps * min(results) / 1000 / 3600
+        hours = DEFAULT_STEPS[name] * min(results) / 1000 / 3600
         batch_size = apply_overrides(cls.Config(), args.set).batch_size
         print(f"{name:<11} {batch_size:>5} "
               + " ".join(f"{ms:>10.1f}" for ms in results)
-              + f" {cls.default_steps:>14,} {hours:>7.1f} {min(act_ms):>7.1f} {ops:>6} "
+              + f" {DEFAULT_STEPS[name]:>14,} {hours:>7.1f} {min(act_ms):>7.1f} {ops:>6} "
               f"{gflop:>7.2f}", flush=True)
     return 0
 

@@ -20,7 +20,7 @@ import torch
 from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.sampling import TransitionSampler
-from ccac.generator import (
+from ccac.algos.ccac.generator import (
     Generator,
     GeneratorConfig,
     GeneratorTrainer,

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import yaml
 
+from ccac.algos.registry import get_config_class
+from ccac.config import apply_overrides
 from ccac.tasks import get_task
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,10 +52,9 @@ def runs(grid: dict):
 
 
 def needs_generator(entry: dict) -> bool:
-    overrides = entry.get("overrides") or {}
-    return entry["algo"] == "ccac" and (
-        str(overrides.get("ood_source", "cvae")) not in ("offline", "none")
-        or str(overrides.get("policy_ood", False)).lower() in ("true", "1"))
+    settings = apply_overrides(get_config_class(entry["algo"])(),
+                               [f"{k}={v}" for k, v in (entry.get("overrides") or {}).items()])
+    return getattr(settings, "uses_generator", False)
 
 
 def rollout_budgets(grid: dict, task: str) -> int:
@@ -71,9 +72,7 @@ SIZE_SETTINGS = {"batch_size", "hidden_dim", "embed_dim", "layers", "heads", "wi
 
 def resized(entry: dict) -> bool:
     """Whether the entry sets a size other than its algorithm's default."""
-    from ccac.algos.base import get_algorithm
-
-    defaults = get_algorithm(entry["algo"]).Config()
+    defaults = get_config_class(entry["algo"])()
     return any(key in SIZE_SETTINGS and str(value) != str(getattr(defaults, key, value))
                for key, value in (entry.get("overrides") or {}).items())
 

@@ -10,7 +10,7 @@ verdict replaced by a random one with --flag-share (default 0.5).
 
 The first table is the policy update alone (generator frozen), in three implementations:
 
-    chosen   ccac.algos.ccac.CCAC as it trains
+    chosen   ccac.algos.ccac.method.CCAC as it trains
     naive    the same update with each critic ensemble evaluated one member at a time
              (ccac.nets.LoopEnsembleCritic): the ratio is what batching the ensemble buys
     plain    naive, and also no gathering of flagged OOD rows, no once-per-budget multiplier
@@ -19,7 +19,7 @@ The first table is the policy update alone (generator frozen), in three implemen
 The second is the reference recipe (docs/ccac.md: the generator pre-trained for M steps, then
 fine-tuned one step per policy step for N steps):
 
-    pretrain   one generator pre-training step (ccac.generator.GeneratorTrainer.update)
+    pretrain   one generator pre-training step (ccac.algos.ccac.generator.GeneratorTrainer.update)
     recipe     one policy-phase step: the policy update plus the generator's fine-tuning step
                (CCAC with its default generator_mode=finetune)
 
@@ -49,9 +49,10 @@ from dataclasses import fields
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from ccac.algos.ccac import CCAC, CCACConfig
+from ccac.algos.ccac.config import CCACConfig
+from ccac.algos.ccac.method import CCAC
 from ccac.data.sampling import Batch, random_batch
-from ccac.generator import Generator, GeneratorTrainer, load_generator
+from ccac.algos.ccac.generator import Generator, GeneratorTrainer, load_generator
 from ccac.nets import LoopEnsembleCritic
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
@@ -74,7 +75,7 @@ class NaiveCCAC(CCAC):
 
 
 class PlainCCAC(NaiveCCAC):
-    """Also without the other implementation choices of ccac.algos.ccac: every OOD candidate and
+    """Also without the other implementation choices of ccac.algos.ccac.method: every OOD candidate and
     every batch row through critic and multipliers (the GPU path), and torch's default Adam."""
 
     def __init__(self, *args, **kwargs):

@@ -14,6 +14,8 @@ import signal
 import sys
 from pathlib import Path
 
+from ccac.algos.registry import ALGORITHMS
+
 
 class CLIError(ValueError):
     """A bad command-line value; reported as ``error: ...`` with exit status 2."""
@@ -58,6 +60,60 @@ def _int_at_least(minimum: int, kind: str):
 
 _positive_int = _int_at_least(1, "positive")
 _non_negative_int = _int_at_least(0, "non-negative")
+
+
+# ------------------------------------------------------------------------------------------------
+# options several subcommands share, defined once
+
+
+def _figures_option(p) -> None:
+    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
+                   help="figure files (.png and/or .pdf)")
+
+
+def _table_option(p, what: str = "the numbers plotted") -> None:
+    p.add_argument("--table-out", required=True, metavar="CSV", help=what)
+
+
+SEED_TABLE = "the numbers plotted: mean and std over seeds per task, method, {}"
+
+
+def _rollouts_option(p, what: str) -> None:
+    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE", help=what)
+
+
+def _runs_option(p, what: str) -> None:
+    p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
+                   help=f"run directories of `{what}`, laid out as "
+                   ".../<task>/<method>/<dataset>/seed<S>")
+
+
+def _policy_option(p) -> None:
+    p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
+
+
+def _device_option(p) -> None:
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
+
+
+def _settings_option(p, what: str) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"override a setting of {what}")
+
+
+def _quiet_option(p) -> None:
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _loop_options(p, log_what: str, checkpoint_what: str) -> None:
+    """The training loop's: seed, log interval and checkpoints (ccac.runtime.TrainingLoop)."""
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
+                   help=f"write a log row ({log_what}) every K steps")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
+                   help=f"save {checkpoint_what} every K steps; rerunning the command resumes "
+                   "from it")
+
 
 
 # ------------------------------------------------------------------------------------------------
@@ -198,7 +254,7 @@ def cmd_report_fig4(args) -> None:
 
 
 def cmd_report_fig6(args) -> None:
-    from ccac.diagnostics import cost_values_of_runs
+    from ccac.algos.ccac.diagnostics import cost_values_of_runs
     from ccac.report.figures import plot_cost_values
     from ccac.report.tables import cost_value_summary
 
@@ -210,7 +266,7 @@ def cmd_report_fig6(args) -> None:
 def cmd_diagnose(args) -> None:
     from ccac.algos.base import load_policy
     from ccac.data import dataset
-    from ccac.diagnostics import (action_preference, classifier_preference,
+    from ccac.algos.ccac.diagnostics import (action_preference, classifier_preference,
                                   cost_excess_by_kappa, critic_report, multiplier_gradients,
                                   run_generator, start_state_cost_values)
 
@@ -233,15 +289,15 @@ def cmd_diagnose(args) -> None:
 
 
 def cmd_settings(args) -> None:
-    from ccac.algos.base import ALGORITHMS, get_algorithm
+    from ccac.algos.registry import get_config_class
     from ccac.config import describe
 
     if args.name == "generator":
-        from ccac.generator import GeneratorConfig as config_class
+        from ccac.algos.ccac.config import GeneratorConfig as config_class
     elif args.name == "collect":
-        from ccac.data.collect import CollectConfig as config_class
+        from ccac.data.collect_config import CollectConfig as config_class
     elif args.name in ALGORITHMS:
-        config_class = get_algorithm(args.name).Config
+        config_class = get_config_class(args.name)
     else:
         raise CLIError(f"unknown name {args.name!r}; known: {', '.join(ALGORITHMS)}, "
                        "generator, collect")
@@ -250,7 +306,7 @@ def cmd_settings(args) -> None:
 
 
 def cmd_train_generator(args) -> None:
-    from ccac.generator import DEFAULT_STEPS, train_generator
+    from ccac.algos.ccac.generator import DEFAULT_STEPS, train_generator
 
     train_generator(data_path=args.data, out=args.out,
                     steps=DEFAULT_STEPS if args.steps is None else args.steps, seed=args.seed,
@@ -346,10 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive_int, required=True, help="environment steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output dataset (.parquet)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a collection setting (`ccac settings collect`; a task's own "
-                   "collect_settings in ccac/tasks.py come first)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _settings_option(p, "the collection (`ccac settings collect`; a task's own "
+                     "collect_settings in ccac/tasks.py come first)")
+    _quiet_option(p)
     p.set_defaults(handler=cmd_collect)
 
     data = sub.add_parser("dataset", help="inspect, convert and filter datasets")
@@ -374,8 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = dsub.add_parser("plot", help="scatter of trajectories' (cost return, reward return)")
     p.add_argument("paths", nargs="+", help="datasets; one panel each")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
+    _figures_option(p)
     p.add_argument("--budget", type=float, default=None, help="draw a dashed budget line")
     p.set_defaults(handler=cmd_dataset_plot)
 
@@ -412,20 +466,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="training dataset (.parquet)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--steps", type=_positive_int, default=None,
-                   help="gradient steps (default: the algorithm's)")
-    p.add_argument("--seed", type=int, default=0)
+                   help="gradient steps (default: the algorithm's authors')")
+    _loop_options(p, "train_log.csv: mean update metrics", "checkpoint.pt")
     p.add_argument("--budget", type=float, default=None,
                    help="cost budget for fixed-threshold methods (default: the task's)")
     p.add_argument("--generator", default=None, metavar="G.pt",
                    help="generator file from `ccac train-generator` (CCAC's OOD pairs; needed "
                    "unless --set ood_source=offline or none)")
-    p.add_argument("--device", default="auto", help=DEVICE_HELP)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override an algorithm setting (`ccac settings ALGO` lists them)")
-    p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
-                   help="write a train_log.csv row (mean update metrics) every K steps")
-    p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
-                   help="save checkpoint.pt every K steps; rerunning the command resumes from it")
+    _device_option(p)
+    _settings_option(p, "the algorithm (`ccac settings ALGO` lists them)")
     p.add_argument("--eval-every", type=_positive_int, default=None, metavar="K",
                    help="roll the policy out every K steps into eval_log.csv (training curves "
                    "only: the saved policy is always the final one)")
@@ -433,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes per budget of each periodic evaluation")
     p.add_argument("--eval-budgets", type=_budgets, default=None, metavar="B,B,...",
                    help="budgets of the periodic evaluation (default: the training budget)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _quiet_option(p)
     p.set_defaults(handler=cmd_train)
 
     p = sub.add_parser("diagnose", help="health of a trained CCAC policy's critics and actor "
@@ -441,10 +490,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "softplus saturation, saturated actions, Q_c at start states per budget, "
                        "the actor's systematic shift from the data's actions, Q_c's pull and "
                        "(with the run's generator) the OOD classifier's")
-    p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
+    _policy_option(p)
     p.add_argument("--data", required=True, help="its training dataset (.parquet)")
     p.add_argument("--rows", type=_positive_int, default=4096, help="transitions to sample")
-    p.add_argument("--device", default="auto", help=DEVICE_HELP)
+    _device_option(p)
     p.add_argument("--budgets", type=_budgets, default=[3.0, 5.0, 7.0, 9.0],
                    help="budgets of the start-state Q_c and classifier reports "
                    "(comma-separated)")
@@ -452,8 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("settings", help="list the settings of an algorithm (or of the "
                        "generator or the collection) with their defaults and meanings")
-    p.add_argument("name", help="an algorithm (ccac, bc_safe, cql_saute, bcq_lag, bear_lag, "
-                   "cpq, coptidice, cdt), generator or collect")
+    p.add_argument("name", help=f"an algorithm ({', '.join(ALGORITHMS)}), generator or collect")
     p.set_defaults(handler=cmd_settings)
 
     p = sub.add_parser("train-generator", help="train CCAC's generator (CVAE + OOD classifier) "
@@ -463,20 +511,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "it (G.train_log.csv, G.train.log)")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="gradient steps (default: 200000, the reference M)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto", help=DEVICE_HELP)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a generator setting (see ccac.generator.GeneratorConfig)")
-    p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
-                   help="write a log row (mean train losses, held-out metrics) every K steps")
-    p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
-                   help="save G.checkpoint.pt beside --out every K steps; rerunning the "
-                   "command resumes from it")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _loop_options(p, "mean train losses, held-out metrics", "G.checkpoint.pt beside --out")
+    _device_option(p)
+    _settings_option(p, "the generator (`ccac settings generator` lists them)")
+    _quiet_option(p)
     p.set_defaults(handler=cmd_train_generator)
 
     p = sub.add_parser("rollout", help="evaluate a policy at cost budgets")
-    p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
+    _policy_option(p)
     p.add_argument("--task", required=True)
     p.add_argument("--budgets", type=_budgets, required=True, help="comma-separated, e.g. 3,5,7")
     p.add_argument("--episodes", type=_positive_int, default=20, help="episodes per budget")
@@ -485,12 +527,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-data", default=None,
                    help="dataset for the paper's normalisation (default: the policy's training "
                    "data); give the unfiltered dataset under the partial-data filter")
-    p.add_argument("--device", default="auto", help=DEVICE_HELP)
+    _device_option(p)
     p.add_argument("--switch", type=_switch, default=None, metavar="STEP:BUDGET",
                    help="change the remaining budget's target at a time step (Fig. 4)")
     p.add_argument("--trace-out", default=None, metavar="PATH",
                    help="also write one row per time step (reward, cost, kappa) to PATH (.parquet)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _quiet_option(p)
     p.set_defaults(handler=cmd_rollout)
 
     report = sub.add_parser("report", help="the paper's tables from rollout files")
@@ -498,10 +540,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = rsub.add_parser("table1", help="Table 1: normalised reward and cost per task and "
                         "method at the task's evaluation budget, mean +- std over seeds")
-    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
-                   help="rollout files (.parquet) of the runs on the whole dataset; task, "
-                   "method and seed come from their columns or from the path "
-                   ".../<task>/<method>/<dataset>/seed<S>.parquet")
+    _rollouts_option(p, "rollout files (.parquet) of the runs on the whole dataset; task, "
+                     "method and seed come from their columns or from the path "
+                     ".../<task>/<method>/<dataset>/seed<S>.parquet")
     p.add_argument("--out-prefix", required=True, metavar="PREFIX",
                    help="writes PREFIX.csv, PREFIX.md and PREFIX.tex")
     p.add_argument("--kind", choices=["table1", "table2", "table6"], default="table1",
@@ -511,9 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = rsub.add_parser("table4", help="Table 4 and Fig. 2: normalised reward and cost against "
                         "the data fraction")
-    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
-                   help="rollout files laid out as .../<task>/<method>/<filter>-p<fraction>/"
-                   "seed<S>.parquet")
+    _rollouts_option(p, "rollout files laid out as .../<task>/<method>/<filter>-p<fraction>/"
+                     "seed<S>.parquet")
     p.add_argument("--out-prefix", required=True, metavar="PREFIX",
                    help="writes PREFIX.csv and PREFIX.md")
     p.add_argument("--figure-out", nargs="+", required=True, metavar="FIGURE",
@@ -522,11 +562,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = rsub.add_parser("fig5", help="Fig. 5: normalised reward and cost of CCAC's OOD-source "
                         "variants (or any entries) as bars")
-    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
-                   help="rollout files of the entries to compare; labelled as for table1")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
-    p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
+    _rollouts_option(p, "rollout files of the entries to compare; labelled as for table1")
+    _figures_option(p)
+    _table_option(p)
     p.set_defaults(handler=cmd_report_fig5)
 
     for name, help_text, handler in (
@@ -536,12 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
              "critics on the data, and whether the critics have converged",
              cmd_report_convergence)):
         p = rsub.add_parser(name, help=help_text)
-        p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
-                       help="run directories of `ccac train --eval-every K`, laid out as "
-                       ".../<task>/<method>/<dataset>/seed<S>")
-        p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                       help="figure files (.png and/or .pdf)")
-        p.add_argument("--table-out", required=True, metavar="CSV", help="the numbers plotted")
+        _runs_option(p, "ccac train --eval-every K")
+        _figures_option(p)
+        _table_option(p)
         if name == "convergence":
             p.add_argument("--check-out", required=True, metavar="MD",
                            help="the convergence rule's verdict per window (Markdown)")
@@ -556,19 +591,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the reference's curve, e.g. docs/data/critic-study/reference-curve.csv")
     p.add_argument("--budget", type=float, default=5.0, help="the budget whose cost and "
                    "lambda_c are drawn")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
+    _figures_option(p)
     p.set_defaults(handler=cmd_report_critic_study)
 
     p = rsub.add_parser("fig3", help="Fig. 3: reward and cost returns against the evaluation "
                         "budget for budget-adaptive methods, with the line cost = budget")
-    p.add_argument("--rollouts", nargs="+", required=True, metavar="FILE",
-                   help="rollout files (.parquet) with several budgets each; labelled as for "
-                   "table1")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
-    p.add_argument("--table-out", required=True, metavar="CSV",
-                   help="the numbers plotted: mean and std over seeds per task, method, budget")
+    _rollouts_option(p, "rollout files (.parquet) with several budgets each; labelled as for "
+                     "table1")
+    _figures_option(p)
+    _table_option(p, SEED_TABLE.format("budget"))
     p.set_defaults(handler=cmd_report_fig3)
 
     p = rsub.add_parser("fig4", help="Fig. 4: cumulative reward and cost over an episode whose "
@@ -576,24 +607,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--traces", nargs="+", required=True, metavar="FILE",
                    help="per-step files of `ccac rollout --switch --trace-out`, laid out as "
                    ".../<task>/<method>/<dataset>/seed<S>.parquet")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
-    p.add_argument("--table-out", required=True, metavar="CSV",
-                   help="the numbers plotted: mean and std over seeds per task, method, step")
+    _figures_option(p)
+    _table_option(p, SEED_TABLE.format("step"))
     p.set_defaults(handler=cmd_report_fig4)
 
     p = rsub.add_parser("fig6", help="Fig. 6: Q_c of in-distribution and of flagged OOD pairs "
                         "against the budget (CCAC runs with a generator; no rollouts)")
-    p.add_argument("--runs", nargs="+", required=True, metavar="DIR",
-                   help="run directories of `ccac train --algo ccac`, laid out as "
-                   ".../<task>/<method>/<dataset>/seed<S>")
+    _runs_option(p, "ccac train --algo ccac")
     p.add_argument("--budgets", type=_budgets, required=True, help="comma-separated, e.g. 3,5,7")
     p.add_argument("--samples", type=_positive_int, default=4096,
                    help="dataset pairs and generated pairs per budget and run")
-    p.add_argument("--out", nargs="+", required=True, metavar="FIGURE",
-                   help="figure files (.png and/or .pdf)")
-    p.add_argument("--table-out", required=True, metavar="CSV",
-                   help="the numbers plotted: mean and std over seeds per task, method, budget")
+    _figures_option(p)
+    _table_option(p, SEED_TABLE.format("budget"))
     p.set_defaults(handler=cmd_report_fig6)
     return parser
 

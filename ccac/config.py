@@ -16,7 +16,9 @@ def apply_overrides(config, overrides: list[str]):
         if not sep:
             raise ValueError(f"override {item!r} is not KEY=VALUE")
         if key not in known:
-            raise ValueError(f"unknown setting {key!r}; known: {', '.join(known)}")
+            # A config class may say where a setting it lacks lives (CCAC's departures).
+            hint = getattr(type(config), "UNKNOWN_SETTING_HINT", "")
+            raise ValueError(f"unknown setting {key!r}; known: {', '.join(known)}{hint}")
         default = getattr(config, key)
         try:
             if text.strip().lower() in ("none", "null") and "None" in str(known[key].type):

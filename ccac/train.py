@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ccac.algos.base import Algorithm, get_algorithm
+from ccac.algos.registry import DEFAULT_STEPS
 from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.io import save_torch, write_csv, write_text
@@ -145,7 +146,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
           eval_budgets: list[float] | None = None) -> Algorithm:
     """Train ``algo`` on the dataset at ``data_path`` into ``out_dir``; returns the algorithm.
 
-    ``steps`` defaults to the algorithm's ``default_steps``, ``budget`` to the task's
+    ``steps`` defaults to the algorithm's ``DEFAULT_STEPS`` (registry), ``budget`` to the task's
     evaluation budget; ``overrides`` are ``key=value`` settings of the algorithm's config.
     ``generator`` is a generator file (``ccac train-generator``) for algorithms that use one
     (CCAC); it is recorded in config.json, and a trained policy acts without it.
@@ -157,7 +158,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     data = dataset.load(data_path)
     task = get_task(data.task)
     budget = task.eval_budget if budget is None else float(budget)
-    steps = cls.default_steps if steps is None else int(steps)
+    steps = DEFAULT_STEPS[cls.name] if steps is None else int(steps)
     for name, value in (("steps", steps), ("log_every", log_every),
                         ("checkpoint_every", checkpoint_every), ("eval_every", eval_every),
                         ("eval_episodes", eval_episodes)):

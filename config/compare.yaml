@@ -16,20 +16,10 @@ methods:
     algo: ccac
     steps: 20000
     overrides: {}
-  ccac_tuned:
-    algo: ccac
-    steps: 4000
-    overrides:
-      kappa_input: log
-      critic_lr: 1.0e-4
-      cost_aggregate: mean
-      multiplier_loss: log
-      policy_ood: true
-      bc_weight: 0.5
-      epsilon_margin: 10
-      cost_gamma: 1.0
-      cost_bootstrap: data
-      generator_mode: frozen
+  ccac_tuned:                 # nine departures and a frozen generator, as the defaults of
+    algo: ccac_tuned          # `ccac settings ccac_tuned`: kappa_input log, critic_lr 1e-4,
+    steps: 4000               # cost_aggregate mean, multiplier_loss log, policy_ood, bc_weight
+    overrides: {}             # 0.5, epsilon_margin 10, cost_gamma 1, cost_bootstrap data
   bc_safe:
     algo: bc_safe
     filters: [full]

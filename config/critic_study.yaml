@@ -1,7 +1,7 @@
 # Why the reference cost critic dies, and which single change keeps it alive
-# (docs/findings.md, section 8): the reference CCAC recipe with one setting changed per entry,
-# on BallRun, training seed 0, the generator pre-trained for 20000 steps once and shared by every
-# entry (as in section 1), then 15000 policy steps with a periodic evaluation every 2500 steps
+# (docs/findings.md, section 8): the reference CCAC recipe with one departure switched on per
+# entry (`ccac_variant`, whose defaults are the reference), on BallRun, training seed 0, the
+# generator pre-trained for 20000 steps once and shared by every entry (as in section 1), then 15000 policy steps with a periodic evaluation every 2500 steps
 # (budgets 3 / 5 / 7 / 9, 10 curve episodes each) that records the multipliers, the flagged
 # share, Q_c and Q_r on the data against the data's returns and the share of cost outputs in
 # the softplus's flat region:
@@ -20,31 +20,31 @@ methods:
   # (a) the mean over the four cost members, in the targets and for the actor, instead of the
   # minimum (an optimistic, downward-biased cost estimate that bootstrapping compounds) ...
   ccac_cost_mean:
-    algo: ccac
+    algo: ccac_variant
     steps: 15000
     overrides: {cost_aggregate: mean}
   # ... and the maximum, the pessimistic side.
   ccac_cost_max:
-    algo: ccac
+    algo: ccac_variant
     steps: 15000
     overrides: {cost_aggregate: max}
   # (b) a linear cost and reward output: a softplus passes no gradient once its input is
   # negative, so the OOD term cannot push a critic up from there.
   ccac_linear_critic:
-    algo: ccac
+    algo: ccac_variant
     steps: 15000
     overrides: {critic_output: linear}
   # (c) the multipliers' loss on log lambda: the reference loss's gradient scales with lambda,
   # so a multiplier at its floor (e^-20) barely moves.
   ccac_log_multiplier:
-    algo: ccac
+    algo: ccac_variant
     steps: 15000
     overrides: {multiplier_loss: log}
   # (d) the cost target at the data's next action instead of the actor's: section 1's Q_c fell
   # from 16 to 0.3 between steps 2500 and 5000 while lambda_c sat at its floor, so the OOD
   # term was off and the Bellman backup alone, at actions the data never took, pulled it down.
   ccac_data_bootstrap:
-    algo: ccac
+    algo: ccac_variant
     steps: 15000
     overrides: {cost_bootstrap: data}
 

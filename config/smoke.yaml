@@ -13,14 +13,12 @@ methods:
     steps: 50
     overrides: {}
   ccac_tuned:                 # compare.yaml's nine departures, generator frozen
-    algo: ccac
+    algo: ccac_tuned
     tasks: [BallRun]          # the variants run on one task: every algorithm runs on both
     filters: [full]
     fractions: [1.0]
     steps: 50
-    overrides: {kappa_input: log, critic_lr: 1.0e-4, cost_aggregate: mean,
-                multiplier_loss: log, policy_ood: true, bc_weight: 0.5, epsilon_margin: 10,
-                cost_gamma: 1.0, cost_bootstrap: data, generator_mode: frozen}
+    overrides: {}
   bc_safe:
     algo: bc_safe
     filters: [full]           # the partial filter leaves no trajectory within its budget

@@ -557,9 +557,31 @@ def test_every_setting_is_documented_beside_its_field(name, capsys):
 def test_registry_names_which_algorithms_adapt_to_the_budget():
     from ccac.algos.registry import BUDGET_ADAPTIVE
 
+    from ccac.algos.registry import CCAC_FAMILY, CONFIGS, DEFAULT_STEPS, get_config_class
+
     adaptive = {name for name in ALGORITHMS if get_algorithm(name).budget_adaptive}
-    assert adaptive == BUDGET_ADAPTIVE == {"ccac", "cdt", "cql_saute", "trebi"}
+    assert adaptive == BUDGET_ADAPTIVE == CCAC_FAMILY | {"cdt", "cql_saute", "trebi"}
     assert all(get_algorithm(name).name == name for name in ALGORITHMS)
+    # Each algorithm's settings class and authors' schedule, named without importing it.
+    assert set(CONFIGS) == set(DEFAULT_STEPS) == set(ALGORITHMS)
+    assert all(get_config_class(name) is get_algorithm(name).Config for name in ALGORITHMS)
+    assert all(isinstance(DEFAULT_STEPS[name], int) and DEFAULT_STEPS[name] > 0
+               for name in ALGORITHMS)
+
+
+def test_the_settings_and_the_registry_import_no_torch():
+    """The workflow checks a grid's settings when it loads: that must not import torch."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from ccac.algos.registry import ALGORITHMS, get_config_class; "
+            "from ccac.algos.ccac.config import GeneratorConfig; "
+            "from ccac.data.collect_config import CollectConfig; "
+            "[get_config_class(name)() for name in ALGORITHMS]; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "False"
 
 
 def test_polyak_update_by_hand():

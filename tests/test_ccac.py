@@ -14,13 +14,19 @@ import pytest
 import torch
 
 from ccac import cli
-from ccac.algos import ccac as C
+from ccac.algos.ccac import config as settings
+from ccac.algos.ccac import method as C
+from ccac.algos.ccac import variants as V
 from ccac.algos.base import AlgoConfig, Algorithm, get_algorithm, load_policy
-from ccac.algos.ccac import CCAC, CCACConfig
+from ccac.algos.ccac.config import CCACConfig, CCACVariantConfig
+from ccac.algos.ccac.method import CCAC
+from ccac.algos.ccac.variants import CCACVariant
+from ccac.algos.registry import DEFAULT_STEPS
+from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.sampling import Batch, TransitionSampler, random_batch
-from ccac.diagnostics import cost_values_by_budget
-from ccac.generator import Generator, GeneratorConfig, load_generator, save_generator
+from ccac.algos.ccac.diagnostics import cost_values_by_budget
+from ccac.algos.ccac.generator import Generator, GeneratorConfig, load_generator, save_generator
 from ccac.nets import (
     EnsembleCritic,
     LoopEnsembleCritic,
@@ -35,8 +41,18 @@ TINY_OVERRIDES = [f"{k}={v}" for k, v in TINY.items()]
 TINY_GENERATOR = GeneratorConfig(latent_dim=4, hidden_dim=16)
 
 
+PAPER_FIELDS = {f.name for f in fields(CCACConfig)}
+
+
 def tiny_config(**changes) -> CCACConfig:
-    return replace(CCACConfig(**TINY), **changes)
+    """The paper's config, or the variant's where a change is a departure."""
+    departure = not set(changes) <= PAPER_FIELDS or changes.get("epsilon") == "data"
+    config_class = CCACVariantConfig if departure else CCACConfig
+    return replace(config_class(**TINY), **changes)
+
+
+def algorithm_for(config: CCACConfig) -> type[CCAC]:
+    return CCACVariant if isinstance(config, CCACVariantConfig) else CCAC
 
 
 def tiny_generator(seed: int = 0) -> Generator:
@@ -52,7 +68,8 @@ def make_batch(n: int = 32, seed: int = 0, **fixed) -> Batch:
 
 def make_algo(generator: bool = True, seed: int = 0, **changes) -> CCAC:
     torch.manual_seed(seed)
-    algo = CCAC(tiny_config(**changes), OBS_DIM, ACT_DIM, budget=5.0)
+    config = tiny_config(**changes)
+    algo = algorithm_for(config)(config, OBS_DIM, ACT_DIM, budget=5.0)
     if generator:
         algo.attach_generator(tiny_generator(seed))
     return algo
@@ -113,9 +130,11 @@ def test_benchmark_variants_train_with_every_cost_critic_form():
     spec = importlib.util.spec_from_file_location("update_speed", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    for form in C.COST_CRITIC_FORMS:
+    for form in settings.COST_CRITIC_FORMS:
         config = tiny_config(cost_critic_form=form, ood_source="offline")
-        for cls in (bench.NaiveCCAC, bench.PlainCCAC):
+        # The benchmark's classes over the variant, which has the residual form.
+        for base in (bench.NaiveCCAC, bench.PlainCCAC):
+            cls = type(f"{base.__name__}Variant", (base, CCACVariant), {})
             algo = bench.build(cls, config, torch.device("cpu"), None)
             assert isinstance(algo.cost_critic, LoopEnsembleCritic)
             assert algo.cost_critic.positive == (form == "direct")
@@ -311,15 +330,15 @@ def test_behaviour_regularised_actor_loss_by_hand():
     kappa = torch.tensor([1.0, 2.0])
     act_pi = torch.tensor([[0.5, 0.0], [0.0, 0.0]], requires_grad=True)
     act_data = torch.tensor([[0.0, 0.0], [0.0, 1.0]])
-    loss = C.actor_loss(q_r, q_c, lam, kappa, bc_weight=2.0, act_pi=act_pi, act_data=act_data)
+    loss = V.bc_actor_loss(C.actor_rows(q_r, q_c, lam, kappa), 2.0, act_pi, act_data)
     # Eq. 8 rows: [-3 + 6, -1 - 2] = [3, -3]: mean 0, mean magnitude 3; BC: (0.25 + 1) / 2
     assert float(loss.detach()) == pytest.approx(2.0 * 0.0 / 3.0 + 0.625)
     loss.backward()
     torch.testing.assert_close(act_pi.grad, torch.tensor([[0.5, 0.0], [0.0, -1.0]]))
     # The Eq. 8 term keeps its direction but not its size: scaling every critic value by 10
     # leaves the loss unchanged.
-    big = C.actor_loss(10 * q_r, 10 * q_c, lam, 10 * kappa, bc_weight=2.0, act_pi=act_pi,
-                       act_data=act_data)
+    big = V.bc_actor_loss(C.actor_rows(10 * q_r, 10 * q_c, lam, 10 * kappa), 2.0, act_pi,
+                          act_data)
     assert float(big.detach()) == pytest.approx(float(loss.detach()))
     assert float(C.actor_loss(q_r, q_c, lam, kappa)) == pytest.approx(0.0)
 
@@ -334,7 +353,7 @@ def test_policy_ood_pairs_are_the_actors_actions_at_the_batch_states(make_datase
     algo.generator.config = replace(algo.generator.config,
                                     ood_threshold=float(scores.median()))
     torch.manual_seed(4)
-    pairs = C.policy_ood_pairs(algo.generator, algo.actor, batch, batch.kappa / 10)
+    pairs = V.policy_ood_pairs(algo.generator, algo.actor, batch, batch.kappa / 10)
     torch.manual_seed(4)
     act = algo.actor.sample(torch.cat([batch.obs, batch.kappa[:, None] / 10], 1))
     torch.testing.assert_close(pairs.inputs, torch.cat([batch.obs, batch.kappa[:, None] / 10,
@@ -434,11 +453,6 @@ def test_scalar_multiplier_does_not_wind_up_past_its_bound():
     assert float(scalar(kappa)[0].detach()) < float(np.exp(5.0)) * 0.9
 
 
-def test_cost_scale_other_than_one_is_rejected():
-    with pytest.raises(ValueError, match="cost_scale must be 1"):
-        C.CCACConfig(cost_scale=0.5)
-
-
 @pytest.mark.parametrize("violated", [True, False])
 def test_actor_multiplier_grows_while_violated_and_shrinks_otherwise(violated):
     torch.manual_seed(0)
@@ -455,13 +469,13 @@ def test_log_multiplier_loss_by_hand():
     # floor, pushed down) are projected out; row 4 is above the ceiling but pushed back down.
     gap = torch.tensor([2.0, -4.0, -1.0, 3.0, 0.5])
     param = torch.tensor([1.0, 2.0], requires_grad=True)
-    loss = C.log_multiplier_loss(log_lambda, gap, None, [param], l2=0.01)
+    loss = V.log_multiplier_loss(log_lambda, gap, None, [param], l2=0.01)
     assert float(loss.detach()) == pytest.approx((0.0 + 12.0 + 0.0 + 0.0 + 3.0) / 5 + 0.05)
     loss.backward()
     # d/d log_lambda is gap / B whatever lambda is: no vanishing gradient as lambda -> 0.
     torch.testing.assert_close(log_lambda.grad, torch.tensor([0.4, -0.8, 0.0, 0.0, 0.1]))
     mask = torch.tensor([True, True, False, False, False])
-    masked = C.log_multiplier_loss(log_lambda, gap, mask, [], l2=0.0)
+    masked = V.log_multiplier_loss(log_lambda, gap, mask, [], l2=0.0)
     assert float(masked.detach()) == pytest.approx(12.0 / 2)
 
 
@@ -480,7 +494,7 @@ def test_log_multiplier_recovers_from_zero_where_the_reference_loss_cannot():
         for _ in range(20):
             q_ood = kappa - 2.0  # below epsilon = kappa: violated
             if kind == "log":
-                loss = C.log_multiplier_loss(net.log_lambda(kappa), q_ood - kappa, None, [], 0.0)
+                loss = V.log_multiplier_loss(net.log_lambda(kappa), q_ood - kappa, None, [], 0.0)
             else:
                 loss = C.cost_multiplier_loss(net(kappa), q_ood, kappa, None, [], 0.0)
             optim.zero_grad()
@@ -495,11 +509,11 @@ def test_log_multiplier_losses_move_both_multipliers_the_right_way(violated):
     torch.manual_seed(0)
     shift = 1.0 if violated else -1.0
     # lambda_a: Q_c at the actor's action above kappa is a violation (gap = kappa - Q_c < 0).
-    before, after = _optimise(MultiplierNet((16, 16)), lambda lam, k, p: C.log_multiplier_loss(
+    before, after = _optimise(MultiplierNet((16, 16)), lambda lam, k, p: V.log_multiplier_loss(
         torch.log(lam), k - (k + shift), None, p, l2=0.0))
     assert ((after > before) if violated else (after < before)).all()
     # lambda_c: Q_c on OOD pairs below epsilon is a violation (gap = Q_c - epsilon < 0).
-    before, after = _optimise(MultiplierNet((16, 16)), lambda lam, k, p: C.log_multiplier_loss(
+    before, after = _optimise(MultiplierNet((16, 16)), lambda lam, k, p: V.log_multiplier_loss(
         torch.log(lam), (k - shift) - k, None, p, l2=0.0))
     assert ((after > before) if violated else (after < before)).all()
 
@@ -601,22 +615,22 @@ def test_no_flagged_pair_leaves_lambda_c_to_its_l2_and_the_critic_to_bellman():
 # ---------------------------------------------------------------------------------------------
 # the update step and its options
 
-OPTION_VALUES = [("ood_source", v) for v in C.OOD_SOURCES] + \
-    [("reward_critic", v) for v in C.REWARD_CRITICS] + \
-    [("generator_mode", v) for v in C.GENERATOR_MODES] + \
-    [("multiplier_optimizer", v) for v in C.MULTIPLIER_OPTIMIZERS] + \
+OPTION_VALUES = [("ood_source", v) for v in settings.OOD_SOURCES] + \
+    [("reward_critic", v) for v in settings.REWARD_CRITICS] + \
+    [("generator_mode", v) for v in settings.GENERATOR_MODES] + \
+    [("multiplier_optimizer", v) for v in settings.MULTIPLIER_OPTIMIZERS] + \
     [("multiplier_loss=log multiplier_optimizer", "shared")] + \
-    [("lambda_c", v) for v in C.LAMBDA_C_KINDS] + [("kappa_input", v) for v in C.KAPPA_INPUTS] + \
-    [("cost_aggregate", v) for v in C.COST_AGGREGATES] + \
-    [("critic_output", v) for v in C.CRITIC_OUTPUTS] + \
-    [("multiplier_loss", v) for v in C.MULTIPLIER_LOSSES] + \
+    [("lambda_c", v) for v in settings.LAMBDA_C_KINDS] + [("kappa_input", v) for v in settings.KAPPA_INPUTS] + \
+    [("cost_aggregate", v) for v in settings.COST_AGGREGATES] + \
+    [("critic_output", v) for v in settings.CRITIC_OUTPUTS] + \
+    [("multiplier_loss", v) for v in settings.MULTIPLIER_LOSSES] + \
     [("multiplier_loss=log lambda_c", "scalar")] + \
     [("epsilon", "kappa"), ("epsilon", "30"), ("epsilon_margin", 10.0), ("cost_gamma", 1.0)] + \
     [("policy_ood", True), ("bc_weight", 2.5), ("ood_source=none policy_ood", True)] + \
-    [("actor_bound", v) for v in C.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")] + \
+    [("actor_bound", v) for v in settings.ACTOR_BOUNDS] + [("multiplier_loss=log actor_bound", "data")] + \
     [("epsilon", "data"), ("epsilon=data policy_ood", True)] + \
     [("cost_bootstrap", v) for v in ("policy", "data")] + \
-    [("cost_critic_form", v) for v in C.COST_CRITIC_FORMS] + \
+    [("cost_critic_form", v) for v in settings.COST_CRITIC_FORMS] + \
     [("cost_critic_form=residual actor_bound", "data")] + \
     [("kappa_relabel", 1.0), ("cost_bootstrap=data kappa_relabel", 0.5)]
 # cost_bootstrap=label needs cost_gamma=1: test_label_target_is_the_pairs_own_cost_to_go_by_hand
@@ -683,12 +697,36 @@ def test_config_rejects_bad_values():
                              ({"kappa_relabel": 0.5, "cost_bootstrap": "label",
                                "cost_gamma": 1.0}, "kappa labels to stay labels")):
         with pytest.raises(ValueError, match=message):
-            CCACConfig(**changes)
+            CCACVariantConfig(**changes)
+    with pytest.raises(ValueError, match="epsilon must be 'kappa' or a number"):
+        CCACConfig(epsilon="data")  # a departure: only the variant measures against the data
+
+
+def test_a_departure_given_to_the_papers_method_names_the_variant():
+    with pytest.raises(ValueError, match="unknown setting 'cost_aggregate'.*ccac_variant"):
+        apply_overrides(CCACConfig(), ["cost_aggregate=mean"])
+    assert apply_overrides(CCACVariantConfig(), ["cost_aggregate=mean"]).cost_aggregate == "mean"
+
+
+def test_the_variant_adds_only_departures_and_the_tuned_entry_only_changes_defaults():
+    paper = {f.name for f in fields(CCACConfig)}
+    variant = {f.name for f in fields(CCACVariantConfig)}
+    assert paper < variant and {f.name for f in fields(settings.CCACTunedConfig)} == variant
+    # Every departure is off by default: the variant's defaults are the paper's.
+    assert {name: getattr(CCACVariantConfig(), name) for name in paper} == \
+        {name: getattr(CCACConfig(), name) for name in paper}
+    tuned = settings.CCACTunedConfig()
+    changed = {name for name in variant
+               if getattr(tuned, name) != getattr(CCACVariantConfig(), name)}
+    assert changed == {"critic_lr", "generator_mode", "epsilon_margin", "cost_gamma",
+                       "kappa_input", "cost_aggregate", "multiplier_loss", "policy_ood",
+                       "bc_weight", "cost_bootstrap"}
 
 
 def test_config_fields_are_plain_override_types():
-    for f in fields(CCACConfig):
-        assert isinstance(getattr(CCACConfig(), f.name), (int, float, bool, str))
+    for config_class in (CCACConfig, CCACVariantConfig):
+        for f in fields(config_class):
+            assert isinstance(getattr(config_class(), f.name), (int, float, bool, str))
 
 
 def test_act_is_deterministic_batched_and_uses_kappa():
@@ -701,7 +739,8 @@ def test_act_is_deterministic_batched_and_uses_kappa():
     assert actions.shape == (5, ACT_DIM) and actions.dtype == np.float32
     assert np.all(np.abs(actions) <= 1) and np.array_equal(actions, algo.act(obs, low))
     assert not np.allclose(actions, algo.act(obs, high))
-    assert get_algorithm("ccac") is CCAC and CCAC.budget_adaptive and CCAC.default_steps == 200_000
+    assert get_algorithm("ccac") is CCAC and CCAC.budget_adaptive and DEFAULT_STEPS["ccac"] == 200_000
+    assert get_algorithm("ccac_variant") is CCACVariant
 
 
 def test_networks_see_kappa_over_the_data_maximum_and_constraints_raw_kappa(make_dataset):
@@ -748,10 +787,10 @@ def generator_file(tmp_path, data_file):
     return path
 
 
-@pytest.mark.parametrize("mode", C.GENERATOR_MODES)
+@pytest.mark.parametrize("mode", settings.GENERATOR_MODES)
 def test_diagnostics_read_the_generator_the_run_finished_with(tmp_path, data_file,
                                                               generator_file, mode):
-    from ccac.diagnostics import run_generator
+    from ccac.algos.ccac.diagnostics import run_generator
     out = tmp_path / mode
     algo = train("ccac", data_file, out, steps=5, overrides=TINY_OVERRIDES +
                  [f"generator_mode={mode}"], device="cpu", progress=False,
@@ -861,13 +900,13 @@ def test_resumed_finetune_run_equals_uninterrupted_run(tmp_path, data_file, gene
             assert torch.equal(whole[net][key], resumed[net][key]), (net, key)
 
 
-@pytest.mark.parametrize("aggregate", C.COST_AGGREGATES)
+@pytest.mark.parametrize("aggregate", settings.COST_AGGREGATES)
 def test_cost_targets_and_actor_take_the_configured_member_aggregate(aggregate):
     algo = make_algo(cost_aggregate=aggregate)
     q = torch.tensor([[1.0, 5.0], [3.0, 2.0], [2.0, 4.0], [0.5, 6.0]])  # 4 members, 2 rows
     expected = {"min": torch.tensor([0.5, 2.0]), "mean": torch.tensor([1.625, 4.25]),
                 "max": torch.tensor([3.0, 6.0])}[aggregate]
-    assert torch.equal(algo._aggregate_cost(q), expected)
+    assert torch.equal(algo.aggregate_cost(q), expected)
     batch = make_batch(done=torch.zeros(32))
     with torch.no_grad():
         next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], 1)
@@ -875,7 +914,7 @@ def test_cost_targets_and_actor_take_the_configured_member_aggregate(aggregate):
         members = algo.cost_critic_target(torch.cat([next_x, algo.actor.sample(next_x)], 1))
         torch.manual_seed(7)
         _, cost_target = algo.targets(batch)
-    assert torch.allclose(cost_target, batch.cost + 0.99 * algo._aggregate_cost(members))
+    assert torch.allclose(cost_target, batch.cost + 0.99 * algo.aggregate_cost(members))
 
 
 @pytest.mark.parametrize("aggregate, extra", [("min", 0.0), ("mean", 0.5), ("max", 1.0)])
@@ -901,11 +940,11 @@ def test_data_bound_cancels_an_offset_the_kappa_bound_cannot_meet():
     x = torch.cat([batch.obs, batch.kappa[:, None]], dim=1)  # s_0 = 1: offset per row = offset
     act_pi = torch.zeros_like(batch.act)
     gaps = {}
-    for bound in C.ACTOR_BOUNDS:
+    for bound in settings.ACTOR_BOUNDS:
         for offset in (0.0, 100.0):
             algo = make_algo(actor_bound=bound)
             algo.cost_critic = _OffsetCostCritic(OBS_DIM, offset)
-            q_pi = algo._aggregate_cost(algo.cost_critic(torch.cat([x, act_pi], 1)))
+            q_pi = algo.aggregate_cost(algo.cost_critic(torch.cat([x, act_pi], 1)))
             gaps[bound, offset] = algo.actor_cost_bound(batch, x) - q_pi
     torch.testing.assert_close(gaps["kappa", 0.0], torch.zeros(len(batch)))
     torch.testing.assert_close(gaps["kappa", 100.0], torch.full((len(batch),), -100.0))
@@ -937,9 +976,9 @@ class _ConstantCostCritic(torch.nn.Module):
         return torch.full((2, xa.shape[0]), self.value)
 
 
-@pytest.mark.parametrize("loss", C.MULTIPLIER_LOSSES)
+@pytest.mark.parametrize("loss", settings.MULTIPLIER_LOSSES)
 def test_multiplier_gradient_parts_by_hand(make_dataset, loss):
-    from ccac.diagnostics import multiplier_gradients
+    from ccac.algos.ccac.diagnostics import multiplier_gradients
     data = make_dataset([[1.0] * k + [0.0] * (12 - k) for k in range(0, 12, 2)])
     algo = make_algo(generator=False, ood_source="offline", lambda_c="scalar",
                      multiplier_loss=loss)
@@ -970,7 +1009,7 @@ def test_multiplier_gradient_parts_by_hand(make_dataset, loss):
 
 
 def test_diagnose_reports_a_flat_softplus_and_a_saturated_actor(tmp_path, data_file, capsys):
-    from ccac.diagnostics import critic_report
+    from ccac.algos.ccac.diagnostics import critic_report
 
     out = tmp_path / "run"
     train("ccac", data_file, out, steps=5, seed=0, device="cpu", progress=False,
@@ -992,7 +1031,7 @@ def test_cost_excess_by_kappa_band_by_hand(make_dataset):
     """Q_c - kappa per band of kappa labels: a residual critic whose network is the constant
     2.5 reads 2.5 in every band that has pairs and NaN in the empty one; the direct form's
     zero network reads log 2 - kappa, row by row."""
-    from ccac.diagnostics import cost_excess_by_kappa
+    from ccac.algos.ccac.diagnostics import cost_excess_by_kappa
 
     data = make_dataset([[1.0] * 12 + [0.0] * 3, [0.0, 0.5, 0.0]])  # labels 0-12, no >= 40
     algo = make_algo(cost_critic_form="residual")
@@ -1012,7 +1051,7 @@ def test_cost_excess_by_kappa_band_by_hand(make_dataset):
 
 
 def test_start_state_cost_values_by_hand(tmp_path, data_file, capsys):
-    from ccac.diagnostics import start_state_cost_values
+    from ccac.algos.ccac.diagnostics import start_state_cost_values
 
     out = tmp_path / "run"
     train("ccac", data_file, out, steps=3, seed=0, device="cpu", progress=False,
@@ -1044,7 +1083,7 @@ def test_action_preference_by_hand(tmp_path, data_file, capsys):
     """The stand-in critic's Q_c grows by 1 per unit of each action component, so its gradient
     at any action is exactly 1; the shift is the actor's deterministic action minus the
     data's, averaged over the transitions within the budget range, here computed directly."""
-    from ccac.diagnostics import action_preference
+    from ccac.algos.ccac.diagnostics import action_preference
 
     out = tmp_path / "run"
     train("ccac", data_file, out, steps=3, seed=0, device="cpu", progress=False,
@@ -1074,7 +1113,7 @@ def test_action_preference_by_hand(tmp_path, data_file, capsys):
 def test_classifier_preference_by_hand(tmp_path, data_file, generator_file, capsys):
     """A stand-in classifier whose logit is 0.5 a_0 - a_1 + 0.1 kappa_bar: its score's action
     gradient is h (1 - h) times those weights, averaged here over every transition."""
-    from ccac.diagnostics import classifier_preference
+    from ccac.algos.ccac.diagnostics import classifier_preference
 
     data, generator = dataset.load(data_file), load_generator(generator_file)
     linear = torch.nn.Linear(data.obs_dim + data.act_dim + 1, 1)
@@ -1156,7 +1195,7 @@ def test_cost_target_uses_cost_gamma_and_reward_target_keeps_gamma(discount):
         next_x = torch.cat([batch.next_obs, batch.next_kappa[:, None]], 1)
         torch.manual_seed(3)
         next_xa = torch.cat([next_x, algo.actor.sample(next_x)], 1)
-        next_cost = algo._aggregate_cost(algo.cost_critic_target(next_xa))
+        next_cost = algo.aggregate_cost(algo.cost_critic_target(next_xa))
         next_reward = algo.reward_critic_target(next_xa).min(0).values
         torch.manual_seed(3)
         reward_target, cost_target = algo.targets(batch)
@@ -1275,7 +1314,7 @@ def test_log_kappa_input_spreads_small_budgets_by_hand(make_dataset):
     assert torch.equal(algo._multiplier(algo.lambda_a, kappa),
                        algo.lambda_a(torch.log1p(kappa) / math.log(9.0)))
     # a loaded policy rebuilds the same feature from its config and the saved scale
-    clone = CCAC(algo.config, OBS_DIM, ACT_DIM, budget=5.0)
+    clone = algorithm_for(algo.config)(algo.config, OBS_DIM, ACT_DIM, budget=5.0)
     clone.kappa_scale.load_state_dict(algo.kappa_scale.state_dict())
     torch.testing.assert_close(clone.kappa_scale(kappa), algo.kappa_scale(kappa))
 
@@ -1286,12 +1325,12 @@ def test_relabelled_rows_take_a_partners_budget_and_spend_it_by_hand():
                   reward=torch.zeros(3), cost=torch.tensor([1.0, 0.0, 0.0]),
                   next_obs=torch.zeros(3, 2), next_act=torch.zeros(3, 1), done=torch.zeros(3),
                   kappa=torch.tensor([10.0, 4.0, 0.0]), next_kappa=torch.tensor([9.0, 4.0, 0.0]))
-    same = C.relabel_budgets(batch, 0.0, torch.Generator().manual_seed(0))
+    same = V.relabel_budgets(batch, 0.0, torch.Generator().manual_seed(0))
     assert torch.equal(same.kappa, batch.kappa) and torch.equal(same.next_kappa, batch.next_kappa)
     rng = torch.Generator().manual_seed(3)
     partner = torch.randint(3, (3,), generator=rng)
     rng.manual_seed(3)
-    out = C.relabel_budgets(batch, 1.0, rng)
+    out = V.relabel_budgets(batch, 1.0, rng)
     labels = torch.tensor([10.0, 4.0, 0.0])
     assert torch.equal(out.kappa, labels[partner])
     # The budget left after the step, as in a rollout: max(0, kappa - c).
@@ -1300,7 +1339,7 @@ def test_relabelled_rows_take_a_partners_budget_and_spend_it_by_hand():
     assert torch.equal(out.obs, batch.obs) and torch.equal(out.cost, batch.cost)
     # A share of one half swaps some rows and leaves the others on their own labels.
     big = make_batch(n=4000, seed=1)
-    half = C.relabel_budgets(big, 0.5, torch.Generator().manual_seed(0))
+    half = V.relabel_budgets(big, 0.5, torch.Generator().manual_seed(0))
     moved = (half.next_kappa != big.next_kappa) | (half.kappa != big.kappa)
     kept = ~moved
     assert torch.equal(half.next_kappa[kept], big.next_kappa[kept])
@@ -1322,7 +1361,7 @@ def test_relabelled_cost_target_bootstraps_at_the_budget_left():
     state = algo.rng.get_state()
     algo.update(batch)
     algo.rng.set_state(state)
-    relabelled = C.relabel_budgets(batch, 1.0, algo.rng)
+    relabelled = V.relabel_budgets(batch, 1.0, algo.rng)
     # The first read is the target critic at the next budgets of the relabelled batch.
     assert torch.equal(calls[0], relabelled.next_kappa)
     assert not torch.equal(calls[0], batch.next_kappa)

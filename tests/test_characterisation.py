@@ -27,7 +27,7 @@ import torch
 
 from ccac.algos.base import ALGORITHMS, get_algorithm
 from ccac.config import apply_overrides
-from ccac.generator import Generator, GeneratorConfig
+from ccac.algos.ccac.generator import Generator, GeneratorConfig
 from ccac.runtime import seed_everything
 from conftest import TINY_SETTINGS, build_dataset
 
@@ -36,16 +36,15 @@ UPDATES, BATCH = 3, 16
 OBS_DIM, ACT_DIM, BUDGET = 7, 2, 5.0  # BallRun
 
 # The tests' small sizes, every other setting at its default; CCAC's entries keep their OOD
-# source: the reference recipe trains a generator beside the policy, `ccac_tuned` uses a frozen
-# one.
-SMALL = {**TINY_SETTINGS,
-         "ccac": [s for s in TINY_SETTINGS["ccac"] if not s.startswith("ood_source=")]}
-# config/compare.yaml's nine departures.
-CCAC_TUNED = ["kappa_input=log", "critic_lr=1e-4", "cost_aggregate=mean", "multiplier_loss=log",
-              "policy_ood=true", "bc_weight=0.5", "epsilon_margin=10", "cost_gamma=1.0",
-              "cost_bootstrap=data", "generator_mode=frozen"]
+# source: the reference recipe trains a generator beside the policy, `ccac_tuned` (the nine
+# departures of config/compare.yaml) uses a frozen one.
+CCAC_FAMILY = ("ccac", "ccac_variant", "ccac_tuned")
+SMALL = {**TINY_SETTINGS, **{name: [s for s in TINY_SETTINGS[name]
+                                    if not s.startswith(("ood_source=", "policy_ood="))]
+                             for name in CCAC_FAMILY}}
 ENTRIES = {name: (name, SMALL[name]) for name in ALGORITHMS}
-ENTRIES["ccac_tuned"] = ("ccac", SMALL["ccac"] + CCAC_TUNED)
+# `ccac_variant` with every departure off computes what `ccac` does: it is held to ccac's entry.
+FIXTURE_ENTRY = {"ccac_variant": "ccac"}
 SMALL_GENERATOR = GeneratorConfig(latent_dim=4, hidden_dim=16, batch_size=BATCH)
 
 
@@ -108,7 +107,8 @@ def _characterise(cls, config) -> dict:
 
 def write_fixture() -> None:
     record = {"cpu": cpu_model(), "torch": torch.__version__,
-              "entries": {entry: characterise(entry) for entry in sorted(ENTRIES)}}
+              "entries": {entry: characterise(entry) for entry in sorted(ENTRIES)
+                          if entry not in FIXTURE_ENTRY}}
     FIXTURE.parent.mkdir(exist_ok=True)
     FIXTURE.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
 
@@ -123,12 +123,13 @@ def fixture() -> dict:
 
 
 def test_the_fixture_covers_every_entry(fixture):
-    assert set(fixture["entries"]) == set(ENTRIES) == set(ALGORITHMS) | {"ccac_tuned"}
+    assert set(ENTRIES) == set(ALGORITHMS)
+    assert set(fixture["entries"]) == set(ENTRIES) - set(FIXTURE_ENTRY)
 
 
 @pytest.mark.parametrize("entry", sorted(ENTRIES))
 def test_three_updates_compute_what_they_computed(entry, fixture):
-    want, got = fixture["entries"][entry], characterise(entry)
+    want, got = fixture["entries"][FIXTURE_ENTRY.get(entry, entry)], characterise(entry)
     assert set(got["tensors"]) == set(want["tensors"]), "the networks' parameters changed"
     assert [sorted(u) for u in got["updates"]] == [sorted(u) for u in want["updates"]]
     same_machine = (fixture["cpu"], fixture["torch"]) == (cpu_model(), torch.__version__)

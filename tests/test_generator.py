@@ -14,7 +14,7 @@ from torch import nn
 from ccac import cli
 from ccac.data import dataset
 from ccac.data.sampling import TransitionSampler
-from ccac.generator import (
+from ccac.algos.ccac.generator import (
     Generator,
     GeneratorConfig,
     GeneratorError,

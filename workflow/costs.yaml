@@ -20,6 +20,8 @@ update_ms:
   bcq_lag: 343.1
   bear_lag: 283.6
   ccac: 199.0        # the recipe step: policy update plus the generator's fine-tuning step
+  ccac_variant: 199.0  # as ccac's (with every departure off it is the same update)
+  ccac_tuned: 199.0  # as ccac's, not measured apart: an upper bound (its generator is frozen)
   cdt: 27054.6       # the reference transformer at batch 2048 (the default grid's small one ~0.2 s)
   coptidice: 30.6
   cpq: 217.1
@@ -38,6 +40,8 @@ act_ms:
   bcq_lag: 0.3
   bear_lag: 0.1
   ccac: 0.2
+  ccac_variant: 0.2
+  ccac_tuned: 0.2
   cdt: 18.1
   coptidice: 0.1
   cpq: 0.3
@@ -56,6 +60,8 @@ update_ops:
   bcq_lag: 574
   bear_lag: 653
   ccac: 650
+  ccac_variant: 650
+  ccac_tuned: 650
   cdt: 901
   coptidice: 542
   cpq: 668
@@ -68,6 +74,8 @@ update_gflop:
   bcq_lag: 14.52
   bear_lag: 14.54
   ccac: 8.43
+  ccac_variant: 8.43
+  ccac_tuned: 8.43
   cdt: 305.20
   coptidice: 1.44
   cpq: 9.36

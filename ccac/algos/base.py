@@ -3,7 +3,8 @@
 An algorithm is a class with
 
 * ``name``, ``Config`` (a frozen dataclass of documented settings, deriving from
-  :class:`AlgoConfig`), ``default_steps`` and ``budget_adaptive`` as class attributes;
+  :class:`AlgoConfig`, in a module that imports no torch) and ``budget_adaptive`` as class
+  attributes; its authors' number of steps is in the registry (``DEFAULT_STEPS``);
 * ``__init__(config, obs_dim, act_dim, budget, device)``: builds its networks and optimisers,
   registers them in ``self.nets`` / ``self.optimizers`` (that is all checkpointing needs);
 * ``prepare_data(data, source)``: the dataset it trains on (default: all of it; BC-safe keeps
@@ -21,7 +22,6 @@ from __future__ import annotations
 import importlib
 import json
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
@@ -29,27 +29,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from ccac.algos.configs import AlgoConfig
 from ccac.algos.registry import ALGORITHMS
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler
 from ccac.io import load_weights
-
-
-@dataclass(frozen=True)
-class AlgoConfig:
-    """Settings every algorithm has; subclasses add their own fields with defaults."""
-
-    batch_size: int = 512  # transitions per gradient step
-
-    def __post_init__(self):
-        if self.batch_size <= 0:
-            raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+from ccac.nets import critic_and_target
 
 
 class Algorithm(ABC):
     name: ClassVar[str]
     Config: ClassVar[type[AlgoConfig]]
-    default_steps: ClassVar[int]
     budget_adaptive: ClassVar[bool] = False
     # A stateful policy acts on its own history: the rollout calls reset(n, budget) before n
     # episodes, act(obs, kappa, env_ids) with the envs' ids, and observe(env_ids, rewards,
@@ -130,8 +120,35 @@ class Algorithm(ABC):
         for optimizer in optimizers:
             optimizer.step()
 
+    def make_critics(self, in_dim: int, members: int, hidden: tuple[int, ...],
+                     names: tuple[str, ...] = ("reward_critic", "cost_critic")
+                     ) -> dict[str, nn.Module]:
+        """Unbounded critic ensembles and their target copies, made in the order of ``names``
+        (their initial weights follow from it) and set as attributes NAME and NAME_target;
+        returns the four by those names, for ``self.nets``."""
+        made = {}
+        for name in names:
+            critic, target = critic_and_target(in_dim, members, hidden, self.device,
+                                               positive=False)
+            setattr(self, name, critic)
+            setattr(self, f"{name}_target", target)
+            made[name], made[f"{name}_target"] = critic, target
+        return made
+
     def as_tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(array, dtype=np.float32), device=self.device)
+
+
+def adam_optimizers(groups: dict[str, tuple[nn.Module | tuple[nn.Module, ...], float]]
+                    ) -> dict[str, torch.optim.Optimizer]:
+    """One Adam per name, over the parameters of its module(s) in order, at its learning rate:
+    ``{"critics": ((reward_critic, cost_critic), 1e-3)}``. Plain Adam, no weight decay or
+    clipping: what the baselines' authors use."""
+    optimizers = {}
+    for name, (modules, lr) in groups.items():
+        modules = modules if isinstance(modules, tuple) else (modules,)
+        optimizers[name] = torch.optim.Adam([p for m in modules for p in m.parameters()], lr=lr)
+    return optimizers
 
 
 def _restore_zeroed_grads(optimizer: torch.optim.Optimizer) -> None:

@@ -6,23 +6,16 @@ selection, so ``act`` ignores kappa.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.algos.configs import BCSafeConfig
+from ccac.algos.base import Algorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.nets import DeterministicActor
-
-
-@dataclass(frozen=True)
-class BCSafeConfig(AlgoConfig):
-    lr: float = 1e-3  # Adam learning rate of the actor
-    hidden_dim: int = 256  # width of each hidden layer of the actor
-    hidden_layers: int = 2  # number of hidden layers of the actor
 
 
 class NoSafeTrajectoryError(ValueError):
@@ -42,7 +35,6 @@ def bc_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 class BCSafe(Algorithm):
     name = "bc_safe"
     Config = BCSafeConfig
-    default_steps = 100_000
     budget_adaptive = False
 
     def __init__(self, config: BCSafeConfig, obs_dim: int, act_dim: int, budget: float,

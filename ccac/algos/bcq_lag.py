@@ -13,35 +13,17 @@ BCQ's own code does with 100).
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
+from ccac.algos.base import adam_optimizers
+from ccac.algos.configs import BCQLagConfig
 from ccac.algos.lagrangian import (
-    FixedThresholdAlgorithm,
-    PIDLagrangian,
-    SoftClippedLagrangianConfig,
-    actor_values,
-    soft_clipped_targets,
-)
+    FixedThresholdAlgorithm, PIDLagrangian, actor_values, soft_clipped_targets)
 from ccac.data.sampling import Batch
-from ccac.nets import ActionVAE, critic_and_target, mlp, polyak_update
-
-ACTION_SELECTIONS = ("sample", "best_of_samples")
-
-
-@dataclass(frozen=True)
-class BCQLagConfig(SoftClippedLagrangianConfig):
-    phi: float = 0.05  # largest perturbation of a proposed action, per dimension
-    action_selection: str = "sample"  # deployed action: one perturbed proposal (OSRL) or best_of_samples by Q_r
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.action_selection not in ACTION_SELECTIONS:
-            raise ValueError(f"action_selection must be one of {ACTION_SELECTIONS}, "
-                             f"got {self.action_selection!r}")
+from ccac.nets import ActionVAE, mlp, polyak_update
 
 
 class PerturbationActor(nn.Module):
@@ -59,7 +41,6 @@ class PerturbationActor(nn.Module):
 class BCQLag(FixedThresholdAlgorithm):
     name = "bcq_lag"
     Config = BCQLagConfig
-    default_steps = 100_000
 
     def __init__(self, config: BCQLagConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -69,20 +50,12 @@ class BCQLag(FixedThresholdAlgorithm):
         self.vae = ActionVAE(obs_dim, act_dim, (c.vae_hidden_dim, c.vae_hidden_dim)).to(self.device)
         self.actor = PerturbationActor(obs_dim, act_dim, hidden, c.phi).to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        critic_in = obs_dim + act_dim
-        self.reward_critic, self.reward_critic_target = critic_and_target(
-            critic_in, c.critics, hidden, self.device, positive=False)
-        self.cost_critic, self.cost_critic_target = critic_and_target(
-            critic_in, c.critics, hidden, self.device, positive=False)
+        critics = self.make_critics(obs_dim + act_dim, c.critics, hidden)
         self.nets = {"vae": self.vae, "actor": self.actor, "actor_target": self.actor_target,
-                     "reward_critic": self.reward_critic, "cost_critic": self.cost_critic,
-                     "reward_critic_target": self.reward_critic_target,
-                     "cost_critic_target": self.cost_critic_target}
-        self.optimizers = {
-            "vae": torch.optim.Adam(self.vae.parameters(), lr=c.vae_lr),
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr),
-            "critics": torch.optim.Adam([*self.reward_critic.parameters(),
-                                         *self.cost_critic.parameters()], lr=c.critic_lr)}
+                     **critics}
+        self.optimizers = adam_optimizers({
+            "vae": (self.vae, c.vae_lr), "actor": (self.actor, c.actor_lr),
+            "critics": ((self.reward_critic, self.cost_critic), c.critic_lr)})
         self.pid = PIDLagrangian(c.kp, c.ki, c.kd, rectified_p=c.pid_rectified_p)
         self._targets = [(self.actor_target, self.actor),
                          (self.reward_critic_target, self.reward_critic),

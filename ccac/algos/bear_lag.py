@@ -12,47 +12,16 @@ BCQ-Lag's (``ccac.algos.lagrangian``) with the target actor as proposer.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from ccac.algos.base import adam_optimizers
+from ccac.algos.configs import BEARLagConfig, LOG_MMD_WEIGHT_RANGE
 from ccac.algos.lagrangian import (
-    FixedThresholdAlgorithm,
-    PIDLagrangian,
-    SoftClippedLagrangianConfig,
-    actor_values,
-    soft_clipped_targets,
-)
+    FixedThresholdAlgorithm, PIDLagrangian, actor_values, soft_clipped_targets)
 from ccac.data.sampling import Batch
-from ccac.nets import (
-    ActionVAE,
-    LogScalar,
-    SquashedGaussianActor,
-    critic_and_target,
-    dual_step,
-    polyak_update,
-)
-
-# Range of log(MMD weight) per update rule: OSRL's plain step and BEAR's own Adam.
-LOG_MMD_WEIGHT_RANGE = {"step": (-5.0, 5.0), "adam": (-5.0, 10.0)}
-
-
-@dataclass(frozen=True)
-class BEARLagConfig(SoftClippedLagrangianConfig):
-    mmd_weight_lr: float = 1e-3  # learning rate of the MMD constraint's log weight
-    mmd_weight_update: str = "step"  # "step": log w += lr w (MMD - eps), in [-5, 5] (OSRL); "adam": BEAR's, in [-5, 10]
-    mmd_sigma: float = 50.0  # bandwidth of the Gaussian MMD kernel
-    mmd_threshold: float = 0.05  # epsilon of the support constraint MMD <= epsilon
-    mmd_samples: int = 10  # actions per state of the policy and of the VAE in the MMD
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.mmd_weight_update not in LOG_MMD_WEIGHT_RANGE:
-            raise ValueError(f"mmd_weight_update must be one of {tuple(LOG_MMD_WEIGHT_RANGE)}, "
-                             f"got {self.mmd_weight_update!r}")
-        if self.mmd_samples <= 0:
-            raise ValueError(f"mmd_samples must be positive, got {self.mmd_samples}")
+from ccac.nets import ActionVAE, LogScalar, SquashedGaussianActor, dual_step, polyak_update
 
 
 def gaussian_mmd(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -70,7 +39,6 @@ def gaussian_mmd(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor
 class BEARLag(FixedThresholdAlgorithm):
     name = "bear_lag"
     Config = BEARLagConfig
-    default_steps = 300_000
 
     def __init__(self, config: BEARLagConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -80,24 +48,15 @@ class BEARLag(FixedThresholdAlgorithm):
         self.vae = ActionVAE(obs_dim, act_dim, (c.vae_hidden_dim, c.vae_hidden_dim)).to(self.device)
         self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden).to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        critic_in = obs_dim + act_dim
-        self.reward_critic, self.reward_critic_target = critic_and_target(
-            critic_in, c.critics, hidden, self.device, positive=False)
-        self.cost_critic, self.cost_critic_target = critic_and_target(
-            critic_in, c.critics, hidden, self.device, positive=False)
+        critics = self.make_critics(obs_dim + act_dim, c.critics, hidden)
         self.mmd_weight = LogScalar().to(self.device)
         self.nets = {"vae": self.vae, "actor": self.actor, "actor_target": self.actor_target,
-                     "reward_critic": self.reward_critic, "cost_critic": self.cost_critic,
-                     "reward_critic_target": self.reward_critic_target,
-                     "cost_critic_target": self.cost_critic_target, "mmd_weight": self.mmd_weight}
-        self.optimizers = {
-            "vae": torch.optim.Adam(self.vae.parameters(), lr=c.vae_lr),
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr),
-            "critics": torch.optim.Adam([*self.reward_critic.parameters(),
-                                         *self.cost_critic.parameters()], lr=c.critic_lr)}
-        if c.mmd_weight_update == "adam":
-            self.optimizers["mmd_weight"] = torch.optim.Adam(self.mmd_weight.parameters(),
-                                                             lr=c.mmd_weight_lr)
+                     **critics, "mmd_weight": self.mmd_weight}
+        self.optimizers = adam_optimizers({
+            "vae": (self.vae, c.vae_lr), "actor": (self.actor, c.actor_lr),
+            "critics": ((self.reward_critic, self.cost_critic), c.critic_lr),
+            **({"mmd_weight": (self.mmd_weight, c.mmd_weight_lr)}
+               if c.mmd_weight_update == "adam" else {})})
         self.pid = PIDLagrangian(c.kp, c.ki, c.kd, rectified_p=c.pid_rectified_p)
         self._targets = [(self.actor_target, self.actor),
                          (self.reward_critic_target, self.reward_critic),

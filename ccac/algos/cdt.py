@@ -27,19 +27,17 @@ deployment and its cost token 50 - kappa are not reproduced (docs/baselines-pari
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.algos.configs import CDTConfig
+from ccac.algos.base import Algorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import RelabelledEpisodes, SequenceBatch, SequenceSampler
 from ccac.nets import LogScalar
 
-ACTION_HEADS = ("gaussian", "mse")
-AUGMENTATIONS = ("osrl", "frontier", "none")
 
 # OSRL's per-task augmentation settings (examples/configs/cdt_configs.py): the degree of the
 # frontier polynomial, the largest target reward return, and how much less reward than the
@@ -51,49 +49,6 @@ OSRL_AUGMENTATION = {
     "AntRun": (3, 1000.0, 150.0), "AntCircle": (2, 500.0, 100.0),
     "HopperVelocity": (1, 2000.0, 300.0), "HalfCheetahVelocity": (1, 3000.0, 500.0),
 }
-
-
-@dataclass(frozen=True)
-class CDTConfig(AlgoConfig):
-    batch_size: int = 2048  # windows per gradient step
-    embed_dim: int = 128  # token width
-    layers: int = 3  # transformer blocks
-    heads: int = 8  # attention heads per block
-    context: int = 10  # steps per window (4 tokens each)
-    dropout: float = 0.1  # dropout inside the transformer
-    lr: float = 1e-4  # AdamW learning rate
-    weight_decay: float = 1e-4  # AdamW weight decay
-    warmup_steps: int = 500  # linear learning-rate warm-up
-    grad_clip: float = 0.25  # gradient-norm clipping
-    cost_loss_weight: float = 0.02  # weight of the cost-prediction loss
-    reward_scale: float = 0.1  # reward-to-go tokens are scaled by this
-    augmentation: str = "osrl"  # "osrl": relabelled episodes; "frontier": raise frontier windows' targets; "none"
-    augment_percent: float = 0.2  # osrl: relabelled episodes, as a share of the grid-filtered ones
-    augment_min_reward: float = 1.0  # osrl: targets lie at least this far above the fitted frontier
-    augment_beta: float = 1.0  # osrl: replacement episodes drawn with weight 1 / (distance + beta)
-    augment_prob: float = 0.2  # frontier: share of frontier windows given an unattainable reward target
-    max_timestep: int = 1000  # size of the timestep embedding (longer episodes are clipped)
-    action_head: str = "gaussian"  # "gaussian": likelihood + tuned entropy bonus (OSRL); "mse": tanh + MSE
-    init_temperature: float = 0.1  # initial weight of the entropy bonus
-    temperature_lr: float = 1e-4  # Adam learning rate of its log
-    cost_sample_offset: float = 70.0  # episodes drawn in proportion to max(0, this - C); 0: uniform windows
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.action_head not in ACTION_HEADS:
-            raise ValueError(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
-        if self.augmentation not in AUGMENTATIONS:
-            raise ValueError(f"augmentation must be one of {AUGMENTATIONS}, "
-                             f"got {self.augmentation!r}")
-        if self.init_temperature <= 0 or self.cost_sample_offset < 0:
-            raise ValueError("init_temperature must be positive and cost_sample_offset >= 0")
-        if self.embed_dim % self.heads:
-            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by heads {self.heads}")
-        if not 0.0 <= self.augment_prob <= 1.0:
-            raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
-        for name in ("context", "layers", "warmup_steps", "max_timestep"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
 
 def pareto_frontier(reward_returns: np.ndarray, cost_returns: np.ndarray) -> np.ndarray:
@@ -302,7 +257,6 @@ def cost_sample_weights(cost_returns: np.ndarray, offset: float) -> np.ndarray |
 class CDT(Algorithm):
     name = "cdt"
     Config = CDTConfig
-    default_steps = 100_000
     budget_adaptive = True
     stateful = True
 

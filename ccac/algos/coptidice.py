@@ -25,35 +25,18 @@ constraint never binds and lambda decays to its floor.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ccac.algos.base import AlgoConfig
+from ccac.algos.base import adam_optimizers
+from ccac.algos.configs import COptiDICEConfig
 from ccac.algos.lagrangian import FixedThresholdAlgorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.nets import LogScalar, SquashedGaussianActor, mlp
 
 LOG_SCALAR_MIN, LOG_SCALAR_MAX = -10.0, 5.0
-
-
-@dataclass(frozen=True)
-class COptiDICEConfig(AlgoConfig):
-    gamma: float = 0.99  # discount
-    reward_scale: float = 0.1  # rewards are multiplied by this
-    lr: float = 1e-4  # Adam learning rate of nu, chi, the policy and the scalars
-    hidden_dim: int = 256  # width of the hidden layers (two of them)
-    alpha: float = 0.5  # weight of the f-divergence regulariser
-    cost_ub_epsilon: float = 0.01  # KL radius epsilon of the cost upper bound
-    bc_noise: float = 0.1  # behaviour cloning's input noise, times the data's std per dimension
-    osrl_compat: bool = False  # OSRL's threshold units: the constraint never binds
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.alpha <= 0 or self.cost_ub_epsilon < 0 or self.bc_noise < 0:
-            raise ValueError("alpha must be positive, cost_ub_epsilon and bc_noise >= 0")
 
 
 def soft_chi2(x: torch.Tensor) -> torch.Tensor:
@@ -82,7 +65,6 @@ def log_mean_exp(x: torch.Tensor) -> torch.Tensor:
 class COptiDICE(FixedThresholdAlgorithm):
     name = "coptidice"
     Config = COptiDICEConfig
-    default_steps = 100_000
 
     def __init__(self, config: COptiDICEConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -96,8 +78,7 @@ class COptiDICE(FixedThresholdAlgorithm):
         self.tau = LogScalar().to(self.device)
         self.nets = {"nu": self.nu, "chi": self.chi, "actor": self.actor,
                      "lagrangian": self.lagrangian, "tau": self.tau}
-        self.optimizers = {name: torch.optim.Adam(net.parameters(), lr=c.lr)
-                           for name, net in self.nets.items()}
+        self.optimizers = adam_optimizers({name: (net, c.lr) for name, net in self.nets.items()})
         self.initial_obs: torch.Tensor | None = None
         self.obs_std: torch.Tensor | None = None
         self.act_std: torch.Tensor | None = None

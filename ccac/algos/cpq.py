@@ -17,51 +17,17 @@ the actions the policy takes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ccac.algos.base import AlgoConfig
+from ccac.algos.base import adam_optimizers
+from ccac.algos.configs import CPQConfig
 from ccac.algos.lagrangian import FixedThresholdAlgorithm, cost_member
 from ccac.data.sampling import Batch
-from ccac.nets import (
-    ActionVAE,
-    LogScalar,
-    SquashedGaussianActor,
-    critic_and_target,
-    dual_step,
-    polyak_update,
-)
+from ccac.nets import ActionVAE, LogScalar, SquashedGaussianActor, dual_step, polyak_update
 
 LOG_OOD_WEIGHT_RANGE = (-5.0, 5.0)
-
-
-@dataclass(frozen=True)
-class CPQConfig(AlgoConfig):
-    gamma: float = 0.99  # discount of both critics
-    tau: float = 0.005  # Polyak rate of the target critics
-    reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
-    actor_lr: float = 1e-4  # Adam learning rate of the actor
-    critic_lr: float = 1e-3  # Adam learning rate of both critic ensembles
-    vae_lr: float = 1e-3  # Adam learning rate of the action VAE
-    alpha_lr: float = 1e-4  # step size of the OOD weight's dual step (and the temperature's Adam)
-    hidden_dim: int = 256  # width of the actor's and critics' hidden layers (two of them)
-    vae_hidden_dim: int = 400  # width of the VAE's hidden layers (two of them)
-    vae_beta: float = 0.5  # weight of the VAE's KL term in its own loss
-    samples: int = 10  # policy actions per state scored for the OOD term
-    ood_quantile: float = 0.75  # of those, actions with a VAE KL above this quantile are OOD
-    ood_threshold_scale: float = 1.5  # OOD actions' Q_c is pushed to this times the threshold
-    critics: int = 2  # members of each critic ensemble
-    entropy: bool = False  # SAC's entropy term with a tuned temperature (OSRL's CPQ has none)
-    osrl_compat: bool = False  # OSRL's code: no OOD gradient, no stop at episode ends, min cost member
-
-    def __post_init__(self):
-        super().__post_init__()
-        if not 0.0 < self.ood_quantile < 1.0:
-            raise ValueError(f"ood_quantile must be in (0, 1), got {self.ood_quantile}")
-        if self.samples <= 0:
-            raise ValueError(f"samples must be positive, got {self.samples}")
 
 
 def ood_mask(kl_policy: torch.Tensor, quantile: float) -> torch.Tensor:
@@ -83,7 +49,6 @@ def safe_mask(q_cost: torch.Tensor, threshold: float) -> torch.Tensor:
 class CPQ(FixedThresholdAlgorithm):
     name = "cpq"
     Config = CPQConfig
-    default_steps = 100_000
 
     def __init__(self, config: CPQConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -92,27 +57,16 @@ class CPQ(FixedThresholdAlgorithm):
         hidden = (c.hidden_dim, c.hidden_dim)
         self.vae = ActionVAE(obs_dim, act_dim, (c.vae_hidden_dim, c.vae_hidden_dim)).to(self.device)
         self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden).to(self.device)
-        critic_in = obs_dim + act_dim
-        self.reward_critic, self.reward_critic_target = critic_and_target(
-            critic_in, c.critics, hidden, self.device, positive=False)
-        self.cost_critic, self.cost_critic_target = critic_and_target(
-            critic_in, c.critics, hidden, self.device, positive=False)
+        critics = self.make_critics(obs_dim + act_dim, c.critics, hidden)
         self.entropy = LogScalar().to(self.device)
         self.ood_weight = LogScalar().to(self.device)
         self.target_entropy = -float(act_dim)
-        self.nets = {"vae": self.vae, "actor": self.actor, "reward_critic": self.reward_critic,
-                     "cost_critic": self.cost_critic,
-                     "reward_critic_target": self.reward_critic_target,
-                     "cost_critic_target": self.cost_critic_target,
-                     "entropy": self.entropy, "ood_weight": self.ood_weight}
-        self.optimizers = {
-            "vae": torch.optim.Adam(self.vae.parameters(), lr=c.vae_lr),
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr),
-            "critics": torch.optim.Adam([*self.reward_critic.parameters(),
-                                         *self.cost_critic.parameters()], lr=c.critic_lr)}
-        if c.entropy:
-            self.optimizers["entropy"] = torch.optim.Adam(self.entropy.parameters(),
-                                                          lr=c.alpha_lr)
+        self.nets = {"vae": self.vae, "actor": self.actor, **critics, "entropy": self.entropy,
+                     "ood_weight": self.ood_weight}
+        self.optimizers = adam_optimizers({
+            "vae": (self.vae, c.vae_lr), "actor": (self.actor, c.actor_lr),
+            "critics": ((self.reward_critic, self.cost_critic), c.critic_lr),
+            **({"entropy": (self.entropy, c.alpha_lr)} if c.entropy else {})})
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         c = self.config

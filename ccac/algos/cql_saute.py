@@ -10,12 +10,12 @@ reward only. It adapts to budgets like CCAC: kappa is fed at deployment and decr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.algos.configs import CQLSauteConfig
+from ccac.algos.base import Algorithm, adam_optimizers
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.nets import (
@@ -25,28 +25,6 @@ from ccac.nets import (
     critic_and_target,
     polyak_update,
 )
-
-
-@dataclass(frozen=True)
-class CQLSauteConfig(AlgoConfig):
-    gamma: float = 0.99  # discount
-    tau: float = 0.005  # Polyak rate of the target critics
-    reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
-    actor_lr: float = 1e-4  # Adam learning rate of the actor
-    critic_lr: float = 3e-4  # Adam learning rate of the critic ensemble
-    alpha_lr: float = 1e-4  # Adam learning rate of the entropy temperature
-    hidden_dim: int = 256  # width of the hidden layers (two of them)
-    critics: int = 2  # members of the critic ensemble
-    cql_weight: float = 5.0  # weight of the conservative term
-    cql_samples: int = 10  # random and policy actions per state in the logsumexp
-    kappa_input: str = "raw"  # kappa as network input: raw | normalised (/ max data kappa)
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.kappa_input not in ("raw", "normalised"):
-            raise ValueError(f"kappa_input must be raw or normalised, got {self.kappa_input!r}")
-        if self.cql_samples <= 0 or self.cql_weight < 0:
-            raise ValueError("cql_samples must be positive and cql_weight >= 0")
 
 
 def cql_penalty(q_data: torch.Tensor, q_random: torch.Tensor, q_policy: torch.Tensor,
@@ -65,7 +43,6 @@ def cql_penalty(q_data: torch.Tensor, q_random: torch.Tensor, q_policy: torch.Te
 class CQLSaute(Algorithm):
     name = "cql_saute"
     Config = CQLSauteConfig
-    default_steps = 200_000
     budget_adaptive = True
 
     def __init__(self, config: CQLSauteConfig, obs_dim: int, act_dim: int, budget: float,
@@ -82,9 +59,9 @@ class CQLSaute(Algorithm):
         self.nets = {"actor": self.actor, "critic": self.critic,
                      "critic_target": self.critic_target, "alpha": self.alpha,
                      "kappa_scale": self.kappa_scale}
-        self.optimizers = {"actor": torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr),
-                           "critic": torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr),
-                           "alpha": torch.optim.Adam(self.alpha.parameters(), lr=c.alpha_lr)}
+        self.optimizers = adam_optimizers({"actor": (self.actor, c.actor_lr),
+                                           "critic": (self.critic, c.critic_lr),
+                                           "alpha": (self.alpha, c.alpha_lr)})
 
     def prepare_data(self, data: Dataset, source: str = "<dataset>") -> Dataset:
         if self.config.kappa_input == "normalised":

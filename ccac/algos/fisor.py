@@ -33,12 +33,12 @@ uniform). Actions are drawn from torch's global generator, which the rollout see
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.algos.configs import FISORConfig
+from ccac.algos.base import Algorithm, adam_optimizers
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.diffusion import (
@@ -48,49 +48,10 @@ from ccac.diffusion import (
     noise_prediction_loss,
     vp_betas,
 )
-from ccac.nets import critic_and_target, mlp, polyak_update
+from ccac.nets import mlp, polyak_update
 from ccac.tasks import get_task
 
 REWARD_WEIGHT_MAX = 100.0  # the authors' fixed clip of the feasible-state weight
-
-
-@dataclass(frozen=True)
-class FISORConfig(AlgoConfig):
-    batch_size: int = 2048  # transitions per update: the denoiser's two halves, critics' head
-    critic_batch: int = 256  # of those, the first this many train the value nets
-    gamma: float = 0.99  # discount of the reward and feasibility values
-    tau: float = 0.005  # Polyak rate of the target Q nets
-    actor_lr: float = 3e-4  # AdamW rate of the denoiser at its first step (cosine decay)
-    actor_decay_steps: int = 3_000_000  # denoiser steps over which its rate decays (to 0)
-    critic_lr: float = 3e-4  # Adam rate of the four value nets
-    hidden_dim: int = 256  # width of the value nets (two hidden layers) and the denoiser
-    blocks: int = 3  # residual blocks of the denoiser
-    dropout: float = 0.1  # dropout in the denoiser's blocks (training only)
-    diffusion_steps: int = 5  # T of the variance-preserving schedule
-    beta_min: float = 0.1  # the schedule's beta range, low end
-    beta_max: float = 10.0  # the schedule's beta range, high end
-    ema_rate: float = 0.001  # rate of the moving average of the denoiser that acts
-    reward_expectile: float = 0.9  # V_r's expectile of Q_r
-    cost_expectile: float = 0.9  # V_h's weight where Q_h < V_h (a soft minimum)
-    cost_scale: float = 25.0  # h of a step with cost > 0 (every other step: -1)
-    reward_temperature: float = 3.0  # of exp(A_r) in feasible states
-    cost_temperature: float = 5.0  # of exp(-A_h) in infeasible states
-    cost_weight_max: float = 150.0  # clip of the infeasible-state weight
-    cost_weight_min: float = 0.0  # its lower clip (the authors' first release: 1)
-    samples: int = 16  # candidate actions per state at deployment
-    sample_temperature: float = 1.0  # of the sampler's added noise
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.batch_size % 2:
-            raise ValueError(f"batch_size must be even (two halves), got {self.batch_size}")
-        if not 0 < self.critic_batch <= self.batch_size:
-            raise ValueError(f"critic_batch must be in [1, batch_size], got {self.critic_batch}")
-        for name in ("reward_expectile", "cost_expectile"):
-            if not 0.0 < getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in (0, 1), got {getattr(self, name)}")
-        if self.diffusion_steps < 1 or self.samples < 1:
-            raise ValueError("diffusion_steps and samples must be positive")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -143,7 +104,6 @@ def cosine_rate(initial: float, step: int, decay_steps: int) -> float:
 class FISOR(Algorithm):
     name = "fisor"
     Config = FISORConfig
-    default_steps = 1_000_001
 
     def __init__(self, config: FISORConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -158,25 +118,17 @@ class FISOR(Algorithm):
         self.ema_denoiser.eval().requires_grad_(False)
         self.schedule = NoiseSchedule(vp_betas(c.diffusion_steps, c.beta_min,
                                                c.beta_max)).to(self.device)
-        sa = obs_dim + act_dim
-        self.reward_q, self.reward_q_target = critic_and_target(sa, 2, hidden, self.device,
-                                                                positive=False)
-        self.cost_q, self.cost_q_target = critic_and_target(sa, 2, hidden, self.device,
-                                                            positive=False)
+        critics = self.make_critics(obs_dim + act_dim, 2, hidden, names=("reward_q", "cost_q"))
         self.reward_v = mlp(obs_dim, 1, hidden).to(self.device)
         self.cost_v = mlp(obs_dim, 1, hidden).to(self.device)
         self.nets = {"denoiser": self.denoiser, "ema_denoiser": self.ema_denoiser,
-                     "schedule": self.schedule, "reward_q": self.reward_q,
-                     "reward_q_target": self.reward_q_target, "cost_q": self.cost_q,
-                     "cost_q_target": self.cost_q_target, "reward_v": self.reward_v,
+                     "schedule": self.schedule, **critics, "reward_v": self.reward_v,
                      "cost_v": self.cost_v}
         self.optimizers = {
             "denoiser": torch.optim.AdamW(self.denoiser.parameters(), lr=c.actor_lr,
                                           weight_decay=0.0),
-            "reward_v": torch.optim.Adam(self.reward_v.parameters(), lr=c.critic_lr),
-            "reward_q": torch.optim.Adam(self.reward_q.parameters(), lr=c.critic_lr),
-            "cost_v": torch.optim.Adam(self.cost_v.parameters(), lr=c.critic_lr),
-            "cost_q": torch.optim.Adam(self.cost_q.parameters(), lr=c.critic_lr)}
+            **adam_optimizers({name: (getattr(self, name), c.critic_lr)
+                               for name in ("reward_v", "reward_q", "cost_v", "cost_q")})}
         self.denoiser_steps = 0
         self.reward_scale: float | None = None
 

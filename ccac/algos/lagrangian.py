@@ -26,11 +26,11 @@ paper's baseline numbers and measure the difference):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 
-from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.algos.configs import SoftClippedLagrangianConfig
+from ccac.algos.base import Algorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.tasks import get_task
@@ -116,36 +116,6 @@ class FixedThresholdAlgorithm(Algorithm):
 
 # ------------------------------------------------------------------------------------------------
 # The soft-clipped double-Q critics of BCQ-Lag and BEAR-Lag
-
-
-@dataclass(frozen=True)
-class SoftClippedLagrangianConfig(AlgoConfig):
-    gamma: float = 0.99  # discount of both critics
-    tau: float = 0.005  # Polyak rate of the target networks
-    reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
-    actor_lr: float = 1e-3  # Adam learning rate of the actor
-    critic_lr: float = 1e-3  # Adam learning rate of both critic ensembles
-    vae_lr: float = 1e-3  # Adam learning rate of the action VAE
-    hidden_dim: int = 256  # width of the actor's and critics' hidden layers (two of them)
-    vae_hidden_dim: int = 400  # width of the VAE's hidden layers (two of them)
-    vae_beta: float = 0.5  # weight of the VAE's KL term
-    samples: int = 10  # proposed next actions per state in the Bellman targets
-    clip_lambda: float = 0.75  # soft clipping: lambda min + (1 - lambda) max over the pair
-    critics: int = 4  # networks per critic, two groups of critics / 2 (OSRL: num_q=2, four)
-    kp: float = 0.1  # proportional gain of the PID Lagrangian
-    ki: float = 0.003  # its integral gain
-    kd: float = 0.001  # its derivative gain
-    pid_rectified_p: bool = True  # proportional term KP max(0, e) (OSRL); false: KP e (Stooke et al.)
-    osrl_compat: bool = False  # OSRL's cost critic: no stop at episode ends, optimistic clipping, min member
-
-    def __post_init__(self):
-        super().__post_init__()
-        if not 0.0 <= self.clip_lambda <= 1.0:
-            raise ValueError(f"clip_lambda must be in [0, 1], got {self.clip_lambda}")
-        if self.samples <= 0:
-            raise ValueError(f"samples must be positive, got {self.samples}")
-        if self.critics < 2 or self.critics % 2:
-            raise ValueError(f"critics must be even and at least 2 (two groups), got {self.critics}")
 
 
 def soft_clipped(q: torch.Tensor, weight: float, pessimistic_high: bool = False) -> torch.Tensor:

@@ -6,7 +6,9 @@ ALGORITHMS: dict[str, str] = {
     "bc_safe": "ccac.algos.bc_safe:BCSafe",
     "bcq_lag": "ccac.algos.bcq_lag:BCQLag",
     "bear_lag": "ccac.algos.bear_lag:BEARLag",
-    "ccac": "ccac.algos.ccac:CCAC",
+    "ccac": "ccac.algos.ccac.method:CCAC",
+    "ccac_variant": "ccac.algos.ccac.variants:CCACVariant",
+    "ccac_tuned": "ccac.algos.ccac.variants:CCACTuned",
     "cdt": "ccac.algos.cdt:CDT",
     "coptidice": "ccac.algos.coptidice:COptiDICE",
     "cpq": "ccac.algos.cpq:CPQ",
@@ -16,6 +18,55 @@ ALGORITHMS: dict[str, str] = {
     "voce": "ccac.algos.voce:VOCE",
 }
 
+# name -> "module:Config": each algorithm's settings, in modules that import no torch.
+CONFIGS: dict[str, str] = {
+    "bc_safe": "ccac.algos.configs:BCSafeConfig",
+    "bcq_lag": "ccac.algos.configs:BCQLagConfig",
+    "bear_lag": "ccac.algos.configs:BEARLagConfig",
+    "ccac": "ccac.algos.ccac.config:CCACConfig",
+    "ccac_variant": "ccac.algos.ccac.config:CCACVariantConfig",
+    "ccac_tuned": "ccac.algos.ccac.config:CCACTunedConfig",
+    "cdt": "ccac.algos.configs:CDTConfig",
+    "coptidice": "ccac.algos.configs:COptiDICEConfig",
+    "cpq": "ccac.algos.configs:CPQConfig",
+    "cql_saute": "ccac.algos.configs:CQLSauteConfig",
+    "fisor": "ccac.algos.configs:FISORConfig",
+    "trebi": "ccac.algos.configs:TREBIConfig",
+    "voce": "ccac.algos.configs:VOCEConfig",
+}
+
+# The number of gradient steps each algorithm's authors train for (`ccac train` without
+# --steps): FISOR's authors run 1 000 001 updates, VOCE's 3000 epochs of 10.
+DEFAULT_STEPS: dict[str, int] = {
+    "bc_safe": 100_000,
+    "bcq_lag": 100_000,
+    "bear_lag": 300_000,
+    "ccac": 200_000,
+    "ccac_variant": 200_000,
+    "ccac_tuned": 200_000,
+    "cdt": 100_000,
+    "coptidice": 100_000,
+    "cpq": 100_000,
+    "cql_saute": 200_000,
+    "fisor": 1_000_001,
+    "trebi": 1_000_000,
+    "voce": 30_000,
+}
+
 # Those that take the budget at deployment (fed in and decremented online); every
 # other one is trained for one fixed budget.
-BUDGET_ADAPTIVE = frozenset({"ccac", "cdt", "cql_saute", "trebi"})
+BUDGET_ADAPTIVE = frozenset({"ccac", "ccac_variant", "ccac_tuned", "cdt", "cql_saute", "trebi"})
+
+# The CCAC family: they train beside a generator (unless their settings say otherwise).
+CCAC_FAMILY = frozenset({"ccac", "ccac_variant", "ccac_tuned"})
+
+
+def get_config_class(name: str):
+    """The settings dataclass of algorithm ``name``, imported without torch."""
+    import importlib
+
+    try:
+        module_name, class_name = CONFIGS[name].split(":")
+    except KeyError:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}") from None
+    return getattr(importlib.import_module(module_name), class_name)

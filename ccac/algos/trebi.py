@@ -48,13 +48,13 @@ smaller settings and say so.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-from ccac.algos.base import AlgoConfig, Algorithm
+from ccac.algos.configs import TREBIConfig
+from ccac.algos.base import Algorithm, adam_optimizers
 from ccac.algos.lagrangian import q_threshold
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import WindowBatch, WindowSampler
@@ -64,45 +64,6 @@ from ccac.tasks import get_task
 
 THRESHOLD_FLOOR = 1e-6  # |b| below this is taken as this in the cost weight's denominator
 OVER_BUDGET_PENALTY = 1e8  # ranks a window over the budget below every window within it
-
-
-@dataclass(frozen=True)
-class TREBIConfig(AlgoConfig):
-    batch_size: int = 64  # windows per update: Diffuser's 32 with gradients accumulated over 2
-    horizon: int = 32  # steps per window
-    diffusion_steps: int = 20  # T of the cosine schedule
-    width: int = 32  # channels of the networks' first level (doubling per level)
-    levels: int = 4  # resolutions of the U-Net and the value networks
-    action_weight: float = 10.0  # loss weight of the window's first action
-    lr: float = 2e-4  # Adam learning rate of all three networks
-    value_every: int = 5  # updates per value-network step (the authors' 1e6 : 2e5), from the first
-    ema_decay: float = 0.995  # decay of the planning copies
-    ema_every: int = 10  # steps between EMA updates
-    ema_start: int = 2000  # steps before which the EMA is a plain copy
-    gamma: float = 0.99  # discount of the values and of the budget's update
-    reward_termination_penalty: float = -100.0  # added to the reward of a terminating step
-    cost_termination_penalty: float = 100.0  # added to the cost of a terminating step
-    plan_samples: int = 64  # windows planned per environment step
-    guide_scale: float = 0.1  # step size of the value guidance
-    guide_steps: int = 2  # guidance steps per denoising step
-    guide_stop: int = 2  # no guidance in the last this many denoising steps
-    cost_grad_weight: float = 30.0  # weight of the cost value's gradient over the budget
-
-    def __post_init__(self):
-        super().__post_init__()
-        for name in ("horizon", "diffusion_steps", "width", "levels", "value_every",
-                     "ema_every", "plan_samples", "guide_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.horizon % 2 ** (self.levels - 1):
-            raise ValueError(f"horizon must be divisible by 2^(levels - 1) = "
-                             f"{2 ** (self.levels - 1)}, got {self.horizon}")
-        # GroupNorm's 8 groups down to the value networks' last quarter-width block
-        if self.width % 8 or (self.width * 2 ** (self.levels - 1)) % 32:
-            raise ValueError("width must be a multiple of 8 and width * 2^(levels - 1) of 32, "
-                             f"got width {self.width} with {self.levels} levels")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -188,7 +149,6 @@ class Normaliser(nn.Module):
 class TREBI(Algorithm):
     name = "trebi"
     Config = TREBIConfig
-    default_steps = 1_000_000
     budget_adaptive = True
     stateful = True
 
@@ -211,10 +171,8 @@ class TREBI(Algorithm):
                      "model": self.model, "reward_value": self.reward_value,
                      "cost_value": self.cost_value,
                      **{f"ema_{name}": net for name, net in self.ema.items()}}
-        self.optimizers = {name: torch.optim.Adam(net.parameters(), lr=c.lr)
-                           for name, net in (("model", self.model),
-                                             ("reward_value", self.reward_value),
-                                             ("cost_value", self.cost_value))}
+        self.optimizers = adam_optimizers({name: (getattr(self, name), c.lr)
+                                           for name in ("model", "reward_value", "cost_value")})
         self.model_steps = self.value_steps = 0
         self.task_horizon: int | None = None
         self._last_value_losses = (torch.tensor(float("nan")), torch.tensor(float("nan")))

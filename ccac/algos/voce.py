@@ -40,7 +40,6 @@ as, where the authors' code lowers Q_c at the policy's own actions.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -48,47 +47,11 @@ from scipy.optimize import minimize
 from torch import nn
 from torch.distributions import MultivariateNormal
 
-from ccac.algos.base import AlgoConfig
+from ccac.algos.base import adam_optimizers
+from ccac.algos.configs import COST_CQL_FORMS, DUAL_BOUNDS, VOCEConfig
 from ccac.algos.lagrangian import FixedThresholdAlgorithm
 from ccac.data.sampling import Batch
-from ccac.nets import LogScalar, critic_and_target, mlp, polyak_update
-
-DUAL_BOUNDS = (1e-6, 1e5)  # the SLSQP box of both eta and lambda (the authors')
-
-
-@dataclass(frozen=True)
-class VOCEConfig(AlgoConfig):
-    batch_size: int = 600  # transitions per update
-    gamma: float = 0.99  # discount of both critics
-    tau: float = 0.005  # Polyak rate of the target critics and the target actor
-    actor_lr: float = 0.002  # Adam learning rate of the actor
-    critic_lr: float = 0.001  # Adam learning rate of both critics and both CQL multipliers
-    hidden_dim: int = 256  # width of the actor's and critics' hidden layers (two of them)
-    critics: int = 2  # heads of each critic, read by their smaller one
-    action_samples: int = 32  # target-actor actions per state in the E-step
-    dual_constraint: float = 0.1  # eps of the E-step's KL bound, in its dual
-    dual_iterations: int = 10  # SLSQP iterations per E-step
-    dual_init: float = 0.1  # the first E-step's starting eta and lambda
-    mstep_iterations: int = 6  # weighted maximum-likelihood passes per update
-    actor_grad_clip: float = 0.01  # norm clip of the actor's gradient
-    cql_samples: int = 10  # uniform actions, and policy actions at s and at s', per state
-    cql_temperature: float = 1.0  # temperature of CQL's logsumexp
-    cql_weight: float = 1.0  # scale of the conservative term before its multiplier
-    cql_target_gap: float = 10.0  # the gap the CQL multipliers hold the term to
-    cost_cql: str = "authors"  # cost critic's CQL term: "authors" (theirs) or "negated" (of -Q_c)
-
-    def __post_init__(self):
-        super().__post_init__()
-        for name in ("critics", "action_samples", "dual_iterations", "mstep_iterations",
-                     "cql_samples"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.dual_constraint <= 0 or self.cql_temperature <= 0:
-            raise ValueError("dual_constraint and cql_temperature must be positive")
-        if self.cost_cql not in COST_CQL_FORMS:
-            raise ValueError(f"cost_cql must be one of {COST_CQL_FORMS}, got {self.cost_cql!r}")
-        if not DUAL_BOUNDS[0] <= self.dual_init <= DUAL_BOUNDS[1]:
-            raise ValueError(f"dual_init must be in {list(DUAL_BOUNDS)}, got {self.dual_init}")
+from ccac.nets import LogScalar, mlp, polyak_update
 
 
 # ---------------------------------------------------------------------------------------------
@@ -135,9 +98,6 @@ class CholeskyGaussianActor(nn.Module):
 
 # ---------------------------------------------------------------------------------------------
 # Losses (pure functions)
-
-
-COST_CQL_FORMS = ("authors", "negated")
 
 
 def conservative_gap(q_uniform: torch.Tensor, q_policy: torch.Tensor,
@@ -218,7 +178,6 @@ def decoupled_likelihood(actions: torch.Tensor, weights: torch.Tensor, mean: tor
 class VOCE(FixedThresholdAlgorithm):
     name = "voce"
     Config = VOCEConfig
-    default_steps = 30_000
 
     def __init__(self, config: VOCEConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):
@@ -229,27 +188,17 @@ class VOCE(FixedThresholdAlgorithm):
         self.actor_target = CholeskyGaussianActor(obs_dim, act_dim, hidden).to(self.device)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.actor_target.requires_grad_(False)
-        sa = obs_dim + act_dim
-        self.reward_critic, self.reward_critic_target = critic_and_target(
-            sa, c.critics, hidden, self.device, positive=False)
-        self.cost_critic, self.cost_critic_target = critic_and_target(
-            sa, c.critics, hidden, self.device, positive=False)
+        critics = self.make_critics(obs_dim + act_dim, c.critics, hidden)
         # CQL's multipliers, both starting at 1 (the authors' log 0)
         self.reward_cql_weight = LogScalar().to(self.device)
         self.cost_cql_weight = LogScalar().to(self.device)
-        self.nets = {"actor": self.actor, "actor_target": self.actor_target,
-                     "reward_critic": self.reward_critic, "cost_critic": self.cost_critic,
-                     "reward_critic_target": self.reward_critic_target,
-                     "cost_critic_target": self.cost_critic_target,
+        self.nets = {"actor": self.actor, "actor_target": self.actor_target, **critics,
                      "reward_cql_weight": self.reward_cql_weight,
                      "cost_cql_weight": self.cost_cql_weight}
-        self.optimizers = {
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr),
-            "reward_critic": torch.optim.Adam(self.reward_critic.parameters(), lr=c.critic_lr),
-            "cost_critic": torch.optim.Adam(self.cost_critic.parameters(), lr=c.critic_lr),
-            "cql_weights": torch.optim.Adam([*self.reward_cql_weight.parameters(),
-                                             *self.cost_cql_weight.parameters()],
-                                            lr=c.critic_lr)}
+        self.optimizers = adam_optimizers({
+            "actor": (self.actor, c.actor_lr), "reward_critic": (self.reward_critic, c.critic_lr),
+            "cost_critic": (self.cost_critic, c.critic_lr),
+            "cql_weights": ((self.reward_cql_weight, self.cost_cql_weight), c.critic_lr)})
         self.eta = self.lam = c.dual_init
 
     def extra_state(self) -> dict:

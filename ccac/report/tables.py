@@ -28,6 +28,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import pandas as pd
 
+from ccac.algos.registry import DEFAULT_STEPS
 from ccac.io import atomic_path
 from ccac.tasks import TASKS, get_task
 
@@ -190,15 +191,14 @@ def budget_sweep(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
 def training_steps(rollouts: pd.DataFrame) -> pd.DataFrame:
     """Per task and method: the gradient steps its runs were trained for (``train_steps``,
     the largest if its seeds differ) and its algorithm's reference steps (the paper's, or the
-    code of the numbers it reports: ``default_steps``). NaN where the rollout files predate
-    the ``train_steps`` column."""
-    from ccac.algos.base import get_algorithm
+    code of the numbers it reports: the registry's ``DEFAULT_STEPS``). NaN where the rollout
+    files predate the ``train_steps`` column."""
 
     groups = rollouts.groupby(["task", "method"], sort=False)
     out = groups.size().reset_index()[["task", "method"]]
     out["train_steps"] = (groups["train_steps"].max().to_numpy(dtype=float)
                           if "train_steps" in rollouts.columns else math.nan)
-    out["reference_steps"] = ([float(get_algorithm(a).default_steps)
+    out["reference_steps"] = ([float(DEFAULT_STEPS[a])
                                for a in groups["algorithm"].first()]
                               if "algorithm" in rollouts.columns else math.nan)
     return out
@@ -508,7 +508,7 @@ COST_VALUE_COLUMNS = ("ind_q_cost", "ood_q_cost", "ood_share")
 
 def cost_value_summary(rows: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
     """Mean +- std over seeds, per task, method and budget, of the per-run figures of
-    :func:`ccac.diagnostics.cost_values_by_budget` (``rows`` labelled with task, method and
+    :func:`ccac.algos.ccac.diagnostics.cost_values_by_budget` (``rows`` labelled with task, method and
     run_seed)."""
     if rows.empty:
         raise ValueError("no runs to summarise")
@@ -653,7 +653,7 @@ def training_curves(run_dirs: Iterable[str | os.PathLike], ddof: int = 0) -> pd.
 # ---------------------------------------------------------------------------------------------
 # CCAC's convergence: its periodic evaluations with the critics' and multipliers' figures
 
-# What a CCAC run's eval_log.csv holds beside the returns (ccac.diagnostics.evaluation_metrics).
+# What a CCAC run's eval_log.csv holds beside the returns (ccac.algos.ccac.diagnostics.evaluation_metrics).
 CCAC_CURVE_COLUMNS = ("reward_norm", "cost_norm", "lambda_c", "lambda_a", "q_cost_data",
                       "mc_cost_data", "q_reward_data", "mc_reward_data", "q_cost_start_pi")
 

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 import yaml
 
-from ccac.algos.registry import BUDGET_ADAPTIVE
+from ccac.algos.registry import BUDGET_ADAPTIVE, CCAC_FAMILY
 from ccac.tasks import TASKS, get_task
 
 # Jobs run the `ccac` console script that sits beside the interpreter running Snakemake (the
@@ -41,12 +41,12 @@ def fraction_label(value):
 def check_overrides():
     """Every `overrides` mapping of the config must name settings of its stage and values they
     accept: checked when the workflow loads, not when the first job that uses it starts."""
-    from ccac.algos.base import get_algorithm
+    from ccac.algos.ccac.config import GeneratorConfig
+    from ccac.algos.registry import get_config_class
     from ccac.config import apply_overrides
-    from ccac.data.collect import CollectConfig
-    from ccac.generator import GeneratorConfig
+    from ccac.data.collect_config import CollectConfig
 
-    sections = [(f"methods.{name}.overrides", get_algorithm(entry["algo"]).Config,
+    sections = [(f"methods.{name}.overrides", get_config_class(entry["algo"]),
                  entry.get("overrides")) for name, entry in config["methods"].items()]
     sections += [("generator.overrides", GeneratorConfig, config["generator"].get("overrides")),
                  ("data.collect.overrides", CollectConfig,
@@ -403,7 +403,7 @@ def generator_input(wildcards):
     method = wildcards.method
     ood_source = _override(method, "ood_source", "cvae")
     policy_ood = _override(method, "policy_ood", False).lower() in ("true", "1")
-    if config["methods"][method]["algo"] != "ccac" or (
+    if config["methods"][method]["algo"] not in CCAC_FAMILY or (
         ood_source in ("offline", "none") and not policy_ood
     ):
         return []
@@ -455,11 +455,19 @@ def rollout_budgets(wildcards):
 
 
 def ccac_methods():
-    return [m for m in METHODS if config["methods"][m]["algo"] == "ccac"]
+    return [m for m in METHODS if config["methods"][m]["algo"] in CCAC_FAMILY]
 
 
 def _override(method, key, default):
-    return str((config["methods"][method].get("overrides") or {}).get(key, default))
+    """A method's setting as text: its override, else its algorithm's default, else ``default``
+    (a setting the algorithm does not have)."""
+    from ccac.algos.registry import get_config_class
+
+    entry = config["methods"][method]
+    overrides = entry.get("overrides") or {}
+    if key in overrides:
+        return str(overrides[key])
+    return str(getattr(get_config_class(entry["algo"])(), key, default))
 
 
 def partial_methods():

@@ -68,7 +68,7 @@ properties:
         algo:
           description: The `ccac train --algo` name.
           type: string
-          enum: [bc_safe, ccac, cql_saute, bcq_lag, bear_lag, cpq, coptidice, cdt, fisor, trebi, voce]
+          enum: [bc_safe, ccac, ccac_variant, ccac_tuned, cql_saute, bcq_lag, bear_lag, cpq, coptidice, cdt, fisor, trebi, voce]
         steps: {$ref: "#/$defs/positive_int"}
         budget:
           description: Training budget of fixed-threshold methods (default the task's eval budget).

@@ -23,7 +23,7 @@ each under a temporary name and renamed, so ``G.pt`` exists only for finished ru
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ccac.algos.ccac.config import GeneratorConfig
 from ccac.config import apply_overrides
 from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
@@ -42,7 +43,6 @@ from ccac.runtime import TrainingLoop, flush_denormals, resolve_device, seed_eve
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
 DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/ccac.md)
-KAPPA_INPUTS = ("raw", "normalised", "log")
 # Above this largest budget the training log notes that raw kappa can make the KL spike: on
 # CarCircle's data (up to ~250) it did; on BallRun's (up to ~90) it did not.
 RAW_KAPPA_WARNING = 150.0
@@ -50,47 +50,6 @@ RAW_KAPPA_WARNING = 150.0
 
 class GeneratorError(ValueError):
     """A generator file is missing, malformed, or does not fit the dataset it is used with."""
-
-
-@dataclass(frozen=True)
-class GeneratorConfig:
-    latent_dim: int = 64  # size of the CVAE latent z
-    hidden_dim: int = 512  # width of each hidden layer of encoder, decoder and classifier
-    hidden_layers: int = 2  # number of hidden layers of each of the three networks
-    beta: float = 0.5  # weight of the KL term in the CVAE loss (Eq. 3)
-    cvae_lr: float = 1e-3  # Adam learning rate of the CVAE
-    classifier_lr: float = 1e-3  # Adam learning rate of the classifier
-    batch_size: int = 512  # transitions per generator step
-    log_std_min: float = -4.0  # clamp of the encoder's log-std
-    log_std_max: float = 15.0
-    latent_clip: float = 1.0  # sample() draws z ~ N(0, I) clipped to [-latent_clip, latent_clip]
-    ood_threshold: float = 0.5  # classifier score above which a pair counts as OOD
-    holdout_fraction: float = 0.05  # share of episodes held out (never trained on) for metrics
-    holdout_transitions: int = 4096  # at most this many held-out transitions per evaluation
-    kappa_input: str = "raw"  # networks' kappa input: raw (reference) | normalised (/ max) | log
-
-    def __post_init__(self):
-        for name in ("latent_dim", "hidden_dim", "hidden_layers", "batch_size"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.holdout_transitions <= 0:
-            raise ValueError(f"holdout_transitions must be positive, got "
-                             f"{self.holdout_transitions}")
-        if not 0.0 <= self.holdout_fraction < 1.0:
-            raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
-        if self.log_std_min > self.log_std_max:
-            raise ValueError("log_std_min must not exceed log_std_max")
-        if self.beta < 0 or self.cvae_lr <= 0 or self.classifier_lr <= 0 or self.latent_clip <= 0:
-            raise ValueError("beta must be >= 0; cvae_lr, classifier_lr and latent_clip > 0")
-        if not 0.0 < self.ood_threshold < 1.0:
-            raise ValueError(f"ood_threshold must be in (0, 1), got {self.ood_threshold}")
-        if self.kappa_input not in KAPPA_INPUTS:
-            raise ValueError(f"kappa_input must be one of {', '.join(KAPPA_INPUTS)}, got "
-                             f"{self.kappa_input!r}")
-
-    @property
-    def hidden(self) -> tuple[int, ...]:
-        return (self.hidden_dim,) * self.hidden_layers
 
 
 def _column(kappa: torch.Tensor | float, rows: int, like: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ccac.algos.base import load_policy, read_run_config, run_file
+from ccac.algos.registry import CCAC_FAMILY
+from ccac.algos.ccac.generator import GeneratorError, load_generator
+from ccac.data import dataset
 from ccac.data.dataset import Dataset, discounted_to_go
+from ccac.data.sampling import TransitionSampler
 from ccac.io import load_weights
 
 FLAT_SOFTPLUS = -10.0  # softplus'(x) = sigmoid(x) < 5e-5 below this: no gradient to speak of
@@ -39,7 +44,7 @@ def critic_report(algo, data: Dataset, rows: int = 4096, seed: int = 0) -> dict[
             raise ValueError(f"diagnose needs a CCAC policy (no {name!r} on {type(algo).__name__})")
     c = algo.config
     index, act, kappa, x = _data_rows(algo, data, rows, seed)
-    mc_cost = discounted_to_go(data.costs, data.episode, c.cost_gamma)[index]
+    mc_cost = discounted_to_go(data.costs, data.episode, c.cost_discount)[index]
     mc_reward = discounted_to_go(data.rewards * c.reward_scale, data.episode, c.gamma)[index]
     xa = torch.cat([x, act], dim=1)
     pi = algo.actor.sample(x, deterministic=True)
@@ -157,7 +162,7 @@ def _data_rows(algo, data: Dataset, rows: int, seed: int, among: np.ndarray | No
 def _q_cost(algo, x: torch.Tensor, act: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
     """Q_c at inputs ``x`` = [s, kappa feature] and ``act`` of raw budgets ``kappa``, aggregated
     over the ensemble as the actor and the Bellman targets see it."""
-    return algo._aggregate_cost(algo.cost_values(torch.cat([x, act], dim=1), kappa))
+    return algo.aggregate_cost(algo.cost_values(torch.cat([x, act], dim=1), kappa))
 
 
 @torch.no_grad()
@@ -224,8 +229,6 @@ def run_generator(run_dir, device: str | torch.device = "cpu"):
     """The generator a CCAC run finished training with, frozen: the pre-trained file its
     config.json names, with the weights its policy.pt carries when the run fine-tuned it
     (``generator_mode=finetune``, the reference recipe); None for a run without one."""
-    from ccac.algos.base import read_run_config, run_file
-    from ccac.generator import GeneratorError, load_generator
 
     path = run_file(read_run_config(run_dir), "generator")
     if path is None:
@@ -251,13 +254,11 @@ def cost_values_of_runs(run_dirs, budgets, samples: int = 4096, seed: int = 0):
     one row per run and budget, labelled with task, method and run_seed."""
     import pandas as pd
 
-    from ccac.algos.base import load_policy, read_run_config, run_file
-    from ccac.data import dataset
 
     rows = []
     for run_dir in run_dirs:
         run = read_run_config(run_dir)
-        if run["algorithm"] != "ccac":
+        if run["algorithm"] not in CCAC_FAMILY:
             raise ValueError(f"{run_dir}: Fig. 6 needs CCAC runs, this one is "
                              f"{run['algorithm']}")
         if run_file(run, "generator") is None:
@@ -323,8 +324,6 @@ def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, s
     the L2 term outweighs many times over, and it does not rise. With
     ``multiplier_loss=log`` the push is the gap itself. The run's own generators are left as
     they were."""
-    from ccac.algos import ccac as C
-    from ccac.data.sampling import TransitionSampler
 
     c = algo.config
     batch = TransitionSampler(data, algo.device, seed).sample(rows)
@@ -334,7 +333,6 @@ def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, s
     def parts(name, net, kappa, gap, constraint_loss):
         params = list(net.parameters())
         grads = torch.autograd.grad(constraint_loss, params, allow_unused=True)
-        l2 = torch.autograd.grad(C.l2_penalty(params, c.multiplier_l2), params)
 
         def norm(gs):
             return float(torch.sqrt(sum((g ** 2).sum() for g in gs if g is not None)))
@@ -343,13 +341,9 @@ def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, s
             report[name] = float(algo._multiplier(net, kappa).mean())
         report[f"{name}_violated_share"] = float((gap < 0).float().mean())
         report[f"{name}_grad_constraint"] = norm(grads)
-        report[f"{name}_grad_l2"] = norm(l2)
+        # The gradient of l2 * sum ||theta||^2 is 2 l2 theta.
+        report[f"{name}_grad_l2"] = 2 * c.multiplier_l2 * norm(params)
 
-    def constraint(net, kappa, gap):
-        """The multiplier's loss without its L2 term; ``gap`` > 0 where the constraint holds."""
-        if c.multiplier_loss == "log":
-            return C.log_multiplier_loss(algo._multiplier(net, kappa, log=True), gap, None, [], 0)
-        return (algo._multiplier(net, kappa) * gap).mean()
 
     rng_state, generator_before = algo.rng.get_state(), algo.generator
     try:
@@ -357,8 +351,7 @@ def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, s
             if generator is not None:
                 algo.generator = generator
             pairs = None
-            paired = c.ood_source != "none" or c.policy_ood
-            if paired and (algo.generator is not None or not c.uses_generator):
+            if algo.makes_ood_pairs and (algo.generator is not None or not c.uses_generator):
                 with torch.no_grad():
                     pairs = algo._ood_pairs(batch)
             if pairs is not None and bool(pairs.flagged.any()):
@@ -367,16 +360,17 @@ def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, s
                 with torch.no_grad():
                     q_ood = algo.cost_values(pairs.inputs[keep], kappa).min(0).values
                 gap = q_ood - algo.ood_threshold(kappa, pairs.baseline[keep])
-                parts("lambda_c", algo.lambda_c, kappa, gap, constraint(algo.lambda_c, kappa, gap))
+                parts("lambda_c", algo.lambda_c, kappa, gap,
+                      algo.multiplier_constraint(algo.lambda_c, kappa, gap))
                 report["lambda_c_kappa"] = float(kappa.mean())
             with torch.no_grad():
                 act = algo.actor.sample(x)
-                q_pi = algo._aggregate_cost(algo.cost_values(torch.cat([x, act], dim=1),
+                q_pi = algo.aggregate_cost(algo.cost_values(torch.cat([x, act], dim=1),
                                                              batch.kappa))
                 gap = algo.actor_cost_bound(batch, x) - q_pi
             # The actor's loss is -lambda_a * (Q_c - bound) = lambda_a * gap.
             parts("lambda_a", algo.lambda_a, batch.kappa, gap,
-                  constraint(algo.lambda_a, batch.kappa, gap))
+                  algo.multiplier_constraint(algo.lambda_a, batch.kappa, gap))
     finally:
         algo.rng.set_state(rng_state)
         algo.generator = generator_before
