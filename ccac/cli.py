@@ -239,15 +239,15 @@ def _write_figure(table, table_out, outs, plot) -> None:
 
 def cmd_report_fig3(args) -> None:
     from ccac.report.figures import plot_budget_alignment
-    from ccac.report.tables import budget_sweep, load_rollouts
+    from ccac.report.rollouts import budget_sweep, load_rollouts
 
     _write_figure(budget_sweep(load_rollouts(args.rollouts)), args.table_out, args.out,
                   plot_budget_alignment)
 
 
 def cmd_report_fig4(args) -> None:
+    from ccac.report.curves import budget_switch_curves, load_traces
     from ccac.report.figures import plot_budget_switch
-    from ccac.report.tables import budget_switch_curves, load_traces
 
     _write_figure(budget_switch_curves(load_traces(args.traces)), args.table_out, args.out,
                   plot_budget_switch)
@@ -255,8 +255,8 @@ def cmd_report_fig4(args) -> None:
 
 def cmd_report_fig6(args) -> None:
     from ccac.algos.ccac.diagnostics import cost_values_of_runs
+    from ccac.report.curves import cost_value_summary
     from ccac.report.figures import plot_cost_values
-    from ccac.report.tables import cost_value_summary
 
     summary = cost_value_summary(cost_values_of_runs(args.runs, args.budgets,
                                                      samples=args.samples))
@@ -265,11 +265,11 @@ def cmd_report_fig6(args) -> None:
 
 def cmd_diagnose(args) -> None:
     from ccac.algos.base import load_policy
-    from ccac.data import dataset
     from ccac.algos.ccac.diagnostics import (action_preference, classifier_preference,
-                                  cost_excess_by_kappa, critic_report, multiplier_gradients,
-                                  run_generator, start_state_cost_values)
-
+                                             cost_excess_by_kappa, critic_report,
+                                             multiplier_gradients, run_generator,
+                                             start_state_cost_values)
+    from ccac.data import dataset
     from ccac.runtime import resolve_device
 
     device, device_line = resolve_device(args.device)
@@ -324,7 +324,7 @@ def cmd_rollout(args) -> None:
 
 
 def cmd_report_table1(args) -> None:
-    from ccac.report.tables import write_table1
+    from ccac.report.table1 import write_table1
 
     paths = write_table1(args.rollouts, args.out_prefix, kind=args.kind)
     print(f"wrote {', '.join(map(str, paths))}")
@@ -332,7 +332,7 @@ def cmd_report_table1(args) -> None:
 
 def cmd_report_table4(args) -> None:
     from ccac.report.figures import plot_data_fraction
-    from ccac.report.tables import write_data_fraction_table
+    from ccac.report.table4 import write_data_fraction_table
 
     table = write_data_fraction_table(args.rollouts, args.out_prefix)
     for out in args.figure_out:
@@ -342,29 +342,30 @@ def cmd_report_table4(args) -> None:
 
 def cmd_report_fig5(args) -> None:
     from ccac.report.figures import plot_method_bars
-    from ccac.report.tables import load_rollouts, table1
+    from ccac.report.rollouts import load_rollouts
+    from ccac.report.table1 import table1
 
     _write_figure(table1(load_rollouts(args.rollouts), average=False), args.table_out,
                   args.out, plot_method_bars)
 
 
 def cmd_report_fig9(args) -> None:
+    from ccac.report.curves import training_curves
     from ccac.report.figures import plot_training_curves
-    from ccac.report.tables import training_curves
 
     _write_figure(training_curves(args.runs), args.table_out, args.out, plot_training_curves)
 
 
 def cmd_report_convergence(args) -> None:
     from ccac.io import write_text
-    from ccac.report.figures import plot_ccac_convergence
-    from ccac.report.tables import (
-        ccac_curves,
+    from ccac.report.convergence import (
         convergence_check,
         critic_health_check,
         render_convergence_markdown,
         render_critic_health_markdown,
     )
+    from ccac.report.curves import ccac_curves
+    from ccac.report.figures import plot_ccac_convergence
 
     curves = ccac_curves(args.runs)
     text = (render_convergence_markdown(convergence_check(curves)) + "\n\n"

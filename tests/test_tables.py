@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from ccac.cli import main
+from ccac.report.curves import budget_switch_curves, training_curves
 from ccac.report.figures import (
     plot_budget_alignment,
     plot_budget_switch,
@@ -16,23 +17,20 @@ from ccac.report.figures import (
     plot_method_bars,
     plot_training_curves,
 )
-from ccac.report.tables import (
+from ccac.report.render import format_steps
+from ccac.report.rollouts import (
     AVERAGE,
     budget_sweep,
-    budget_switch_curves,
-    data_fraction_table,
-    dataset_fraction,
-    format_steps,
     label_rollouts,
     load_rollouts,
-    render_table1_latex,
-    render_table1_markdown,
+    summarise_over_seeds,
+)
+from ccac.report.table1 import render_table1_latex, render_table1_markdown, table1, write_table1
+from ccac.report.table4 import (
+    data_fraction_table,
+    dataset_fraction,
     render_table4_latex,
     render_table4_markdown,
-    summarise_over_seeds,
-    table1,
-    training_curves,
-    write_table1,
 )
 
 
@@ -428,8 +426,9 @@ def _ccac_eval_log(run, steps, budgets, q_cost, q_reward, cost):
 
 
 def test_convergence_rule_by_hand(tmp_path):
+    from ccac.report.convergence import convergence_check, render_convergence_markdown
+    from ccac.report.curves import ccac_curves
     from ccac.report.figures import plot_ccac_convergence
-    from ccac.report.tables import ccac_curves, convergence_check, render_convergence_markdown
 
     steps = list(range(0, 22500, 2500))  # 9 points, 0 .. 20000
     # Q_c rises 10 -> 20 until step 10000, then holds within +-1%; Q_r holds at 5.
@@ -477,7 +476,7 @@ def test_convergence_rule_by_hand(tmp_path):
 
 
 def test_spearman_by_hand():
-    from ccac.report.tables import spearman
+    from ccac.report.convergence import spearman
 
     assert spearman([3, 5, 7, 9], [1, 2, 3, 4]) == pytest.approx(1.0)
     assert spearman([3, 5, 7, 9], [4, 3, 2, 1]) == pytest.approx(-1.0)
@@ -490,11 +489,8 @@ def test_critic_health_rule_by_hand(tmp_path):
     """Alive: Q_c within 50% of the data's discounted cost-to-go (12 in these logs, so within
     [6, 18]) at every evaluation from step 5000; follows: within budget at 5, 7 and 9 at the
     last step and Spearman >= 0.8 over the budgets."""
-    from ccac.report.tables import (
-        ccac_curves,
-        critic_health_check,
-        render_critic_health_markdown,
-    )
+    from ccac.report.convergence import critic_health_check, render_critic_health_markdown
+    from ccac.report.curves import ccac_curves
 
     steps = [2500, 5000, 7500, 10000]
     budgets = (3.0, 5.0, 7.0, 9.0)
@@ -523,8 +519,8 @@ def test_critic_health_rule_by_hand(tmp_path):
 
 
 def test_critic_study_figure_from_the_command_line(tmp_path):
+    from ccac.report.curves import ccac_curves
     from ccac.report.figures import plot_critic_study
-    from ccac.report.tables import ccac_curves
 
     steps, budgets = [2500, 5000], (3.0, 5.0)
     runs = [_ccac_eval_log(tmp_path / "BallRun" / name / "full-p1.0" / "seed0", steps, budgets,

@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 
 from ccac.data.dataset import Dataset
 from ccac.io import atomic_path
-from ccac.report.tables import CriticHealthRule
+from ccac.report.convergence import CriticHealthRule
 from ccac.tasks import get_task
 
 FIGURE_FORMATS = {".png": "png", ".pdf": "pdf"}
@@ -133,7 +133,7 @@ def plot_budget_alignment(sweep, out: str | os.PathLike) -> None:
     two panels per task, one line per method (mean over seeds, band +- one std), and the
     dashed line cost = budget a policy that follows its budget stays under.
 
-    ``sweep`` is :func:`ccac.report.tables.budget_sweep`'s table."""
+    ``sweep`` is :func:`ccac.report.rollouts.budget_sweep`'s table."""
     fig, rows = _task_rows(sweep, "no rollouts to plot")
     styles = method_styles(sweep["method"])
     for row, task, of_task in rows:
@@ -151,7 +151,7 @@ def plot_budget_switch(curves, out: str | os.PathLike) -> None:
     band +- one std). The cost panel's dashed line is the budget in force; the dotted line
     marks the switch.
 
-    ``curves`` is :func:`ccac.report.tables.budget_switch_curves`'s table."""
+    ``curves`` is :func:`ccac.report.curves.budget_switch_curves`'s table."""
     fig, rows = _task_rows(curves, "no curves to plot")
     styles = method_styles(curves["method"])
     for row, task, of_task in rows:
@@ -172,7 +172,7 @@ def plot_cost_values(summary, out: str | os.PathLike) -> None:
     (band +- one std over seeds), with the threshold line Q_c = kappa that the OOD pairs
     should lie above and a policy's choices below.
 
-    ``summary`` is :func:`ccac.report.tables.cost_value_summary`'s table."""
+    ``summary`` is :func:`ccac.report.curves.cost_value_summary`'s table."""
     if len(summary) == 0:
         raise ValueError("no values to plot")
     tasks = list(dict.fromkeys(summary["task"]))
@@ -209,7 +209,7 @@ def plot_data_fraction(table, out: str | os.PathLike) -> None:
     panels per task, one line per method (mean over seeds, band +- one std), with the dashed
     line normalised cost = 1 (the budget).
 
-    ``table`` is :func:`ccac.report.tables.data_fraction_table`'s table."""
+    ``table`` is :func:`ccac.report.table4.data_fraction_table`'s table."""
     fig, rows = _task_rows(table, "no entries to plot")
     styles = method_styles(table["method"])
     for row, task, of_task in rows:
@@ -265,7 +265,7 @@ def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float =
     critic counts as alive), the evaluated cost at ``budget`` (dashed: the budget), lambda_c at
     ``budget``, and the share of cost outputs in the softplus's flat region.
 
-    ``curves`` is :func:`ccac.report.tables.ccac_curves`' table (one task); ``reference`` has
+    ``curves`` is :func:`ccac.report.curves.ccac_curves`' table (one task); ``reference`` has
     ``step``, ``cost_at_<budget>``, ``lambda_c_at_<budget>``, ``q_cost_data`` and
     ``mc_cost_data`` (docs/data/critic-study/reference-curve.csv), drawn black."""
     tasks = set(curves["task"])
@@ -320,7 +320,7 @@ def plot_ccac_convergence(curves, out: str | os.PathLike) -> None:
     pairs decoded for each budget that the classifier flags; and Q_c and Q_r on the data
     against the returns the data collected from there (dashed).
 
-    ``curves`` is :func:`ccac.report.tables.ccac_curves`' table."""
+    ``curves`` is :func:`ccac.report.curves.ccac_curves`' table."""
     if len(curves) == 0:
         raise ValueError("no curves to plot")
     runs = list(dict.fromkeys(zip(curves["task"], curves["method"])))
