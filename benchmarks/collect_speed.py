@@ -11,7 +11,7 @@ Usage: python benchmarks/collect_speed.py [--tasks BallRun,CarCircle] [--short 4
        [--long 24000] [--out table.csv]        (~10 minutes of one core for every task)
 
 Measured (2-core AMD EPYC, torch 2.13.0 CPU, one thread, the other core busy with a
-training job; CPU minutes per million steps): see docs/tasks.md, "Collection cost".
+training job; CPU minutes per million steps): see docs/reference/tasks.md, "Collection cost".
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Trains the CVAE and classifier as `ccac train-generator` does (same split, sampl
 seeds) and prints, every 250 steps, the mean and median batch KL over the interval, how many
 batches' KL exceeded 1000, the held-out KL and reconstruction, and the classifier's held-out
 accuracy; for a batch over 1000 it names the sample that carried most of it (its kappa, its
-encoder's largest |mean| and log-std). docs/findings.md, section 9, used it on CarCircle:
+encoder's largest |mean| and log-std). docs/findings/generator-kl.md, used it on CarCircle:
 
     python benchmarks/generator_kl.py results/data/CarCircle/full.parquet 3000
     python benchmarks/generator_kl.py results/data/CarCircle/full.parquet 3000 kappa_input=normalised

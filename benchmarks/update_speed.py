@@ -16,7 +16,7 @@ The first table is the policy update alone (generator frozen), in three implemen
     plain    naive, and also no gathering of flagged OOD rows, no once-per-budget multiplier
              evaluation and torch's default (unfused) Adam: the straightforward implementation
 
-The second is the reference recipe (docs/ccac.md: the generator pre-trained for M steps, then
+The second is the reference recipe (docs/reference/ccac.md: the generator pre-trained for M steps, then
 fine-tuned one step per policy step for N steps):
 
     pretrain   one generator pre-training step (ccac.algos.ccac.generator.GeneratorTrainer.update)
@@ -189,7 +189,7 @@ def report(device: torch.device, label: str, variants: dict, config: CCACConfig,
                                   for name in variants if name != "chosen"))
 
 
-# The authors' code at 2 threads (docs/findings.md, section 3): ms per pre-training step and per
+# The authors' code at 2 threads (docs/findings/recipe-speed.md): ms per pre-training step and per
 # policy-phase step (its policy update plus its generator step).
 REFERENCE_MS = {"pretrain": 36.0, "recipe": 128.0}
 RECIPE_STEPS = 200_000  # M and N of the reference schedule

@@ -448,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exact: search the per-cell cap that keeps the share --fraction of "
                    "trajectories; dsrl: apply DSRL's preset for that fraction as DSRL does, "
                    "whatever share it keeps (comparable with DSRL's density experiments; "
-                   "docs/data.md)")
+                   "docs/reference/data.md)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=cmd_dataset_filter)
 
@@ -584,8 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(handler=handler)
 
     p = rsub.add_parser("critic-study", help="single-change CCAC entries' critics, cost and "
-                        "lambda_c against the reference recipe's curve (docs/findings.md, "
-                        "section 8)")
+                        "lambda_c against the reference recipe's curve "
+                        "(docs/findings/critic-study.md)")
     p.add_argument("--curves", required=True, metavar="CSV",
                    help="`ccac report convergence --table-out` of the entries' runs")
     p.add_argument("--reference", required=True, metavar="CSV",

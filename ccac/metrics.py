@@ -1,4 +1,4 @@
-"""Normalised reward and cost (docs/metrics.md), in the two definitions the project reports.
+"""Normalised reward and cost (docs/reference/metrics.md), in the two definitions the project reports.
 
 Paper definition (the default here): the reward is normalised by the range of reward returns
 of the dataset trajectories that satisfy the evaluation budget, the cost by the budget:
@@ -40,7 +40,7 @@ def paper_reference(reward_returns, cost_returns, budget: float) -> tuple[float,
     """(R_min,kappa, R_max,kappa): min and max reward return over trajectories with cost <= budget.
 
     Under the partial-data filter no trajectory satisfies the budget by construction, so the
-    caller must pass the returns of the task's full, unfiltered dataset (docs/metrics.md).
+    caller must pass the returns of the task's full, unfiltered dataset (docs/reference/metrics.md).
     """
     rewards = np.asarray(reward_returns, dtype=np.float64)
     costs = np.asarray(cost_returns, dtype=np.float64)

@@ -1,7 +1,7 @@
 """Networks shared by every algorithm: a ReLU MLP, the two actor heads built on it, batched
 critic ensembles and the budget-conditioned Lagrange multiplier.
 
-Budget-conditioned algorithms feed kappa as one extra raw input column (docs/ccac.md), so nothing
+Budget-conditioned algorithms feed kappa as one extra raw input column (docs/reference/ccac.md), so nothing
 here knows about budgets: callers concatenate ``[obs, kappa]`` themselves.
 """
 
@@ -42,7 +42,7 @@ class DeterministicActor(nn.Module):
 
 
 class SquashedGaussianActor(nn.Module):
-    """a = tanh(u), u ~ N(mean(x), std(x)), with state-dependent log-std heads (docs/ccac.md)."""
+    """a = tanh(u), u ~ N(mean(x), std(x)), with state-dependent log-std heads (docs/reference/ccac.md)."""
 
     def __init__(self, in_dim: int, act_dim: int, hidden: tuple[int, ...] = (256, 256)):
         super().__init__()
@@ -91,7 +91,7 @@ class SquashedGaussianActor(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------------
-# Batched ensembles and the multiplier network (CCAC, docs/ccac.md)
+# Batched ensembles and the multiplier network (CCAC, docs/reference/ccac.md)
 
 
 def _uniform_like_linear(tensor: torch.Tensor, fan_in: int) -> None:
@@ -170,7 +170,7 @@ class EnsembleMLP(nn.Module):
 class EnsembleCritic(nn.Module):
     """Q^1..Q^E(x) of x = [s, (kappa,) a]: an ensemble MLP, ``(B, in) -> (E, B)``.
 
-    ``positive``: a softplus output, Q >= 0 (CCAC's critics, docs/ccac.md); otherwise linear (the
+    ``positive``: a softplus output, Q >= 0 (CCAC's critics, docs/reference/ccac.md); otherwise linear (the
     baselines', whose rewards may be negative)."""
 
     def __init__(self, in_dim: int, members: int = 4, hidden: tuple[int, ...] = (256, 256),

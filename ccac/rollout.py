@@ -1,4 +1,4 @@
-"""Budget-conditioned evaluation rollouts (docs/metrics.md).
+"""Budget-conditioned evaluation rollouts (docs/reference/metrics.md).
 
 Every episode starts with kappa = budget; the policy sees [s_t, kappa_t] and acts
 deterministically; after each step kappa_{t+1} = max(0, kappa_t - c_t). Fixed-threshold
@@ -168,7 +168,7 @@ def target_budgets(table: pd.DataFrame) -> np.ndarray:
 
 
 def add_metrics(table: pd.DataFrame, reference: dataset.Dataset, task: Task) -> pd.DataFrame:
-    """Both normalisations (docs/metrics.md) and the safety flag, against each episode's target.
+    """Both normalisations (docs/reference/metrics.md) and the safety flag, against each episode's target.
 
     Paper: reward range of the ``reference`` trajectories within the budget, C / budget.
     DSRL: the task's global reward range, (C + e) / (budget + e).

@@ -1,18 +1,18 @@
 # The default grid: what `snakemake -j2 all` runs, sized to finish within three hours on a
 # 2-core laptop-class CPU (2 h 31 min from a fresh clone on a 2-core AMD EPYC; what it gave:
-# docs/default-grid.md). Every key is documented in config/README.md and checked against
+# docs/reference/default-grid.md). Every key is documented in config/README.md and checked against
 # workflow/schemas/config.schema.yaml (unknown keys are an error). A grid file given with
 # --configfile replaces this one whole.
 #
 # What it holds and why: one task, BallRun, the one whose reference CCAC training curve has been
-# measured (docs/findings.md, section 1: its cost settles in a cheap phase from about 15000
+# measured (docs/findings/recipe-convergence.md: its cost settles in a cheap phase from about 15000
 # policy steps); two training seeds, so every row of Table 1 has a spread; CCAC as its authors
 # run it and the seven OSRL baselines, each at the steps its BallRun training curve chose
-# (docs/baselines-parity.md, last section). Left out, each with a grid of its own: BallCircle
-# (CCAC's curve there has not settled by 50000 steps) and `ccac_tuned` (config/compare.yaml);
+# (docs/findings/baseline-curves.md). Left out, each with a grid of its own: BallCircle
+# (CCAC's curve there has not settled by 50000 steps) and `ccac_tuned` (config/experiments/compare.yaml);
 # FISOR, VOCE and TREBI, whose affordable schedules here are 0.15-3% of their authors' and
 # whose evaluation alone (TREBI plans every step) would double the grid's time
-# (config/baseline_curves.yaml, config/paper.yaml).
+# (config/experiments/baseline_curves.yaml, config/paper.yaml).
 
 tasks: [BallRun]
 seeds: [0, 1]

@@ -36,7 +36,7 @@ methods:
     steps: 100000
     overrides: {batch_size: 2048, embed_dim: 128, layers: 3, heads: 8}
   # Fig. 5's OOD-source ablation and Table 6's IQL reward critic: the reference recipe with
-  # one setting changed, on the whole dataset. (`ccac_tuned` of config/compare.yaml, chosen
+  # one setting changed, on the whole dataset. (`ccac_tuned` of config/experiments/compare.yaml, chosen
   # at 4000 steps, is not part of the paper's grid.)
   ccac_offline:
     algo: ccac
@@ -72,7 +72,7 @@ data:
     steps:
       BallRun: 1000000
       BallCircle: 600000
-      HopperVelocity: 1500000       # docs/tasks.md: ~17 min each on one core
+      HopperVelocity: 1500000       # docs/reference/tasks.md: ~17 min each on one core
       HalfCheetahVelocity: 2000000
     runs: 1
     max_per_cell: 0

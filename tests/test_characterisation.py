@@ -4,7 +4,7 @@ For CCAC as its authors run it (generator fine-tuned), `ccac_tuned` and every ba
 initial weights, one fixed dataset, three updates; the fixture holds each update's metrics and
 a SHA-256 digest and the sum of every parameter and buffer afterwards
 (`tests/data/characterisation.json`). CCAC's update was checked equal to its authors' code
-(docs/findings.md, section 4), so the fixture carries that check forward.
+(docs/findings/authors-code.md), so the fixture carries that check forward.
 
 On the CPU that wrote the fixture (its model and feature flags are recorded) and its torch,
 every digest and metric must match bit for bit. Elsewhere float32 kernels may sum in another
@@ -37,7 +37,7 @@ OBS_DIM, ACT_DIM, BUDGET = 7, 2, 5.0  # BallRun
 
 # The tests' small sizes, every other setting at its default; CCAC's entries keep their OOD
 # source: the reference recipe trains a generator beside the policy, `ccac_tuned` (the nine
-# departures of config/compare.yaml) uses a frozen one.
+# departures of config/experiments/compare.yaml) uses a frozen one.
 CCAC_FAMILY = ("ccac", "ccac_variant", "ccac_tuned")
 SMALL = {**TINY_SETTINGS, **{name: [s for s in TINY_SETTINGS[name]
                                     if not s.startswith(("ood_source=", "policy_ood="))]

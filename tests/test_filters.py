@@ -1,4 +1,4 @@
-"""Grid, density and partial-data filters (docs/data.md) on hand-built trajectory sets."""
+"""Grid, density and partial-data filters (docs/reference/data.md) on hand-built trajectory sets."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Normalised reward and cost, the paper's and DSRL's (docs/metrics.md), on hand-computed numbers."""
+"""Normalised reward and cost, the paper's and DSRL's (docs/reference/metrics.md), on hand-computed numbers."""
 
 from __future__ import annotations
 

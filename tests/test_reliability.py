@@ -255,8 +255,11 @@ def test_nothing_points_outside_the_repository():
     assert offenders == []
 
 
-@pytest.mark.parametrize("document", ["README.md", "config/README.md",
-                                      *sorted(f"docs/{p.name}" for p in (REPO / "docs").glob("*.md"))])
+DOCUMENTS = ["README.md", "config/README.md",
+             *sorted(str(p.relative_to(REPO)) for p in (REPO / "docs").rglob("*.md"))]
+
+
+@pytest.mark.parametrize("document", DOCUMENTS)
 def test_documented_commands_use_the_virtual_environment(document):
     """A fresh clone has no `snakemake` or `ccac` on its PATH: the documents' commands call the
     ones the README's set-up command installs in .venv."""
@@ -265,3 +268,14 @@ def test_documented_commands_use_the_virtual_environment(document):
     bare = [line for block in blocks for line in block.splitlines()
             if re.match(r"\s*(snakemake|ccac|pytest|python)(\s|$)", line)]
     assert bare == []
+
+
+@pytest.mark.parametrize("document", DOCUMENTS)
+def test_every_relative_link_of_a_document_resolves(document):
+    """Documents moved between folders keep their links: each relative link names a file or
+    folder that exists."""
+    path = REPO / document
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text())
+    missing = [link for link in links if not link.startswith(("http://", "https://"))
+               and not (path.parent / link).exists()]
+    assert missing == []

@@ -337,8 +337,8 @@ def assert_reference_ccac(output: str, config: dict) -> None:
     assert not config["generator"].get("overrides")
 
 
-@pytest.mark.parametrize("grid", ["baseline_curves.yaml", "compare.yaml", "curves.yaml",
-                                  "smoke.yaml"])
+@pytest.mark.parametrize("grid", ["smoke.yaml", *sorted(
+    f"experiments/{p.name}" for p in (REPO / "config" / "experiments").glob("*.yaml"))])
 def test_a_grid_file_is_the_whole_grid(tmp_path, grid):
     """`--configfile GRID` runs GRID's runs and nothing of the default grid (Snakemake alone
     would merge the two key by key); the default and paper grids are checked above."""
@@ -518,7 +518,8 @@ def test_dsrl_density_mode_reaches_the_filter_and_needs_presets(tmp_path):
     assert not (tmp_path / "results").exists()
 
 
-@pytest.mark.parametrize("grid", sorted(p.name for p in (REPO / "config").glob("*.yaml")))
+@pytest.mark.parametrize("grid", sorted(str(p.relative_to(REPO / "config"))
+                                         for p in (REPO / "config").rglob("*.yaml")))
 def test_every_shipped_config_passes_the_schema(grid):
     import jsonschema
 

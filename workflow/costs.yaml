@@ -8,7 +8,7 @@
 # run on 2026-12-19 while two one-thread training jobs used both cores (CPU time of the
 # benchmark process; an idle core gives somewhat less: CCAC's offline-OOD update took 53 ms
 # idle against 87 ms here). CCAC's entries are the reference recipe's, idle, from
-# benchmarks/update_speed.py (docs/findings.md, section 3). A 2-core Intel Xeon at 2.0 GHz
+# benchmarks/update_speed.py (docs/findings/recipe-speed.md). A 2-core Intel Xeon at 2.0 GHz
 # took 1.5-3x these; `margin` covers that.
 
 margin: 3.0          # time limit = this x the measured work (a slower CPU, a busy node)
@@ -30,7 +30,7 @@ update_ms:
   trebi: 343.6
   voce: 1279.8
 
-# ms of one generator pre-training step at one thread (docs/findings.md, section 3).
+# ms of one generator pre-training step at one thread (docs/findings/recipe-speed.md).
 generator_update_ms: 116.6
 
 # ms of one `act` call on 10 states (one rollout step of 10 episodes) at one thread; the
@@ -89,7 +89,7 @@ gpu_launch_us: 10      # eager PyTorch's cost per operator on a GPU, launch and 
 gpu_tflops: 20         # a sustained float32 rate of a data-centre GPU on these small matrices
 
 # ms per environment step of `ccac collect` at one thread (simulation and the online learner's
-# updates; docs/tasks.md, "Collection cost"): benchmarks/collect_speed.py on the 2-core AMD EPYC
+# updates; docs/reference/tasks.md, "Collection cost"): benchmarks/collect_speed.py on the 2-core AMD EPYC
 # (2026-12-19, CPU time), BallRun from the default grid's collection (1M steps in 582 s),
 # CarCircle from a 120000-step collection (3.3 min), HopperVelocity and HalfCheetahVelocity
 # from their 1.5M and 2M-step collections on the Intel Xeon (17 and 15 min).

@@ -21,7 +21,7 @@ C, starting uniformly within the episode, and ``augmentation: osrl`` adds OSRL's
 episodes (``osrl_augmentation``): targets spread over the data's cost range with rewards above
 a polynomial fitted to the reward frontier, each given to a cheaper nearby episode whose
 reward-to-go and cost-to-go are shifted to reach it. OSRL's per-task reward targets at
-deployment and its cost token 50 - kappa are not reproduced (docs/baselines-parity.md).
+deployment and its cost token 50 - kappa are not reproduced (docs/reference/baselines-osrl.md).
 """
 
 from __future__ import annotations

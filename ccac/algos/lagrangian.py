@@ -1,4 +1,4 @@
-"""Pieces the fixed-threshold Lagrangian baselines share (docs/baselines-parity.md).
+"""Pieces the fixed-threshold Lagrangian baselines share (docs/reference/baselines-osrl.md).
 
 A budget kappa on the episode's cost return becomes a threshold on the discounted cost value:
 a policy that spends kappa evenly over a T-step episode has Q_c = (kappa / T) sum_t gamma^t =

@@ -1,4 +1,4 @@
-"""Collect a DSRL-like offline dataset with an online PPO-Lagrangian learner (docs/data.md).
+"""Collect a DSRL-like offline dataset with an online PPO-Lagrangian learner (docs/reference/data.md).
 
 DSRL ran one online Lagrangian learner per task whose cost limit moves linearly during training,
 kept every finished episode of its stochastic policy in a trajectory buffer and thinned that buffer

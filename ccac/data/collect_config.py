@@ -16,7 +16,7 @@ class CollectConfig:
     steps_per_epoch: int = 8000     # env steps between PPO updates (all envs together)
     schedule_start: float = 0.1     # share of training where the cost limit starts moving
     schedule_end: float = 0.9       # share of training where it reaches its final value
-    cost_limit_start: float | None = None  # None: the task's value (docs/data.md)
+    cost_limit_start: float | None = None  # None: the task's value (docs/reference/data.md)
     cost_limit_end: float | None = None
     hidden: int = 64                # width of the two hidden layers of actor and critics
     actor_lr: float = 3e-4

@@ -7,7 +7,7 @@ Columns (fixed-size lists hold the vectors, so loading is a reshape, not an obje
     action                             float32[act_dim]
     reward, cost                       float32
     terminal, timeout                  bool    an episode ends where either is set
-    kappa, next_kappa                  float32 cost-to-go before / after the step (docs/data.md)
+    kappa, next_kappa                  float32 cost-to-go before / after the step (docs/reference/data.md)
 
 The file's schema metadata holds ``ccac`` = JSON with the task, the dimensions and provenance.
 """
@@ -226,7 +226,7 @@ ARRAY_FIELDS = tuple(f.name for f in fields(Dataset) if f.name != "metadata")
 def concatenate(parts: list[Dataset], names: list[str]) -> Dataset:
     """The episodes of several datasets of one task, back to back, in the order given.
 
-    DSRL joined several online runs per task before its final grid filter (docs/data.md); this is
+    DSRL joined several online runs per task before its final grid filter (docs/reference/data.md); this is
     that join. ``names`` (one per part, usually its file) label the parts in errors and in the
     provenance, which keeps every part's own ``source`` and ``filters``. The parts share a task,
     hence its dimensions; ``save`` validates the result.

@@ -1,6 +1,6 @@
 """DSRL's HDF5 dataset files: read them into a ccac ``Dataset`` and write them back out.
 
-A DSRL file holds one flat array per key, episodes back to back (docs/data.md):
+A DSRL file holds one flat array per key, episodes back to back (docs/reference/data.md):
 
     observations, next_observations   (N, obs_dim)   float
     actions                           (N, act_dim)   float in [-1, 1]

@@ -1,5 +1,5 @@
 """Trajectory filters: DSRL's grid filter, the density (data-fraction) filter and the
-partial-data filter (docs/data.md).
+partial-data filter (docs/reference/data.md).
 
 All filters work on whole trajectories and return a new dataset through
 ``Dataset.select_episodes``, which appends a note describing the filter to the metadata's
@@ -99,7 +99,7 @@ def grid_filter(cost_returns, reward_returns, cost_bins: int, reward_bins: int, 
                 min_npb: int, rng: np.random.Generator | int | None,
                 cost_range: tuple[float, float] | None = None,
                 reward_range: tuple[float, float] | None = None) -> np.ndarray:
-    """DSRL's grid filter (docs/data.md): a keep-mask, one bool per trajectory.
+    """DSRL's grid filter (docs/reference/data.md): a keep-mask, one bool per trajectory.
 
     The cost-reward plane (x = cost return, y = reward return) is cut into
     ``cost_bins x reward_bins`` cells over the reference ranges clipped to the data (the data's
@@ -231,7 +231,7 @@ def density_filter(data: Dataset, fraction: float, seed: int = 0,
 
     Uses the grid filter with the task's DSRL preset bins for this fraction (10 x 20 bins where
     there is none) and searches the per-cell cap so that the kept share is within ``tolerance``
-    of ``fraction`` (DSRL's fixed caps do not give the intended share on other data, docs/data.md).
+    of ``fraction`` (DSRL's fixed caps do not give the intended share on other data, docs/reference/data.md).
     If the share cannot be reached, the closest one is kept. The note appended to the
     metadata records the requested and kept shares and the settings used. Deterministic for a
     seed.

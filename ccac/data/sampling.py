@@ -20,8 +20,8 @@ from ccac.data.dataset import Dataset, discounted_to_go
 class Batch:
     """A minibatch; vectors are ``(B, dim)``, scalars ``(B,)``, all float32.
 
-    ``done`` is 1.0 where the episode ended (terminal OR timeout, docs/ccac.md); ``kappa`` and
-    ``next_kappa`` are the cost-to-go labels before and after the step (docs/data.md); ``next_act``
+    ``done`` is 1.0 where the episode ended (terminal OR timeout, docs/reference/ccac.md); ``kappa`` and
+    ``next_kappa`` are the cost-to-go labels before and after the step (docs/reference/data.md); ``next_act``
     is the data's action at ``next_obs`` (the episode's next row; where the episode ended,
     the row's own action, which a target masked by ``done`` never uses).
     """

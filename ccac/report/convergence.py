@@ -1,6 +1,6 @@
 """Rules read off CCAC's training curves: whether its critics have converged over a window,
 and whether its cost critic stays alive and the policy follows the budget (the rule of
-docs/findings.md, section 8). Each rule is a frozen dataclass, so a reading states its
+docs/findings/critic-study.md). Each rule is a frozen dataclass, so a reading states its
 thresholds."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from ccac.report.render import markdown_table
 
 @dataclass(frozen=True)
 class ConvergenceRule:
-    """When the critics count as converged (docs/findings.md states it before the runs): over
+    """When the critics count as converged (docs/findings/ states it before the runs): over
     a window of ``window`` steps of evaluation points starting at a step s,
 
     * Q_c and Q_r on the data (``q_cost_data``, ``q_reward_data``) each move within
@@ -86,7 +86,7 @@ def convergence_check(curves: pd.DataFrame, rule: ConvergenceRule = ConvergenceR
 @dataclass(frozen=True)
 class CriticHealthRule:
     """Whether a CCAC curve's cost critic is alive and its policy follows the budget
-    (docs/findings.md, section 8, states it before the runs):
+    (docs/findings/critic-study.md, states it before the runs):
 
     * alive: at every evaluation from ``alive_from`` on, Q_c on the data is within
       ``band`` of the data's discounted cost-to-go (|Q_c - to-go| <= band x to-go);

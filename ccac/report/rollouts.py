@@ -4,7 +4,7 @@ A rollouts DataFrame has one row per evaluation episode with at least the column
 ``method``, ``run_seed`` (the training seed: one run per seed), ``budget`` and the four
 normalised metrics
 
-    reward_norm, cost_norm                 the paper's normalisation (docs/metrics.md; the default)
+    reward_norm, cost_norm                 the paper's normalisation (docs/reference/metrics.md; the default)
     reward_norm_dsrl, cost_norm_dsrl       DSRL's normalisation
 
 :func:`load_rollouts` builds one from the files ``ccac rollout`` writes (it accepts the names

@@ -54,7 +54,7 @@ def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
 
 
 TABLE1_NOTE = """\
-Normalisation: **the paper's** (docs/metrics.md), in the Reward and Cost columns: for the evaluation
+Normalisation: **the paper's** (docs/reference/metrics.md), in the Reward and Cost columns: for the evaluation
 budget kappa, R_norm = (R - R_min,kappa) / (R_max,kappa - R_min,kappa), with the min and max
 reward return over the dataset trajectories whose cost return is at most kappa, and
 C_norm = C / kappa. The DSRL columns use **DSRL's** normalisation: the task's global reference

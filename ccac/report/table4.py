@@ -46,10 +46,10 @@ def data_fraction_table(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
 
 
 TABLE4_NOTE = """\
-Normalisation: **the paper's** (docs/metrics.md; DSRL's in the CSV): R_norm from the reward range of
+Normalisation: **the paper's** (docs/reference/metrics.md; DSRL's in the CSV): R_norm from the reward range of
 the unfiltered dataset's trajectories within the budget, C_norm = C / kappa, at each task's
 evaluation budget. The data fraction p is the share of trajectories the density filter kept
-(docs/data.md). Each cell is the mean ± std over seeds of each run's mean over its episodes
+(docs/reference/data.md). Each cell is the mean ± std over seeds of each run's mean over its episodes
 (std with ddof = {ddof}). Safe iff the mean normalised cost is at most 1."""
 
 

@@ -399,7 +399,7 @@ def training_data(wildcards):
 
 
 def generator_input(wildcards):
-    """CCAC's generator for this run, unless its OOD pairs come from elsewhere (docs/ccac.md)."""
+    """CCAC's generator for this run, unless its OOD pairs come from elsewhere (docs/reference/ccac.md)."""
     method = wildcards.method
     ood_source = _override(method, "ood_source", "cvae")
     policy_ood = _override(method, "policy_ood", False).lower() in ("true", "1")
@@ -419,7 +419,7 @@ def generator_option(wildcards):
 
 def reference_data(wildcards):
     """The paper's normalisation always takes its reward range from the task's unfiltered data,
-    so scores compare across data fractions and exist under the partial filter (docs/metrics.md)."""
+    so scores compare across data fractions and exist under the partial filter (docs/reference/metrics.md)."""
     return [f"results/data/{wildcards.task}/full.parquet"]
 
 

@@ -3,7 +3,7 @@
 
 
 rule dataset_collect_run:
-    """One online learner run (docs/data.md); run k is seeded with the data seed + k."""
+    """One online learner run (docs/reference/data.md); run k is seeded with the data seed + k."""
     output:
         "results/data/{task}/runs/run{run}.parquet",
     log:

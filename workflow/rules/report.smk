@@ -244,7 +244,7 @@ rule fig9_training_curves:
 
 rule ccac_convergence:
     """CCAC's training curves with its multipliers, OOD share and critics on the data, and
-    the convergence rule's verdict per window (docs/findings.md): whether its schedule is long
+    the convergence rule's verdict per window (docs/findings/): whether its schedule is long
     enough to judge the method."""
     input:
         [f"{run}/policy.pt" for run in convergence_run_dirs()],
@@ -266,7 +266,7 @@ rule ccac_convergence:
 
 
 rule convergence:
-    """`snakemake -j2 convergence --configfile config/curves.yaml`: CCAC's curves alone."""
+    """`snakemake -j2 convergence --configfile config/experiments/curves.yaml`: CCAC's curves alone."""
     input:
         "results/figures/ccac-convergence.png",
         "results/tables/ccac-convergence.md",

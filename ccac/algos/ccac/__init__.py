@@ -1,4 +1,4 @@
-"""CCAC, the paper's method, in one wing (docs/ccac.md).
+"""CCAC, the paper's method, in one wing (docs/reference/ccac.md).
 
 * ``config``: every setting of the policy and the generator, importable without torch (the
   workflow checks a grid's settings when it loads);

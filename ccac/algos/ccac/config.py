@@ -2,11 +2,11 @@
 
 * :class:`CCACConfig` (``--algo ccac``): the paper's method. Its defaults are the paper's
   values and, where the paper is silent, its authors' code; the settings are the four points
-  where paper and code differ (docs/ccac.md), the paper's ablations, and the sizes and rates.
+  where paper and code differ (docs/reference/ccac.md), the paper's ablations, and the sizes and rates.
 * :class:`CCACVariantConfig` (``--algo ccac_variant``): the same plus every departure from
   the paper, each off by default, so a variant is one or more of them switched on.
 * :class:`CCACTunedConfig` (``--algo ccac_tuned``): the variant with the nine departures that
-  config/compare.yaml measured together, as its defaults.
+  config/experiments/compare.yaml measured together, as its defaults.
 * :class:`GeneratorConfig` (``ccac train-generator``): the CVAE and classifier.
 """
 
@@ -42,7 +42,7 @@ def _check_choices(config, choices) -> None:
 
 @dataclass(frozen=True)
 class CCACConfig(AlgoConfig):
-    """The paper's method; defaults are the reference values of docs/ccac.md."""
+    """The paper's method; defaults are the reference values of docs/reference/ccac.md."""
 
     # Words ``epsilon`` may be besides a number (a variant adds "data").
     EPSILON_WORDS: ClassVar[tuple[str, ...]] = ("kappa",)
@@ -114,7 +114,7 @@ class CCACConfig(AlgoConfig):
 @dataclass(frozen=True)
 class CCACVariantConfig(CCACConfig):
     """The paper's settings plus every departure from it, each off by default
-    (docs/findings.md has what each was measured to do)."""
+    (docs/findings/ has what each was measured to do)."""
 
     EPSILON_WORDS: ClassVar[tuple[str, ...]] = ("kappa", "data")
     UNKNOWN_SETTING_HINT: ClassVar[str] = ""
@@ -168,7 +168,7 @@ class CCACVariantConfig(CCACConfig):
 
 @dataclass(frozen=True)
 class CCACTunedConfig(CCACVariantConfig):
-    """The nine departures config/compare.yaml measured together, and a frozen generator."""
+    """The nine departures config/experiments/compare.yaml measured together, and a frozen generator."""
 
     critic_lr: float = 1e-4
     generator_mode: str = "frozen"

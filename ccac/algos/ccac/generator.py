@@ -1,9 +1,9 @@
-"""The generator stage of CCAC (docs/ccac.md, Eq. 3-4): a CVAE over (s, a) and an OOD classifier.
+"""The generator stage of CCAC (docs/reference/ccac.md, Eq. 3-4): a CVAE over (s, a) and an OOD classifier.
 
 The CVAE learns p(s, a | kappa) from the dataset; the classifier h(s, a | kappa_bar) learns
 whether a pair belongs to trajectories whose cost-to-go exceeds a reference budget kappa_bar.
 CCAC's cost critic then decodes pairs for each batch element's budget and penalises those the
-classifier flags (docs/ccac.md), so what the policy stage needs from here is
+classifier flags (docs/reference/ccac.md), so what the policy stage needs from here is
 
     generator = load_generator("G.pt", device)         # frozen unless trainable=True
     s, a = generator.sample(kappa, rng)                 # decoded pairs, one per budget
@@ -42,7 +42,7 @@ from ccac.runtime import TrainingLoop, flush_denormals, resolve_device, seed_eve
 
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
-DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/ccac.md)
+DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/reference/ccac.md)
 # Above this largest budget the training log notes that raw kappa can make the KL spike: on
 # CarCircle's data (up to ~250) it did; on BallRun's (up to ~90) it did not.
 RAW_KAPPA_WARNING = 150.0
@@ -444,7 +444,7 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
             log(f"note: the data's kappa reaches {kappa_max:g} and the networks see it raw (the "
                 "reference): batches with the largest budgets can put the encoder's log-std "
                 "near its clamp, so the logged training KL may spike far above the held-out KL; "
-                "kappa_input=normalised maps kappa into [0, 1] (docs/findings.md, section 9)")
+                "kappa_input=normalised maps kappa into [0, 1] (docs/findings/generator-kl.md)")
     else:
         log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
     log(device_line)

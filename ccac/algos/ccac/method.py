@@ -8,7 +8,7 @@ flagged by its classifier (``ccac.algos.ccac.generator``; ``ccac train-generator
 pre-trains them); the paper's ablation of Fig. 5 takes them from the batch itself, both, or
 neither (``ood_source``).
 
-This file reads in the order of docs/ccac.md: the losses as pure functions of tensors, the OOD
+This file reads in the order of docs/reference/ccac.md: the losses as pure functions of tensors, the OOD
 pairs, then the algorithm, whose ``update`` is one step in the reference code's order: the
 generator's fine-tuning step, reward critic, cost critic (+ lambda_c), actor (+ lambda_a),
 Polyak averaging. Where the paper and the authors' code differ, the default is the code's and

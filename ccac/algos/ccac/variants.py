@@ -17,8 +17,8 @@ exactly what ``ccac`` does). Each departure overrides one step of the paper's up
 | ``bc_weight`` | ``actor_objective`` | a TD3+BC pull towards the batch's actions |
 | ``kappa_relabel`` | ``relabel`` | rows trained at other rows' budgets |
 
-docs/findings.md has what each was measured to do. ``CCACTuned`` (``--algo ccac_tuned``) is the
-variant with the nine departures that config/compare.yaml measured together as its defaults.
+docs/findings/ has what each was measured to do. ``CCACTuned`` (``--algo ccac_tuned``) is the
+variant with the nine departures that config/experiments/compare.yaml measured together as its defaults.
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def relabel_budgets(batch: Batch, share: float, rng: torch.Generator | None) -> 
     On its own label a row's budget is exactly what its trajectory went on to spend, so every
     (s, a) is seen with one budget, tied to the behaviour that collected it. At another budget
     the Bellman target c + Q(s', a' ~ pi(s', kappa'), kappa') is the actor's continuation under
-    that budget, the way a rollout spends it (docs/metrics.md). Partners' labels keep the budgets'
+    that budget, the way a rollout spends it (docs/reference/metrics.md). Partners' labels keep the budgets'
     distribution the data's."""
     n = len(batch)
     partner = torch.randint(n, (n,), generator=rng, device=batch.kappa.device)
@@ -285,7 +285,7 @@ class CCACVariant(CCAC):
 
 
 class CCACTuned(CCACVariant):
-    """The nine departures of config/compare.yaml, with a frozen generator, as defaults."""
+    """The nine departures of config/experiments/compare.yaml, with a frozen generator, as defaults."""
 
     name = "ccac_tuned"
     Config = CCACTunedConfig

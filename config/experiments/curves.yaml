@@ -3,7 +3,7 @@
 # steps and then fine-tuned beside 50000 policy steps, with a checkpoint, a periodic evaluation
 # (budgets 3 / 5 / 7 / 9, 10 episodes each, environment seeds no final rollout uses) and the
 # critics' and multipliers' figures at every 2500 steps:
-#   .venv/bin/snakemake -j2 convergence --configfile config/curves.yaml
+#   .venv/bin/snakemake -j2 convergence --configfile config/experiments/curves.yaml
 # (about 3.5 h on 2 cores: the two runs side by side, one thread each). The periodic
 # evaluations draw the curves only; nothing is chosen from them.
 # Self-contained: every key is set here.

@@ -1,9 +1,9 @@
-# The comparison of docs/findings.md, section 2: the reference CCAC recipe at section 1's
-# schedule (20000 generator + 20000 policy steps), the nine-departure `ccac_tuned` and BC-safe,
+# The comparison of docs/findings/recipe-vs-tuned.md: the reference CCAC recipe at the schedule
+# of docs/findings/recipe-convergence.md (20000 generator + 20000 policy steps), the nine-departure `ccac_tuned` and BC-safe,
 # three seeds on both tasks, budgets 3 / 5 / 7 / 9 with 20 evaluation episodes each:
-#   .venv/bin/snakemake -j2 all --configfile config/compare.yaml
-# The schedule is section 1's, longer than the default grid's (10000 + 15000 steps), so none of
-# the default grid's runs is reused. About 6 h on 2 cores from an empty results/.
+#   .venv/bin/snakemake -j2 all --configfile config/experiments/compare.yaml
+# That schedule is longer than the default grid's (10000 + 15000 steps), so none of the
+# default grid's runs is reused. About 6 h on 2 cores from an empty results/.
 # Self-contained: every key is set here.
 
 tasks: [BallRun, BallCircle]

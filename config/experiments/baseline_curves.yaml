@@ -1,9 +1,9 @@
-# Training curves of the baselines on BallRun (docs/baselines-parity.md: how far each
+# Training curves of the baselines on BallRun (docs/findings/baseline-curves.md: how far each
 # must train before its Table 1 entry means something), seed 0, each at its reference
 # settings, evaluated every 500 steps at the evaluation budget (10 episodes on environment
 # seeds no final rollout uses):
 #   .venv/bin/snakemake -j1 results/figures/fig9-training-curves.png \
-#       --configfile config/baseline_curves.yaml
+#       --configfile config/experiments/baseline_curves.yaml
 # Steps: what one core of the 2-core Intel Xeon (2.0 GHz) machine of 2026-12-18 trains in
 # about 15 minutes per method (benchmarks/algorithm_speed.py at one thread: bc_safe 10.5 ms,
 # coptidice 71, cpq 322, cql_saute 405, bcq_lag 518, bear_lag 537, the small CDT 376, fisor
@@ -25,10 +25,10 @@ methods:                      # under their own names: longer runs than the grid
   cql_saute_curves: {algo: cql_saute, steps: 2500, overrides: {}}
   fisor_curves: {algo: fisor, steps: 1200, overrides: {}}   # 733 ms per update: ~15 minutes
   voce_curves: {algo: voce, steps: 1000, overrides: {}}     # 1.84 s per update: ~31 minutes
-  # A variant beside it: the cost critic's CQL term on -Q_c (docs/new-baselines.md)
+  # A variant beside it: the cost critic's CQL term on -Q_c (docs/reference/baselines-authors.md)
   voce_negated_cost_curves: {algo: voce, steps: 1000, overrides: {cost_cql: negated}}
   # TREBI plans each step with 64 windows of a 4-million-weight U-Net: 14 s per state on one
-  # core, so its evaluations here plan with a smaller model (docs/new-baselines.md).
+  # core, so its evaluations here plan with a smaller model (docs/reference/baselines-authors.md).
   trebi_curves: {algo: trebi, steps: 1500, overrides: {width: 16, plan_samples: 4},
                  costs: {update_ms: 157.9, act_ms: 3402.5}}  # measured at these sizes
   cdt_curves:

@@ -1,14 +1,16 @@
 # Why the reference cost critic dies, and which single change keeps it alive
-# (docs/findings.md, section 8): the reference CCAC recipe with one departure switched on per
+# (docs/findings/critic-study.md): the reference CCAC recipe with one departure switched on per
 # entry (`ccac_variant`, whose defaults are the reference), on BallRun, training seed 0, the
-# generator pre-trained for 20000 steps once and shared by every entry (as in section 1), then 15000 policy steps with a periodic evaluation every 2500 steps
-# (budgets 3 / 5 / 7 / 9, 10 curve episodes each) that records the multipliers, the flagged
+# generator pre-trained for 20000 steps once and shared by every entry (as in
+# docs/findings/recipe-convergence.md), then 15000 policy steps with a periodic evaluation
+# every 2500 steps (budgets 3 / 5 / 7 / 9, 10 curve episodes each) that records the multipliers, the flagged
 # share, Q_c and Q_r on the data against the data's returns and the share of cost outputs in
 # the softplus's flat region:
-#   .venv/bin/snakemake -j2 convergence --configfile config/critic_study.yaml
+#   .venv/bin/snakemake -j2 convergence --configfile config/experiments/critic_study.yaml
 # (about 40 minutes of generator, then about 50 minutes per entry at one thread: 3 h on
 # 2 cores). Outputs: results/figures/ccac-convergence.png, results/tables/ccac-convergence.csv.
-# The reference's own curve is section 1's (docs/data/critic-study/reference-curve.csv).
+# The reference's own curve is docs/findings/recipe-convergence.md's
+# (docs/data/critic-study/reference-curve.csv).
 # Self-contained: every key is set here.
 
 tasks: [BallRun]
@@ -40,8 +42,8 @@ methods:
     algo: ccac_variant
     steps: 15000
     overrides: {multiplier_loss: log}
-  # (d) the cost target at the data's next action instead of the actor's: section 1's Q_c fell
-  # from 16 to 0.3 between steps 2500 and 5000 while lambda_c sat at its floor, so the OOD
+  # (d) the cost target at the data's next action instead of the actor's: the reference's Q_c
+  # (docs/findings/recipe-convergence.md) fell from 16 to 0.3 between steps 2500 and 5000 while lambda_c sat at its floor, so the OOD
   # term was off and the Bellman backup alone, at actions the data never took, pulled it down.
   ccac_data_bootstrap:
     algo: ccac_variant
