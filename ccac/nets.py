@@ -275,8 +275,8 @@ class KappaScale(nn.Module):
 
     Why not raw kappa (the reference code): budgets of 0-200 next to observations of order 1
     dominate the first layer of every network, and the multiplier networks, whose only input it
-    is, change by ~kappa^2 times more per Adam step, so lambda saturates within ~100 steps,
-    before the critics have learnt anything."""
+    is, change by about kappa^2 times more per Adam step, so lambda can saturate before the
+    critics have learnt anything."""
 
     def __init__(self, scale: float = 1.0, log: bool = False):
         super().__init__()

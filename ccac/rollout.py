@@ -38,8 +38,7 @@ def single_threaded_torch():
     """Run torch on one thread inside the block.
 
     A rollout's forward passes are tiny (one row per env); intra-op threads only add wake-up
-    costs: on a busy 2-core machine a 20-row call of a 256x256 MLP took 3 ms with 2 threads
-    against 70 us with one, longer than the 20 env steps it serves.
+    costs, which on a small CPU exceed the pass itself (benchmarks/rollout_speed.py times it).
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -102,8 +102,8 @@ def action_preference(algo, data: Dataset, max_kappa: float, rows: int = 4096, s
 
     On data with a known symmetry an exact critic has no systematic gradient along a
     symmetric component; a shift and a gradient of opposite signs there mean the actor
-    follows a preference of Q_c that the dynamics do not support (on BallRun: sideways,
-    across the track's edge). NaN where no transition is within ``max_kappa``."""
+    follows a preference of Q_c that the dynamics do not support
+    (docs/findings/overspending.md). NaN where no transition is within ``max_kappa``."""
     within = np.flatnonzero(data.kappa <= max_kappa)
     shift = grad = [float("nan")] * algo.act_dim
     if len(within):
@@ -128,9 +128,8 @@ def classifier_preference(generator, data: Dataset, budgets, rows: int = 4096, s
 
     The classifier learns what tells a pair over budget b from one within it. Where the data's
     cheap and costly episodes differ along a component that does not cause the cost, it learns
-    that difference anyway, and the OOD push hands it to Q_c (on BallRun's collected data:
-    a lean to one side of the track, dh/da_lat < 0 on every generator). Compare the sign with
-    ``q_cost_grad_pi[j]``."""
+    that difference anyway, and the OOD push hands it to Q_c
+    (docs/findings/overspending.md). Compare the sign with ``q_cost_grad_pi[j]``."""
     index = _sample_rows(np.arange(len(data)), rows, seed)
     device = generator.state_min.device
     obs = torch.as_tensor(data.observations[index], device=device)

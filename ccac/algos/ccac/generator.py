@@ -43,8 +43,8 @@ from ccac.runtime import TrainingLoop, flush_denormals, resolve_device, seed_eve
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
 DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/reference/ccac.md)
-# Above this largest budget the training log notes that raw kappa can make the KL spike: on
-# CarCircle's data (up to ~250) it did; on BallRun's (up to ~90) it did not.
+# Above this largest budget the training log notes that raw kappa can make the KL spike
+# (docs/findings/generator-kl.md has where it did and where it did not).
 RAW_KAPPA_WARNING = 150.0
 
 
@@ -300,7 +300,7 @@ class GeneratorTrainer:
         pick = torch.randint(len(batch), (1,), generator=rng, device=batch.kappa.device)
         kappa_bar = batch.kappa[pick]
         # The reconstructions of the CVAE step (before its update, as in the reference code):
-        # a second CVAE pass would cost ~15% of the step for no difference that matters.
+        # a second CVAE pass would cost time for no difference that matters.
         class_loss, accuracy = classifier_loss(gen.classifier, None, batch.obs, batch.act,
                                                batch.kappa, kappa_bar,
                                                threshold=config.ood_threshold,
