@@ -341,7 +341,7 @@ def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, s
         report[f"{name}_violated_share"] = float((gap < 0).float().mean())
         report[f"{name}_grad_constraint"] = norm(grads)
         # The gradient of l2 * sum ||theta||^2 is 2 l2 theta.
-        report[f"{name}_grad_l2"] = 2 * c.multiplier_l2 * norm(params)
+        report[f"{name}_grad_l2"] = 2 * c.multiplier_l2 * norm([p.detach() for p in params])
 
 
     rng_state, generator_before = algo.rng.get_state(), algo.generator
