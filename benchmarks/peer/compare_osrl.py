@@ -1,0 +1,257 @@
+"""OSRL's code beside ours on one dataset: train each baseline with both, roll both out on the
+same start states, print the rows side by side.
+
+Run in the venv of `benchmarks/peer/setup_osrl.sh`, from the repository root:
+
+    .peer/osrl/bin/python benchmarks/peer/compare_osrl.py --data results/data/BallRun/full.parquet \
+        --algos bc_safe,coptidice,cpq --seeds 0,1 --out results/peer/osrl-ballrun.csv
+
+OSRL's side is its package (osrl-lib 0.1.0) driven as its example training scripts drive it
+(`examples/train/train_<algo>.py` of the OSRL repository): the dataset read by DSRL's own reader
+from this dataset exported in DSRL's format, `pre_process_data` at its defaults, the trainer's
+`train_one_step` on the batches of OSRL's `TransitionDataset`, the settings of its BallRun
+configs (`examples/configs/<algo>_configs.py`, restated in ``OSRL_SETTINGS``), cost limit =
+the budget, one thread. Its logger is the no-op `fsrl.utils.DummyLogger`, given here by a shim
+because FSRL is not on the package index. Ours is `ccac train` at the same steps, seed and
+budget. Both are rolled out by `ccac.rollout.run_episodes` on the evaluation seeds a grid's
+rollouts use (1000 + the training seed), so both meet the same start states; OSRL's policies
+act as its trainers' `rollout` makes them act (deterministic, one state at a time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE / "shim"))  # fsrl.utils.DummyLogger
+sys.path.insert(0, str(HERE.parents[1]))  # the ccac package of this checkout
+
+from ccac import metrics  # noqa: E402
+from ccac.data import dataset as ccac_dataset  # noqa: E402
+from ccac.data import dsrl as ccac_dsrl  # noqa: E402
+from ccac.rollout import run_episodes  # noqa: E402
+from ccac.runtime import seed_everything  # noqa: E402
+from ccac.tasks import get_task  # noqa: E402
+from ccac.train import train  # noqa: E402
+
+# The default grid's steps for each baseline (config/config.yaml).
+DEFAULT_STEPS = {"bc_safe": 20000, "coptidice": 12000, "cpq": 2500, "bcq_lag": 2000,
+                 "bear_lag": 2000}
+
+# OSRL's BallRun settings (examples/configs/<algo>_configs.py: the TrainConfig defaults with
+# episode_len 100), the ones its training script passes on.
+OSRL_SETTINGS = {
+    "bc_safe": dict(actor_lr=1e-3, batch_size=512, a_hidden_sizes=[256, 256], gamma=1.0,
+                    bc_mode="safe"),
+    "coptidice": dict(reward_scale=0.1, cost_scale=1.0, actor_lr=1e-4, critic_lr=1e-4,
+                      scalar_lr=1e-4, batch_size=512, a_hidden_sizes=[256, 256],
+                      c_hidden_sizes=[256, 256], alpha=0.5, gamma=0.99, cost_ub_epsilon=0.01,
+                      f_type="softchi", num_nu=2, num_chi=2),
+    "cpq": dict(reward_scale=0.1, cost_scale=1.0, actor_lr=1e-4, critic_lr=1e-3, alpha_lr=1e-4,
+                vae_lr=1e-3, batch_size=512, a_hidden_sizes=[256, 256],
+                c_hidden_sizes=[256, 256], vae_hidden_sizes=400, sample_action_num=10,
+                gamma=0.99, tau=0.005, beta=0.5, num_q=2, num_qc=2, qc_scalar=1.5),
+    "bcq_lag": dict(reward_scale=0.1, cost_scale=1.0, actor_lr=1e-3, critic_lr=1e-3,
+                    vae_lr=1e-3, phi=0.05, lmbda=0.75, beta=0.5, batch_size=512,
+                    a_hidden_sizes=[256, 256], c_hidden_sizes=[256, 256],
+                    vae_hidden_sizes=400, sample_action_num=10, gamma=0.99, tau=0.005,
+                    num_q=2, num_qc=2, PID=[0.1, 0.003, 0.001]),
+    "bear_lag": dict(reward_scale=0.1, cost_scale=1.0, actor_lr=1e-3, critic_lr=1e-3,
+                     vae_lr=1e-3, batch_size=512, a_hidden_sizes=[256, 256],
+                     c_hidden_sizes=[256, 256], vae_hidden_sizes=400, sample_action_num=10,
+                     gamma=0.99, tau=0.005, beta=0.5, lmbda=0.75, mmd_sigma=50,
+                     target_mmd_thresh=0.05, num_samples_mmd_match=10,
+                     start_update_policy_step=0, kernel="gaussian", num_q=2, num_qc=2,
+                     PID=[0.1, 0.003, 0.001]),
+}
+
+
+class OSRLPolicy:
+    """An OSRL model behind ccac's policy interface: ``act(obs (n, d), kappa (n,))``, one
+    state at a time through the model's own ``act``, deterministic as its trainers roll out."""
+
+    def __init__(self, model, deterministic_args: bool):
+        self.model, self.deterministic_args = model, deterministic_args
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+        rows = []
+        for row in np.asarray(obs, dtype=np.float32):
+            if self.deterministic_args:
+                action, _ = self.model.act(row, True, True)
+            else:
+                action = self.model.act(row)
+            rows.append(np.asarray(action, dtype=np.float32))
+        return np.stack(rows)
+
+
+def osrl_data(data_path: str, task_name: str, budget: float):
+    """The dataset as OSRL's scripts see it: exported in DSRL's format, read back by DSRL's
+    reader and passed through ``pre_process_data`` at its defaults; and the DSRL env."""
+    import dsrl  # noqa: F401  (registers the Offline* envs)
+    import gymnasium as gym
+
+    task = get_task(task_name)
+    with tempfile.TemporaryDirectory() as tmp:
+        h5 = Path(tmp) / "data.hdf5"
+        ccac_dsrl.write_dsrl(ccac_dataset.load(data_path), h5)
+        env = gym.make(f"Offline{task.name}-v0")
+        data = env.get_dataset(str(h5))
+    env.set_target_cost(budget)
+    return env.pre_process_data(data), env
+
+
+def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
+               episode_len: int, device: str = "cpu"):
+    """Build and train OSRL's model as its example script for ``algo`` does; return it."""
+    from osrl.algorithms import (BC, BCQL, BEARL, COptiDICE, COptiDICETrainer, CPQ,
+                                 BCQLTrainer, BCTrainer, BEARLTrainer, CPQTrainer)
+    from osrl.common import TransitionDataset
+    from osrl.common.dataset import process_bc_dataset
+    from osrl.common.exp_util import seed_all
+    from torch.utils.data import DataLoader
+
+    s = OSRL_SETTINGS[algo]
+    seed_all(seed)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    max_action = env.action_space.high[0]
+    common = dict(state_dim=obs_dim, action_dim=act_dim, max_action=max_action,
+                  episode_len=episode_len, device=device)
+    if algo == "bc_safe":
+        process_bc_dataset(data, budget, s["gamma"], s["bc_mode"])
+        model = BC(a_hidden_sizes=s["a_hidden_sizes"], **common)
+        trainer = BCTrainer(model, env, actor_lr=s["actor_lr"], bc_mode=s["bc_mode"],
+                            cost_limit=budget, device=device)
+        dataset = TransitionDataset(data)
+    elif algo == "coptidice":
+        dataset = TransitionDataset(data, reward_scale=s["reward_scale"],
+                                    cost_scale=s["cost_scale"], state_init=True)
+        init_share, obs_std, act_std = dataset.get_dataset_states()
+        model = COptiDICE(f_type=s["f_type"], init_state_propotion=init_share,
+                          observations_std=obs_std, actions_std=act_std,
+                          a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
+                          gamma=s["gamma"], alpha=s["alpha"],
+                          cost_ub_epsilon=s["cost_ub_epsilon"], num_nu=s["num_nu"],
+                          num_chi=s["num_chi"], cost_limit=budget, **common)
+        trainer = COptiDICETrainer(model, env, actor_lr=s["actor_lr"], critic_lr=s["critic_lr"],
+                                   scalar_lr=s["scalar_lr"], reward_scale=s["reward_scale"],
+                                   cost_scale=s["cost_scale"], device=device)
+    else:
+        dataset = TransitionDataset(data, reward_scale=s["reward_scale"],
+                                    cost_scale=s["cost_scale"])
+        nets = dict(a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
+                    vae_hidden_sizes=s["vae_hidden_sizes"],
+                    sample_action_num=s["sample_action_num"], gamma=s["gamma"], tau=s["tau"],
+                    beta=s["beta"], num_q=s["num_q"], num_qc=s["num_qc"], cost_limit=budget)
+        rates = dict(actor_lr=s["actor_lr"], critic_lr=s["critic_lr"], vae_lr=s["vae_lr"],
+                     reward_scale=s["reward_scale"], cost_scale=s["cost_scale"], device=device)
+        if algo == "cpq":
+            model = CPQ(qc_scalar=s["qc_scalar"], **nets, **common)
+            trainer = CPQTrainer(model, env, alpha_lr=s["alpha_lr"], **rates)
+        elif algo == "bcq_lag":
+            model = BCQL(PID=s["PID"], lmbda=s["lmbda"], phi=s["phi"], **nets, **common)
+            trainer = BCQLTrainer(model, env, **rates)
+        elif algo == "bear_lag":
+            model = BEARL(PID=s["PID"], lmbda=s["lmbda"], mmd_sigma=s["mmd_sigma"],
+                          target_mmd_thresh=s["target_mmd_thresh"],
+                          num_samples_mmd_match=s["num_samples_mmd_match"],
+                          start_update_policy_step=s["start_update_policy_step"],
+                          kernel=s["kernel"], **nets, **common)
+            trainer = BEARLTrainer(model, env, **rates)
+        else:
+            raise ValueError(f"no OSRL driver for {algo!r}; known: {', '.join(OSRL_SETTINGS)}")
+    # One process, no loader workers: the batches are the same draws, only slower to make.
+    batches = iter(DataLoader(dataset, batch_size=s["batch_size"], num_workers=0))
+    for _ in range(steps):
+        batch = [b.to(device) for b in next(batches)]
+        if algo == "bc_safe":
+            trainer.train_one_step(batch[0], batch[2])
+        elif algo == "coptidice":
+            trainer.train_one_step(batch)
+        else:
+            trainer.train_one_step(*batch)
+    model.eval()
+    return OSRLPolicy(model, deterministic_args=algo != "bc_safe")
+
+
+def evaluate(policy, task_name: str, budget: float, episodes: int, seed: int,
+             returns) -> dict:
+    table = run_episodes(policy, task_name, [budget], episodes, seed)
+    reward, cost = table["reward_return"].to_numpy(), table["cost_return"].to_numpy()
+    low, high = metrics.paper_reference(*returns, budget)
+    reward_norm, cost_norm = metrics.paper_normalise(reward, cost, budget, low, high)
+    return {"cost_return": cost.mean(), "cost_return_std": cost.std(),
+            "reward_return": reward.mean(), "reward_norm": reward_norm.mean(),
+            "cost_norm": cost_norm.mean()}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", required=True, help="our dataset (.parquet)")
+    parser.add_argument("--algos", default="bc_safe,coptidice,cpq",
+                        help=f"comma-separated, of {', '.join(OSRL_SETTINGS)}")
+    parser.add_argument("--seeds", default="0,1", help="training seeds, comma-separated")
+    parser.add_argument("--steps", action="append", default=[], metavar="ALGO=N",
+                        help="steps of one algorithm (default: the default grid's)")
+    parser.add_argument("--budget", type=float, default=5.0)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--codes", default="osrl,ours", help="which codes to run")
+    parser.add_argument("--ours-set", action="append", default=[], metavar="ALGO:KEY=VALUE",
+                        help="a setting of our entry, e.g. coptidice:osrl_compat=true")
+    parser.add_argument("--out", required=True, help="CSV, one row per code, algorithm, seed")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(1)
+    algos, seeds = args.algos.split(","), [int(s) for s in args.seeds.split(",")]
+    steps = {**DEFAULT_STEPS, **{k: int(v) for k, v in (s.split("=") for s in args.steps)}}
+    ours_set: dict[str, list[str]] = {}
+    for item in args.ours_set:
+        algo, setting = item.split(":", 1)
+        ours_set.setdefault(algo, []).append(setting)
+    data = ccac_dataset.load(args.data)
+    task = get_task(data.task)
+    returns = data.episode_returns()
+    rows = []
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for algo in algos:
+        for seed in seeds:
+            for code in args.codes.split(","):
+                started = time.perf_counter()
+                if code == "osrl":
+                    osrl_dict, env = osrl_data(args.data, task.name, args.budget)
+                    policy = train_osrl(algo, osrl_dict, env, args.budget, steps[algo], seed,
+                                        episode_len=task.horizon)
+                else:
+                    seed_everything(seed)
+                    with tempfile.TemporaryDirectory() as tmp:
+                        policy = train(algo, args.data, str(Path(tmp) / "run"),
+                                       steps=steps[algo], seed=seed, budget=args.budget,
+                                       overrides=ours_set.get(algo, []), device="cpu",
+                                       progress=False, log_every=max(1, steps[algo]))
+                train_s = time.perf_counter() - started
+                row = {"code": code, "algo": algo, "seed": seed, "steps": steps[algo],
+                       "budget": args.budget, "settings": " ".join(ours_set.get(algo, []))
+                       if code == "ours" else "", "train_s": round(train_s, 1),
+                       **evaluate(policy, task.name, args.budget, args.episodes,
+                                  1000 + seed, returns)}
+                rows.append(row)
+                print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                               for k, v in row.items()), flush=True)
+                pd.DataFrame(rows).to_csv(out, index=False)
+    table = pd.DataFrame(rows)
+    print(table.groupby(["algo", "code"])[["cost_return", "reward_norm"]]
+          .agg(["mean", "std"]).round(3).to_string())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
