@@ -33,6 +33,12 @@ methods:
   cpq: {algo: cpq, steps: 2500, overrides: {}}
   bcq_lag: {algo: bcq_lag, steps: 2000, overrides: {}}
   bear_lag: {algo: bear_lag, steps: 2000, overrides: {}}
+  # The same four where OSRL's code departs from its method's paper, in the corrected form:
+  # named variants beside the entries the paper ran (docs/reference/baselines-osrl.md).
+  coptidice_fixed: {algo: coptidice_fixed, steps: 12000, overrides: {}}
+  cpq_fixed: {algo: cpq_fixed, steps: 2500, overrides: {}}
+  bcq_lag_fixed: {algo: bcq_lag_fixed, steps: 2000, overrides: {}}
+  bear_lag_fixed: {algo: bear_lag_fixed, steps: 2000, overrides: {}}
   cql_saute: {algo: cql_saute, steps: 2500, overrides: {}}
   cdt:
     algo: cdt

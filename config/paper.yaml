@@ -31,6 +31,12 @@ methods:
   bear_lag: {algo: bear_lag, steps: 300000, overrides: {}}
   cpq: {algo: cpq, steps: 100000, overrides: {}}
   coptidice: {algo: coptidice, steps: 100000, overrides: {}}
+  # Where OSRL's code departs from its method's paper, the corrected form beside the entry
+  # the paper ran (docs/reference/baselines-osrl.md).
+  bcq_lag_fixed: {algo: bcq_lag_fixed, steps: 100000, overrides: {}}
+  bear_lag_fixed: {algo: bear_lag_fixed, steps: 300000, overrides: {}}
+  cpq_fixed: {algo: cpq_fixed, steps: 100000, overrides: {}}
+  coptidice_fixed: {algo: coptidice_fixed, steps: 100000, overrides: {}}
   cdt:                        # the reference sizes, spelled out over the default's small ones
     algo: cdt
     steps: 100000

@@ -294,11 +294,12 @@ def test_dry_run_lists_the_papers_full_grid(tmp_path):
     assert "ccac_tuned" not in output and "--set width=" not in output
     assert len(config["tasks"]) == 10 and len(config["fractions"]) == 4
     tasks, seeds, fractions = 10, 3, 4
-    # The 10 baselines and CCAC; BC-safe runs on the whole-data filter only, the others on
-    # both filters; the 4 CCAC variants on the whole dataset only.
-    runs_per_task_seed = 10 * 2 * fractions + fractions + 4
+    # The 10 baselines, the 4 corrected forms of OSRL's and CCAC; BC-safe runs on the
+    # whole-data filter only, the others on both filters; the 4 CCAC variants on the whole
+    # dataset only.
+    runs_per_task_seed = 14 * 2 * fractions + fractions + 4
     counts = job_counts(output)
-    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 2640
+    assert counts["train"] == counts["rollout"] == tasks * seeds * runs_per_task_seed == 3600
     # CCAC: one per dataset (the variants share the whole dataset's; ccac_no_ood needs none)
     assert counts["train_generator"] == tasks * seeds * 2 * fractions
     assert counts["dataset_raw"] == tasks

@@ -18,13 +18,17 @@ start_minutes: 10    # plus this, per job: imports, loading data, writing output
 update_ms:
   bc_safe: 6.1
   bcq_lag: 343.1
+  bcq_lag_fixed: 343.1  # as bcq_lag's
   bear_lag: 283.6
+  bear_lag_fixed: 283.6  # as bear_lag's
   ccac: 199.0        # the recipe step: policy update plus the generator's fine-tuning step
   ccac_variant: 199.0  # as ccac's (with every departure off it is the same update)
   ccac_tuned: 199.0  # as ccac's, not measured apart: an upper bound (its generator is frozen)
   cdt: 27054.6       # the reference transformer at batch 2048 (the default grid's small one ~0.2 s)
   coptidice: 30.6
+  coptidice_fixed: 30.6  # as coptidice's
   cpq: 217.1
+  cpq_fixed: 217.1  # as cpq's
   cql_saute: 257.3
   fisor: 484.2
   trebi: 343.6
@@ -38,13 +42,17 @@ generator_update_ms: 116.6
 act_ms:
   bc_safe: 0.2
   bcq_lag: 0.3
+  bcq_lag_fixed: 0.3  # as bcq_lag's
   bear_lag: 0.1
+  bear_lag_fixed: 0.1  # as bear_lag's
   ccac: 0.2
   ccac_variant: 0.2
   ccac_tuned: 0.2
   cdt: 18.1
   coptidice: 0.1
+  coptidice_fixed: 0.1  # as coptidice's
   cpq: 0.3
+  cpq_fixed: 0.3  # as cpq's
   cql_saute: 0.3
   fisor: 64.2
   trebi: 90531.6
@@ -58,13 +66,17 @@ act_ms:
 update_ops:
   bc_safe: 78
   bcq_lag: 574
+  bcq_lag_fixed: 574  # as bcq_lag's
   bear_lag: 653
+  bear_lag_fixed: 653  # as bear_lag's
   ccac: 650
   ccac_variant: 650
   ccac_tuned: 650
   cdt: 901
   coptidice: 542
+  coptidice_fixed: 542  # as coptidice's
   cpq: 668
+  cpq_fixed: 668  # as cpq's
   cql_saute: 409
   fisor: 1184
   trebi: 2222
@@ -72,13 +84,17 @@ update_ops:
 update_gflop:
   bc_safe: 0.21
   bcq_lag: 14.52
+  bcq_lag_fixed: 14.52  # as bcq_lag's
   bear_lag: 14.54
+  bear_lag_fixed: 14.54  # as bear_lag's
   ccac: 8.43
   ccac_variant: 8.43
   ccac_tuned: 8.43
   cdt: 305.20
   coptidice: 1.44
+  coptidice_fixed: 1.44  # as coptidice's
   cpq: 9.36
+  cpq_fixed: 9.36  # as cpq's
   cql_saute: 10.11
   fisor: 22.56
   trebi: 7.51

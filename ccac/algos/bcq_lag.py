@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from ccac.algos.base import adam_optimizers
-from ccac.algos.configs import BCQLagConfig
+from ccac.algos.configs import BCQLagConfig, BCQLagFixedConfig
 from ccac.algos.lagrangian import (
     FixedThresholdAlgorithm, PIDLagrangian, actor_values, soft_clipped_targets)
 from ccac.data.sampling import Batch
@@ -107,3 +107,10 @@ class BCQLag(FixedThresholdAlgorithm):
         q = self.reward_critic(torch.cat([s_rep, a], dim=1)).min(0).values.view(n, k)
         best = q.argmax(1)
         return a.view(n, k, -1)[torch.arange(n, device=s.device), best].cpu().numpy()
+
+
+class BCQLagFixed(BCQLag):
+    """BCQ-Lag with the consistent cost critic (``osrl_compat: false``)."""
+
+    name = "bcq_lag_fixed"
+    Config = BCQLagFixedConfig

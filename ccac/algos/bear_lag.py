@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ccac.algos.base import adam_optimizers
-from ccac.algos.configs import BEARLagConfig, LOG_MMD_WEIGHT_RANGE
+from ccac.algos.configs import BEARLagConfig, BEARLagFixedConfig, LOG_MMD_WEIGHT_RANGE
 from ccac.algos.lagrangian import (
     FixedThresholdAlgorithm, PIDLagrangian, actor_values, soft_clipped_targets)
 from ccac.data.sampling import Batch
@@ -111,3 +111,10 @@ class BEARLag(FixedThresholdAlgorithm):
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
         return self.actor.sample(self.as_tensor(obs), deterministic=True).cpu().numpy()
+
+
+class BEARLagFixed(BEARLag):
+    """BEAR-Lag with the consistent cost critic (``osrl_compat: false``)."""
+
+    name = "bear_lag_fixed"
+    Config = BEARLagFixedConfig

@@ -55,7 +55,7 @@ class SoftClippedLagrangianConfig(AlgoConfig):
     ki: float = 0.003  # its integral gain
     kd: float = 0.001  # its derivative gain
     pid_rectified_p: bool = True  # proportional term KP max(0, e) (OSRL); false: KP e (Stooke et al.)
-    osrl_compat: bool = False  # OSRL's cost critic: no stop at episode ends, optimistic clipping, min member
+    osrl_compat: bool = True  # OSRL's cost critic (no stop at episode ends, optimistic clip, min member)
 
     def __post_init__(self):
         super().__post_init__()
@@ -177,7 +177,7 @@ class COptiDICEConfig(AlgoConfig):
     alpha: float = 0.5  # weight of the f-divergence regulariser
     cost_ub_epsilon: float = 0.01  # KL radius epsilon of the cost upper bound
     bc_noise: float = 0.1  # behaviour cloning's input noise, times the data's std per dimension
-    osrl_compat: bool = False  # OSRL's threshold units: the constraint never binds
+    osrl_compat: bool = True  # OSRL's threshold units, in which the constraint never binds
 
     def __post_init__(self):
         super().__post_init__()
@@ -206,7 +206,7 @@ class CPQConfig(AlgoConfig):
     ood_threshold_scale: float = 1.5  # OOD actions' Q_c is pushed to this times the threshold
     critics: int = 2  # members of each critic ensemble
     entropy: bool = False  # SAC's entropy term with a tuned temperature (OSRL's CPQ has none)
-    osrl_compat: bool = False  # OSRL's code: no OOD gradient, no stop at episode ends, min cost member
+    osrl_compat: bool = True  # OSRL's code (no OOD gradient, no stop at episode ends, min member)
 
     def __post_init__(self):
         super().__post_init__()
@@ -371,3 +371,38 @@ class VOCEConfig(AlgoConfig):
 
 
 COST_CQL_FORMS = ("authors", "negated")
+
+
+# ---------------------------------------------------------------------------------------------
+# The corrected forms: each baseline where OSRL's code departs from its own method's paper,
+# as a named variant whose only change is ``osrl_compat: false`` (docs/reference/baselines-osrl.md)
+
+
+@dataclass(frozen=True)
+class BCQLagFixedConfig(BCQLagConfig):
+    """BCQ-Lag with the consistent cost critic: backups stop at episode ends, clipping and the
+    actor's cost member on the pessimistic side."""
+
+    osrl_compat: bool = False
+
+
+@dataclass(frozen=True)
+class BEARLagFixedConfig(BEARLagConfig):
+    """BEAR-Lag with the consistent cost critic, as ``BCQLagFixedConfig``."""
+
+    osrl_compat: bool = False
+
+
+@dataclass(frozen=True)
+class CPQFixedConfig(CPQConfig):
+    """CPQ with the OOD term's gradient, the cost backup stopped at episode ends and the
+    largest cost member."""
+
+    osrl_compat: bool = False
+
+
+@dataclass(frozen=True)
+class COptiDICEFixedConfig(COptiDICEConfig):
+    """COptiDICE with the threshold in the units of its cost estimate."""
+
+    osrl_compat: bool = False

@@ -16,8 +16,8 @@ distribution is normalised. As in OSRL's COptiDICE (osrl/algorithms/coptidice.py
 behind the paper's numbers), alpha is 0.5 and the behaviour cloning sees its states and actions
 with Gaussian noise of 0.1 times the dataset's standard deviation per dimension.
 
-``osrl_compat: true`` compares the bound with the undiscounted-scale threshold itself, as
-OSRL's code does: the bound estimates a per-step cost rate (at most 1 with 0/1 costs) and the
+``osrl_compat: true`` (the default; ``coptidice_fixed`` converts the units) compares the bound
+with the undiscounted-scale threshold itself, as OSRL's code does: the bound estimates a per-step cost rate (at most 1 with 0/1 costs) and the
 threshold is on the scale of a discounted sum (3.2 at budget 5 on a 100-step task), so the
 constraint never binds and lambda decays to its floor.
 """
@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ccac.algos.base import adam_optimizers
-from ccac.algos.configs import COptiDICEConfig
+from ccac.algos.configs import COptiDICEConfig, COptiDICEFixedConfig
 from ccac.algos.lagrangian import FixedThresholdAlgorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
@@ -138,3 +138,10 @@ class COptiDICE(FixedThresholdAlgorithm):
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
         return self.actor.sample(self.as_tensor(obs), deterministic=True).cpu().numpy()
+
+
+class COptiDICEFixed(COptiDICE):
+    """COptiDICE with its threshold in its cost estimate's units (``osrl_compat: false``)."""
+
+    name = "coptidice_fixed"
+    Config = COptiDICEFixedConfig

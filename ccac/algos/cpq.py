@@ -8,10 +8,11 @@ them, ``w (Q_c(OOD) - 1.5 threshold)``, with a weight w tuned by a plain dual st
 Q_c reaches 1.5 times the threshold. The reward critic bootstraps only through next actions
 whose Q_c is within the threshold, and the actor maximises Q_r where Q_c is within it.
 
-``osrl_compat: true`` gives OSRL's code where it departs from CPQ's paper: the OOD term read
-from the target cost critic under no gradient (so the cost critic gets no OOD push at all and w
-is only logged), a cost backup that does not stop at episode ends, and the least cost network
-where ours reads the largest. OSRL draws the OOD actions before the policy's tanh; ours scores
+``osrl_compat: true`` (the default) is OSRL's code where it departs from CPQ's paper: the OOD
+term read from the target cost critic under no gradient (so the cost critic gets no OOD push at
+all and w is only logged), a cost backup that does not stop at episode ends, and the least cost
+network; ``cpq_fixed`` (``osrl_compat: false``) pushes the online critic, stops the backup and
+reads the largest. OSRL draws the OOD actions before the policy's tanh; ours scores
 the actions the policy takes.
 """
 
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 
 from ccac.algos.base import adam_optimizers
-from ccac.algos.configs import CPQConfig
+from ccac.algos.configs import CPQConfig, CPQFixedConfig
 from ccac.algos.lagrangian import FixedThresholdAlgorithm, cost_member
 from ccac.data.sampling import Batch
 from ccac.nets import ActionVAE, LogScalar, SquashedGaussianActor, dual_step, polyak_update
@@ -132,3 +133,10 @@ class CPQ(FixedThresholdAlgorithm):
     @torch.no_grad()
     def act(self, obs: np.ndarray, kappa: np.ndarray) -> np.ndarray:
         return self.actor.sample(self.as_tensor(obs), deterministic=True).cpu().numpy()
+
+
+class CPQFixed(CPQ):
+    """CPQ as its paper defines it where OSRL's code departs (``osrl_compat: false``)."""
+
+    name = "cpq_fixed"
+    Config = CPQFixedConfig

@@ -13,9 +13,10 @@ BCQ-Lag and BEAR-Lag also share OSRL's critics: a reward and a cost critic, each
 bootstrapped on the soft-clipped pair of group minima at the best of ``samples`` proposed
 next actions.
 
-``osrl_compat``: where OSRL's code departs from what its method asks of a cost critic, ours
-keeps the consistent form by default and ``osrl_compat: true`` gives OSRL's (to reproduce the
-paper's baseline numbers and measure the difference):
+``osrl_compat`` (true by default: the entry runs as OSRL's code, which produced the paper's
+baseline numbers): where OSRL's code departs from what its method asks of a cost critic,
+``osrl_compat: false`` (the ``bcq_lag_fixed`` and ``bear_lag_fixed`` variants) gives the
+consistent form:
 
 - the cost backup stops at episode ends (OSRL bootstraps Q_c across them, c + gamma Q_c');
 - the cost critics' soft clipping leans to the pessimistic side, lambda max + (1 - lambda) min

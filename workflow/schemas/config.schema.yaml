@@ -68,7 +68,8 @@ properties:
         algo:
           description: The `ccac train --algo` name.
           type: string
-          enum: [bc_safe, ccac, ccac_variant, ccac_tuned, cql_saute, bcq_lag, bear_lag, cpq, coptidice, cdt, fisor, trebi, voce]
+          enum: [bc_safe, ccac, ccac_variant, ccac_tuned, cql_saute, bcq_lag, bear_lag, cpq, coptidice,
+             bcq_lag_fixed, bear_lag_fixed, cpq_fixed, coptidice_fixed, cdt, fisor, trebi, voce]
         steps: {$ref: "#/$defs/positive_int"}
         budget:
           description: Training budget of fixed-threshold methods (default the task's eval budget).
