@@ -3,10 +3,11 @@
 # schedule (a 20000-step generator per task and seed, then 15000 policy steps with a periodic
 # evaluation every 2500 steps at budgets 3 / 5 / 7 / 9, 10 curve episodes each). The grid
 # spans both tasks and seeds 0-2; the three runs of stage 2 are asked for by name:
-#   .venv/bin/snakemake -j2 --configfile config/experiments/critic_study_stage2.yaml \
-#       results/runs/BallRun/ccac_data_bootstrap/full-p1.0/seed1/policy.pt \
+#   .venv/bin/snakemake -j2 results/runs/BallRun/ccac_data_bootstrap/full-p1.0/seed1/policy.pt \
 #       results/runs/BallRun/ccac_data_bootstrap/full-p1.0/seed2/policy.pt \
-#       results/runs/BallCircle/ccac_data_bootstrap/full-p1.0/seed0/policy.pt
+#       results/runs/BallCircle/ccac_data_bootstrap/full-p1.0/seed0/policy.pt \
+#       --configfile config/experiments/critic_study_stage2.yaml
+# (the targets before --configfile, which takes every word after it as a config file).
 # (about 2.5 h on 2 cores: a BallCircle collection, three generators, three policy runs).
 # Self-contained: every key is set here.
 
