@@ -536,6 +536,17 @@ def test_schema_task_names_match_the_task_table():
     assert schema["$defs"]["task"]["enum"] == list(TASKS)
 
 
+def test_schema_and_config_readme_name_every_algorithm_of_the_registry():
+    from ccac.algos.registry import ALGORITHMS
+
+    schema = SCHEMA.read_text()
+    enum = re.search(r"enum: \[(bc_safe[^\]]*)\]", schema, re.S).group(1)
+    assert {name.strip() for name in enum.split(",")} == set(ALGORITHMS)
+    row = next(line for line in (REPO / "config" / "README.md").read_text().splitlines()
+               if line.startswith("| `algo` |"))
+    assert set(re.findall(r"`(\w+)`", row.split("|")[2])) == set(ALGORITHMS)
+
+
 # ---------------------------------------------------------------------------------------------
 # The DSRL branch
 
