@@ -86,27 +86,36 @@ def count_update(algo, batch) -> tuple[int, float]:
 
 
 def time_updates(name: str, data, steps: int, repeats: int, clock=time.perf_counter,
-                 settings: list[str] | None = None) -> tuple[float, float, int, float]:
+                 settings: list[str] | None = None, device: str = "cpu"
+                 ) -> tuple[float, float, int, float]:
     """Median ms per update of ``name`` with its default config, ms per ``act`` call on
     ``ACT_STATES`` states (a diffusion policy's sampler dominates its rollout), and one update's
     operator count and GFLOP. ``clock=time.process_time`` times CPU seconds, which a busy
     machine's other processes do not inflate as they do wall time. ``settings`` (``key=value``)
-    resize it, as a grid entry's overrides do."""
+    resize it, as a grid entry's overrides do. On a CUDA ``device`` the clock is read after the
+    device has finished its queued work."""
+    device = torch.device(device)
+
+    def now() -> float:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return clock()
+
     cls = get_algorithm(name)
     config = apply_overrides(cls.Config(), OVERRIDES.get(name, []) + list(settings or []))
     torch.manual_seed(0)
-    algo = cls(config, data.obs_dim, data.act_dim, get_task(data.task).eval_budget, "cpu")
+    algo = cls(config, data.obs_dim, data.act_dim, get_task(data.task).eval_budget, device)
     train_data = algo.prepare_data(data)
-    sampler = algo.make_sampler(train_data, torch.device("cpu"), 0)
+    sampler = algo.make_sampler(train_data, device, 0)
     for _ in range(2):  # warm-up: first-call allocations
         algo.update(sampler.sample(config.batch_size))
     blocks = []
     for _ in range(repeats):
         batches = [sampler.sample(config.batch_size) for _ in range(steps)]
-        start = clock()
+        start = now()
         for batch in batches:
             algo.update(batch)
-        blocks.append((clock() - start) / steps * 1000)
+        blocks.append((now() - start) / steps * 1000)
     obs = data.observations[:ACT_STATES]
     kappa = np.full(ACT_STATES, get_task(data.task).eval_budget, dtype=np.float32)
     extra = {}
@@ -115,9 +124,9 @@ def time_updates(name: str, data, steps: int, repeats: int, clock=time.perf_coun
         extra = {"env_ids": np.arange(ACT_STATES)}
     act_times = []
     for _ in range(repeats + 1):
-        start = clock()
+        start = now()
         algo.act(obs, kappa, **extra)
-        act_times.append((clock() - start) * 1000)
+        act_times.append((now() - start) * 1000)
     ops, gflop = count_update(algo, sampler.sample(config.batch_size))
     return statistics.median(blocks), statistics.median(act_times[1:]), ops, gflop
 
@@ -132,6 +141,7 @@ def main() -> int:
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="wall: elapsed time (an idle machine); cpu: CPU seconds of this "
                         "process, for a machine other jobs share (at one thread)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N]: where the updates run")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a setting of the algorithms measured (repeatable), to price a grid "
                         "entry whose overrides resize it (its `costs` in the grid file)")
@@ -144,7 +154,7 @@ def main() -> int:
     data = dataset.load(args.data)
     threads = [int(t) for t in args.threads.split(",")]
     print(f"{args.data}: {data.task}, {len(data)} transitions; median of {args.repeats} x "
-          f"{args.steps} updates, CPU, {args.clock} clock")
+          f"{args.steps} updates, {args.device}, {args.clock} clock")
     print(f"{'algorithm':<11} {'batch':>5} " + " ".join(f"{f'{n} thr ms':>10}" for n in threads)
           + f" {'default steps':>14} {'hours':>7} {'act ms':>7} {'ops':>6} {'GFLOP':>7}")
     for name in args.algos.split(","):
@@ -153,7 +163,7 @@ def main() -> int:
         for n in threads:
             torch.set_num_threads(n)
             update, act, ops, gflop = time_updates(name, data, args.steps, args.repeats, clock,
-                                                   args.set)
+                                                   args.set, args.device)
             results.append(update)
             act_ms.append(act)
         hours = DEFAULT_STEPS[name] * min(results) / 1000 / 3600

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# What only a GPU can show, in one prepared run (under 8 minutes on one GPU): each algorithm's
+# update and act call on the device (FISOR's and TREBI's act is their planning per state), the
+# CCAC recipe step against its naive and plain variants, and a 20-episode rollout. On a
+# machine without CUDA it measures the CPU instead, and says so in env.txt.
+#
+#   bash benchmarks/device.sh           # the full run
+#   bash benchmarks/device.sh --dry     # a few seconds on tiny work: checks the script itself
+#
+# Outputs go to $OUT (default results/device/): env.txt, algorithms.txt, ccac-recipe.txt,
+# rollout.txt, each with the command that wrote it. The dataset is $DATA (default BallRun's
+# results/data/BallRun/full.parquet); where it is missing a small one is collected first.
+# The recipe step runs one run per process (K = 1): several runs per process are not built yet.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+dry=0
+if [ "${1:-}" = "--dry" ]; then dry=1; fi
+out=${OUT:-results/device}
+py=${PYTHON:-.venv/bin/python}
+data=${DATA:-results/data/BallRun/full.parquet}
+mkdir -p "$out"
+
+if [ "$dry" = 1 ]; then
+    steps=1; repeats=1; collect_steps=2000; episodes=2
+    algos=bc_safe,ccac,coptidice
+else
+    steps=20; repeats=3; collect_steps=50000; episodes=20
+    algos=$($py -c "from ccac.algos.registry import ALGORITHMS; print(','.join(ALGORITHMS))")
+fi
+if [ ! -f "$data" ]; then
+    data="$out/BallRun-small.parquet"
+    [ -f "$data" ] || $py -m ccac collect --task BallRun --steps "$collect_steps" --seed 0 \
+        --out "$data" --quiet > "$out/collect.log" 2>&1
+fi
+
+device=cpu
+if $py -c "import sys, torch; sys.exit(0 if torch.cuda.is_available() else 1)"; then
+    device=cuda
+fi
+{
+    echo "device: $device (dry: $dry)"
+    $py -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
+    if [ "$device" = cuda ]; then
+        $py -c "import torch; print(torch.cuda.get_device_name(0))"
+        nvidia-smi || true
+    fi
+} > "$out/env.txt" 2>&1
+
+run() {  # run FILE COMMAND...: the command's output, below the command itself, in FILE
+    local file=$1; shift
+    { echo "\$ $*"; "$@"; } > "$out/$file" 2>&1
+}
+
+run algorithms.txt $py benchmarks/algorithm_speed.py --data "$data" --device "$device" \
+    --algos "$algos" --steps "$steps" --repeats "$repeats" --threads 1
+cuda_flag=()
+if [ "$device" = cpu ]; then cuda_flag=(--no-cuda); fi
+run ccac-recipe.txt $py benchmarks/update_speed.py --steps "$steps" --repeats "$repeats" \
+    --threads 1 "${cuda_flag[@]}"
+run rollout.txt $py benchmarks/rollout_speed.py --tasks BallRun --episodes "$episodes" \
+    --repeats 1
+echo "wrote $out/{env,algorithms,ccac-recipe,rollout}.txt"
