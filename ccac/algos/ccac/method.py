@@ -371,10 +371,11 @@ class CCAC(Algorithm):
 
     def cost_target(self, batch: Batch, next_x: torch.Tensor, next_xa: torch.Tensor
                     ) -> torch.Tensor:
-        """y_c = c + gamma (1 - done) min_j target Q_c^j(s', a' ~ pi(s', kappa'), kappa')."""
+        """y_c = c + gamma (1 - done) min_j target Q_c^j(s', a' ~ pi(s', kappa'), kappa'), with
+        ``next_xa`` the critic input at (s', a', kappa')."""
         next_cost = self.aggregate_cost(
             self.cost_values(next_xa, batch.next_kappa, self.cost_critic_target))
-        return td_target(batch.cost, batch.done, next_cost, self.config.gamma)
+        return td_target(batch.cost, batch.done, next_cost, self.config.cost_discount)
 
     def _critic_step(self, batch: Batch, x: torch.Tensor) -> dict[str, torch.Tensor]:
         c = self.config

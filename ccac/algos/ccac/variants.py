@@ -36,7 +36,6 @@ from ccac.algos.ccac.method import (
     actor_rows,
     l2_penalty,
     masked_mean,
-    td_target,
 )
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
@@ -161,14 +160,11 @@ class CCACVariant(CCAC):
         last steps: a constant added to Q_c meets every other target, so the OOD push can lift
         Q_c on the data at almost no Bellman cost, and the actor's bound Q_c <= kappa becomes
         infeasible everywhere. The label fixes Q_c at every data pair."""
-        c = self.config
-        if c.cost_bootstrap == "label":
+        if self.config.cost_bootstrap == "label":
             return batch.kappa
-        cost_xa = (torch.cat([next_x, batch.next_act], dim=1) if c.cost_bootstrap == "data"
-                   else next_xa)
-        next_cost = self.aggregate_cost(
-            self.cost_values(cost_xa, batch.next_kappa, self.cost_critic_target))
-        return td_target(batch.cost, batch.done, next_cost, c.cost_gamma)
+        if self.config.cost_bootstrap == "data":
+            next_xa = torch.cat([next_x, batch.next_act], dim=1)
+        return super().cost_target(batch, next_x, next_xa)
 
     def ood_candidates(self, batch: Batch, feature: torch.Tensor) -> list[OODPairs]:
         parts = super().ood_candidates(batch, feature)
