@@ -47,12 +47,12 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from ccac.algos.base import get_algorithm
-from ccac.algos.registry import ALGORITHMS, DEFAULT_STEPS
+from ccac.algos.registry import ALGORITHMS, CCAC_FAMILY, DEFAULT_STEPS
 from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.tasks import get_task
 
-OVERRIDES = {name: ["ood_source=offline"] for name in ("ccac", "ccac_variant", "ccac_tuned")}
+OVERRIDES = {name: ["ood_source=offline"] for name in CCAC_FAMILY}
 
 
 ACT_STATES = 10  # states per act call: one per env of a rollout of 10 episodes

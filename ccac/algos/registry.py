@@ -43,34 +43,45 @@ CONFIGS: dict[str, str] = {
     "voce": "ccac.algos.configs:VOCEConfig",
 }
 
+# Named variants and the algorithm each varies: a variant trains on its base's schedule, takes
+# the budget as its base does and belongs to its base's family.
+VARIANT_OF: dict[str, str] = {
+    "ccac_variant": "ccac",
+    "ccac_tuned": "ccac",
+    "bcq_lag_fixed": "bcq_lag",
+    "bear_lag_fixed": "bear_lag",
+    "cpq_fixed": "cpq",
+    "coptidice_fixed": "coptidice",
+}
+
 # The number of gradient steps each algorithm's authors train for (`ccac train` without
 # --steps): FISOR's authors run 1 000 001 updates, VOCE's 3000 epochs of 10.
 DEFAULT_STEPS: dict[str, int] = {
     "bc_safe": 100_000,
     "bcq_lag": 100_000,
-    "bcq_lag_fixed": 100_000,
     "bear_lag": 300_000,
-    "bear_lag_fixed": 300_000,
     "ccac": 200_000,
-    "ccac_variant": 200_000,
-    "ccac_tuned": 200_000,
     "cdt": 100_000,
     "coptidice": 100_000,
-    "coptidice_fixed": 100_000,
     "cpq": 100_000,
-    "cpq_fixed": 100_000,
     "cql_saute": 200_000,
     "fisor": 1_000_001,
     "trebi": 1_000_000,
     "voce": 30_000,
 }
+DEFAULT_STEPS.update({variant: DEFAULT_STEPS[base] for variant, base in VARIANT_OF.items()})
+
+
+def _with_variants(names: set[str]) -> frozenset[str]:
+    return frozenset(names | {variant for variant, base in VARIANT_OF.items() if base in names})
+
 
 # Those that take the budget at deployment (fed in and decremented online); every
 # other one is trained for one fixed budget.
-BUDGET_ADAPTIVE = frozenset({"ccac", "ccac_variant", "ccac_tuned", "cdt", "cql_saute", "trebi"})
+BUDGET_ADAPTIVE = _with_variants({"ccac", "cdt", "cql_saute", "trebi"})
 
 # The CCAC family: they train beside a generator (unless their settings say otherwise).
-CCAC_FAMILY = frozenset({"ccac", "ccac_variant", "ccac_tuned"})
+CCAC_FAMILY = _with_variants({"ccac"})
 
 
 def get_config_class(name: str):
