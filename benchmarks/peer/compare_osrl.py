@@ -219,15 +219,18 @@ def main(argv=None) -> int:
     data = ccac_dataset.load(args.data)
     task = get_task(data.task)
     returns = data.episode_returns()
+    codes = args.codes.split(",")
+    if "osrl" in codes:  # read once; each run trains on its own copy (OSRL's code edits it)
+        osrl_base, env = osrl_data(args.data, task.name, args.budget)
     rows = []
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     for algo in algos:
         for seed in seeds:
-            for code in args.codes.split(","):
+            for code in codes:
                 started = time.perf_counter()
                 if code == "osrl":
-                    osrl_dict, env = osrl_data(args.data, task.name, args.budget)
+                    osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
                     policy = train_osrl(algo, osrl_dict, env, args.budget, steps[algo], seed,
                                         episode_len=task.horizon)
                 else:
