@@ -179,6 +179,13 @@ def check_resumable(path: Path, saved: dict, current: dict, step: int, steps: in
 # The loop
 
 
+def check_positive(**values: int | None) -> None:
+    """ValueError naming the first of ``values`` (None: not set) that is not positive."""
+    for name, value in values.items():
+        if value is not None and value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
+
+
 class TrainingLoop:
     """``steps`` calls of an update, logged and checkpointed; resumable.
 
@@ -197,10 +204,7 @@ class TrainingLoop:
     def __init__(self, *, desc: str, steps: int, log_every: int, checkpoint_every: int | None,
                  checkpoint_path: Path, csv_path: Path, text_path: Path, run: dict,
                  resume_keys=None, progress: bool = True):
-        for name, value in (("steps", steps), ("log_every", log_every),
-                            ("checkpoint_every", checkpoint_every)):
-            if value is not None and value <= 0:
-                raise ValueError(f"{name} must be positive, got {value}")
+        check_positive(steps=steps, log_every=log_every, checkpoint_every=checkpoint_every)
         self.desc, self.steps, self.log_every = desc, steps, log_every
         self.checkpoint_every, self.checkpoint_path = checkpoint_every, checkpoint_path
         self.csv_path, self.text_path, self.run = csv_path, text_path, run

@@ -32,8 +32,8 @@ from ccac.algos.registry import DEFAULT_STEPS
 from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.io import save_torch, write_csv, write_text
-from ccac.runtime import (TrainingLoop, flush_denormals, plain, resolve_device,
-                          seed_everything)
+from ccac.runtime import (TrainingLoop, check_positive, flush_denormals, plain,
+                          resolve_device, seed_everything)
 from ccac.tasks import get_task
 
 
@@ -159,11 +159,9 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     task = get_task(data.task)
     budget = task.eval_budget if budget is None else float(budget)
     steps = DEFAULT_STEPS[cls.name] if steps is None else int(steps)
-    for name, value in (("steps", steps), ("log_every", log_every),
-                        ("checkpoint_every", checkpoint_every), ("eval_every", eval_every),
-                        ("eval_episodes", eval_episodes)):
-        if value is not None and value <= 0:
-            raise ValueError(f"{name} must be positive, got {value}")
+    # Checked before any run folder exists; the loop checks its own three again when it starts.
+    check_positive(steps=steps, log_every=log_every, checkpoint_every=checkpoint_every,
+                   eval_every=eval_every, eval_episodes=eval_episodes)
     torch_device, device_line = resolve_device(device)
     out = Path(out_dir)
     with unfinished_run_removed_on_failure(out):
