@@ -227,8 +227,12 @@ class CCAC(Algorithm):
         hidden = (c.hidden_dim,) * c.hidden_layers
         critic_in = obs_dim + 1 + act_dim  # [s, kappa, a]
         self.actor = SquashedGaussianActor(obs_dim + 1, act_dim, hidden).to(self.device)
-        self.reward_critic = self._make_critic(critic_in, c.reward_critics, hidden, cost=False)
-        self.cost_critic = self._make_critic(critic_in, c.cost_critics, hidden, cost=True)
+        self.reward_critic = self.critic_class(critic_in, c.reward_critics, hidden,
+                                               positive=self.critic_is_positive(cost=False)
+                                               ).to(self.device)
+        self.cost_critic = self.critic_class(critic_in, c.cost_critics, hidden,
+                                             positive=self.critic_is_positive(cost=True)
+                                             ).to(self.device)
         self.reward_critic_target = copy.deepcopy(self.reward_critic).requires_grad_(False)
         self.cost_critic_target = copy.deepcopy(self.cost_critic).requires_grad_(False)
         multiplier_hidden = (c.multiplier_hidden_dim,) * c.multiplier_hidden_layers
@@ -284,10 +288,9 @@ class CCAC(Algorithm):
         self.gather_ood = self.device.type == "cpu"
         self.dedupe_kappa = self.device.type == "cpu"
 
-    def _make_critic(self, in_dim: int, members: int, hidden: tuple[int, ...],
-                     cost: bool) -> nn.Module:
+    def critic_is_positive(self, cost: bool) -> bool:
         """Both critics end in a softplus: Q >= 0."""
-        return self.critic_class(in_dim, members, hidden, positive=True).to(self.device)
+        return True
 
     def _make_kappa_scale(self) -> KappaScale:
         return KappaScale()

@@ -7,7 +7,7 @@ exactly what ``ccac`` does). Each departure overrides one step of the paper's up
 | setting | step overridden | what changes |
 |---|---|---|
 | ``kappa_input`` | ``_make_kappa_scale``, ``prepare_data`` | kappa rescaled as the networks see it |
-| ``critic_output``, ``cost_critic_form`` | ``_make_critic``, ``cost_values`` | critics' output head; Q_c read as kappa + the network |
+| ``critic_output``, ``cost_critic_form`` | ``critic_is_positive``, ``cost_values`` | critics' output head; Q_c read as kappa + the network |
 | ``cost_aggregate`` | ``aggregate_cost`` | mean or max over the cost members instead of min |
 | ``cost_gamma``, ``cost_bootstrap`` | ``cost_target`` | the cost critic's discount; bootstrapping at the data's next action, or at none |
 | ``policy_ood`` | ``ood_candidates`` | the actor's own flagged actions as OOD pairs too |
@@ -118,12 +118,10 @@ class CCACVariant(CCAC):
     name = "ccac_variant"
     Config = CCACVariantConfig
 
-    def _make_critic(self, in_dim: int, members: int, hidden: tuple[int, ...],
-                     cost: bool) -> nn.Module:
+    def critic_is_positive(self, cost: bool) -> bool:
         # The residual form's network is the excess over kappa, of either sign: no softplus.
-        positive = (self.config.critic_output == "softplus"
-                    and not (cost and self.config.cost_critic_form == "residual"))
-        return self.critic_class(in_dim, members, hidden, positive=positive).to(self.device)
+        return (self.config.critic_output == "softplus"
+                and not (cost and self.config.cost_critic_form == "residual"))
 
     def _make_kappa_scale(self) -> KappaScale:
         return KappaScale(log=self.config.kappa_input == "log")
