@@ -79,15 +79,18 @@ class SquashedGaussianActor(nn.Module):
         log_prob = log_prob - (2 * (math.log(2.0) - u - nn.functional.softplus(-2 * u))).sum(-1)
         return torch.tanh(u), log_prob
 
+    def pre_tanh_log_prob(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """log N(u; mean(x), std(x)) of a pre-tanh value, without the change of variables."""
+        mean, log_std = self._mean_log_std(x)
+        return torch.distributions.Normal(mean, log_std.exp(),
+                                          validate_args=False).log_prob(u).sum(-1)
+
     def log_prob(self, x: torch.Tensor, action: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
         """log pi(action | x) of given actions (weighted behaviour cloning); actions on the
         box's edge are pulled in by ``eps`` so their pre-tanh value is finite."""
-        mean, log_std = self._mean_log_std(x)
         action = action.clamp(-1.0 + eps, 1.0 - eps)
-        u = torch.atanh(action)
-        log_prob = torch.distributions.Normal(mean, log_std.exp(),
-                                              validate_args=False).log_prob(u).sum(-1)
-        return log_prob - torch.log1p(-action.pow(2)).sum(-1)
+        return (self.pre_tanh_log_prob(x, torch.atanh(action))
+                - torch.log1p(-action.pow(2)).sum(-1))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -366,6 +369,18 @@ class LogScalar(nn.Module):
 
     def forward(self) -> torch.Tensor:
         return self.log_value.exp()
+
+
+class SoftplusScalar(nn.Module):
+    """A learnable non-negative scalar softplus(raw), ``raw`` starting at ``raw_init`` (OSRL's
+    COptiDICE parametrises its lambda and tau so, from 1)."""
+
+    def __init__(self, raw_init: float = 1.0):
+        super().__init__()
+        self.raw = nn.Parameter(torch.tensor(float(raw_init)))
+
+    def forward(self) -> torch.Tensor:
+        return nn.functional.softplus(self.raw)
 
 
 def dual_step(log_value: torch.Tensor, violation: torch.Tensor | float, lr: float,

@@ -20,7 +20,7 @@ from ccac.algos.cdt import (
     osrl_augmentation,
     pareto_frontier,
 )
-from ccac.algos.coptidice import nu_loss, soft_chi2, soft_chi2_ratio
+from ccac.algos.coptidice import nu_loss, soft_chi2, soft_chi2_ratio, tilted_weights
 from ccac.algos.cpq import ood_cost_value, ood_mask, safe_mask
 from ccac.algos.cql_saute import cql_penalty
 from ccac.algos.lagrangian import (
@@ -369,7 +369,37 @@ def test_soft_chi2_and_its_ratio_by_hand():
 def test_nu_loss_by_hand():
     # gamma 0.5, alpha 1: 0.5 * mean(nu0) + mean(w e - f(w)); e = 2 -> w = 3, 3*2 - 2 = 4
     nu0, e = torch.tensor([2.0]), torch.tensor([2.0])
-    assert nu_loss(nu0, e, alpha=1.0, gamma=0.5).item() == pytest.approx(0.5 * 2 + 4.0)
+    w = soft_chi2_ratio(e / 1.0)
+    assert nu_loss(nu0, e, w, alpha=1.0, gamma=0.5).item() == pytest.approx(0.5 * 2 + 4.0)
+
+
+def test_tilted_weights_by_hand():
+    # l = (0, ln 3), tau 1: softmax (1/4, 3/4), times B = 2 -> q = (0.5, 1.5);
+    # KL = mean(q ln q - q + 1) = (0.5 ln 0.5 + 0.5 + 1.5 ln 1.5 - 0.5) / 2
+    weights, kl = tilted_weights(torch.tensor([0.0, math.log(3.0)]), torch.tensor(1.0))
+    assert torch.allclose(weights, torch.tensor([0.5, 1.5]))
+    assert kl.item() == pytest.approx((0.5 * math.log(0.5) + 1.5 * math.log(1.5)) / 2, rel=1e-5)
+    # a high temperature flattens the weights to the data's distribution
+    weights, kl = tilted_weights(torch.tensor([0.0, math.log(3.0)]), torch.tensor(1e6))
+    assert torch.allclose(weights, torch.ones(2)) and abs(kl.item()) < 1e-6
+
+
+def test_coptidice_behaviour_cloning_likelihood_by_hand():
+    # A policy with mean 0 and std 1 everywhere: OSRL scores the action a itself,
+    # log N(a; 0, 1); the corrected form scores u = atanh(a) with the change of variables.
+    a = torch.tensor([[0.5, -0.25]])
+    for osrl_compat in (True, False):
+        cls = get_algorithm("coptidice")
+        algo = cls(cls.Config(hidden_dim=8, osrl_compat=osrl_compat), OBS_DIM, 2, budget=5.0)
+        for layer in (algo.actor.mean, algo.actor.log_std):
+            torch.nn.init.zeros_(layer.weight)
+            torch.nn.init.zeros_(layer.bias)
+        u = a if osrl_compat else torch.atanh(a)
+        expected = (-0.5 * u.pow(2) - 0.5 * math.log(2 * math.pi)).sum()
+        if not osrl_compat:
+            expected = expected - torch.log(1 - a.pow(2)).sum()
+        got = algo.bc_log_prob(torch.zeros(1, OBS_DIM), a)
+        assert got.item() == pytest.approx(expected.item(), rel=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1324,7 +1324,8 @@ def test_relabelled_rows_take_a_partners_budget_and_spend_it_by_hand():
     batch = Batch(obs=torch.zeros(3, 2), act=torch.zeros(3, 1),
                   reward=torch.zeros(3), cost=torch.tensor([1.0, 0.0, 0.0]),
                   next_obs=torch.zeros(3, 2), next_act=torch.zeros(3, 1), done=torch.zeros(3),
-                  kappa=torch.tensor([10.0, 4.0, 0.0]), next_kappa=torch.tensor([9.0, 4.0, 0.0]))
+                  kappa=torch.tensor([10.0, 4.0, 0.0]), next_kappa=torch.tensor([9.0, 4.0, 0.0]),
+                  first=torch.zeros(3))
     same = V.relabel_budgets(batch, 0.0, torch.Generator().manual_seed(0))
     assert torch.equal(same.kappa, batch.kappa) and torch.equal(same.next_kappa, batch.next_kappa)
     rng = torch.Generator().manual_seed(3)

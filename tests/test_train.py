@@ -86,7 +86,7 @@ def test_sampler_shapes_dtypes_and_row_coherence(make_dataset):
     for name in ("obs", "next_obs"):
         assert getattr(batch, name).shape == (32, OBS_DIM)
     assert batch.act.shape == batch.next_act.shape == (32, ACT_DIM)
-    for name in ("reward", "cost", "done", "kappa", "next_kappa"):
+    for name in ("reward", "cost", "done", "kappa", "next_kappa", "first"):
         assert getattr(batch, name).shape == (32,)
     for value in vars(batch).values():
         assert value.dtype == torch.float32
@@ -98,6 +98,8 @@ def test_sampler_shapes_dtypes_and_row_coherence(make_dataset):
         assert batch.kappa[i] == data.kappa[row] and batch.next_kappa[i] == data.next_kappa[row]
         assert batch.cost[i] == data.costs[row] and batch.reward[i] == data.rewards[row]
         assert batch.done[i] == float(data.dones[row])
+        # first: the row opens its episode (row 0, or the one after an episode's end)
+        assert batch.first[i] == float(row == 0 or data.episode[row - 1] != data.episode[row])
         # the next row's action inside an episode, the row's own where it ended
         following = row if data.dones[row] else row + 1
         assert data.dones[row] or data.episode[row + 1] == data.episode[row]

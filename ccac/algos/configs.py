@@ -177,12 +177,15 @@ class COptiDICEConfig(AlgoConfig):
     alpha: float = 0.5  # weight of the f-divergence regulariser
     cost_ub_epsilon: float = 0.01  # KL radius epsilon of the cost upper bound
     bc_noise: float = 0.1  # behaviour cloning's input noise, times the data's std per dimension
-    osrl_compat: bool = True  # OSRL's threshold units, in which the constraint never binds
+    value_members: int = 2  # networks of nu and of chi each, their minimum taken (OSRL's 2)
+    osrl_compat: bool = True  # OSRL's unconverted threshold and pre-tanh likelihood of actions
 
     def __post_init__(self):
         super().__post_init__()
         if self.alpha <= 0 or self.cost_ub_epsilon < 0 or self.bc_noise < 0:
             raise ValueError("alpha must be positive, cost_ub_epsilon and bc_noise >= 0")
+        if self.value_members <= 0:
+            raise ValueError(f"value_members must be positive, got {self.value_members}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,6 +406,7 @@ class CPQFixedConfig(CPQConfig):
 
 @dataclass(frozen=True)
 class COptiDICEFixedConfig(COptiDICEConfig):
-    """COptiDICE with the threshold in the units of its cost estimate."""
+    """COptiDICE with the threshold in the units of its cost estimate and the behaviour
+    cloning's likelihood that of the squashed policy."""
 
     osrl_compat: bool = False

@@ -20,7 +20,8 @@ from ccac.data.dataset import Dataset, discounted_to_go
 class Batch:
     """A minibatch; vectors are ``(B, dim)``, scalars ``(B,)``, all float32.
 
-    ``done`` is 1.0 where the episode ended (terminal OR timeout, docs/reference/ccac.md); ``kappa`` and
+    ``done`` is 1.0 where the episode ended (terminal OR timeout, docs/reference/ccac.md), ``first``
+    where it began (its first transition: COptiDICE's initial-state term); ``kappa`` and
     ``next_kappa`` are the cost-to-go labels before and after the step (docs/reference/data.md); ``next_act``
     is the data's action at ``next_obs`` (the episode's next row; where the episode ended,
     the row's own action, which a target masked by ``done`` never uses).
@@ -35,6 +36,7 @@ class Batch:
     done: torch.Tensor
     kappa: torch.Tensor
     next_kappa: torch.Tensor
+    first: torch.Tensor
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -48,13 +50,16 @@ def random_batch(n: int, obs_dim: int, act_dim: int, generator: torch.Generator,
     g = generator
     kappa = torch.randint(0, kappa_high, (n,), generator=g).float()
     cost = (torch.rand(n, generator=g) < cost_rate).float()
-    return Batch(obs=torch.randn(n, obs_dim, generator=g),
-                 act=torch.rand(n, act_dim, generator=g) * 2 - 1,
-                 reward=torch.rand(n, generator=g), cost=cost,
-                 next_obs=torch.randn(n, obs_dim, generator=g),
-                 next_act=torch.rand(n, act_dim, generator=g) * 2 - 1,
-                 done=(torch.rand(n, generator=g) < done_rate).float(),
-                 kappa=kappa, next_kappa=(kappa - cost).clamp(min=0))
+    fields_ = dict(obs=torch.randn(n, obs_dim, generator=g),
+                   act=torch.rand(n, act_dim, generator=g) * 2 - 1,
+                   reward=torch.rand(n, generator=g), cost=cost,
+                   next_obs=torch.randn(n, obs_dim, generator=g),
+                   next_act=torch.rand(n, act_dim, generator=g) * 2 - 1,
+                   done=(torch.rand(n, generator=g) < done_rate).float(),
+                   kappa=kappa, next_kappa=(kappa - cost).clamp(min=0))
+    # Drawn last, so the other fields are the draws they were before it existed.
+    first = (torch.rand(n, generator=g) < done_rate).float()
+    return Batch(**fields_, first=first)
 
 
 class _SeededSampler:
@@ -87,6 +92,7 @@ class TransitionSampler(_SeededSampler):
             "cost": data.costs, "next_obs": data.next_observations,
             "next_act": data.actions[np.where(continues, rows + 1, rows)], "done": data.dones,
             "kappa": data.kappa, "next_kappa": data.next_kappa,
+            "first": np.isin(rows, data.episode_starts()),
         }
         self.tensors = {name: torch.as_tensor(array, dtype=torch.float32).to(self.device)
                         for name, array in arrays.items()}
