@@ -571,6 +571,33 @@ def test_cdt_acts_on_the_last_context_steps_of_its_history(make_dataset):
     assert np.allclose(actions[3][0], pred[0, 2].numpy(), atol=1e-6)
 
 
+def test_cdt_cost_token_is_osrls_50_minus_kappa_unfloored_at_deployment(make_dataset):
+    cls = get_algorithm("cdt")
+    small = dict(embed_dim=16, heads=2, layers=1, context=3)
+    osrl, raw = (cls(cls.Config(**small, osrl_compat=flag), OBS_DIM, ACT_DIM, 1.0)
+                 for flag in (True, False))
+    raw.model.load_state_dict(osrl.model.state_dict())
+    osrl.model.eval(), raw.model.eval()  # no dropout
+    args = [torch.randn(2, 3, OBS_DIM), torch.randn(2, 3, ACT_DIM), torch.rand(2, 3)]
+    kappa, timestep = torch.tensor([[3.0, 2.0, 2.0], [1.0, 0.0, -1.0]]), torch.arange(3)[None]
+    # The same weights: OSRL's model fed kappa is the raw one fed 50 - kappa.
+    for a, b in zip(osrl.model.distribution(*args, kappa, timestep),
+                    raw.model.distribution(*args, 50.0 - kappa, timestep)):
+        torch.testing.assert_close(a, b)
+    # Deployment at budget 1, a cost of 1 at every step: the rollout's kappa stops at 0,
+    # OSRL's token goes on to -1, -2.
+    data = make_dataset([[1.0, 0.0, 1.0], [0.0, 0.0]])
+    for algo, expected in ((osrl, [1.0, 0.0, -1.0, -2.0]), (raw, [1.0, 0.0, 0.0, 0.0])):
+        algo.prepare_data(data)
+        algo.reset(1, budget=1.0)
+        fed = [1.0, 0.0, 0.0, 0.0]  # what run_episodes passes: max(0, 1 - spent)
+        obs = np.zeros((1, OBS_DIM), np.float32)
+        for t in range(4):
+            algo.act(obs, np.array([fed[t]], np.float32), env_ids=[0])
+            algo.observe([0], [0.0], [1.0])
+        assert algo._history["kappa"][0, :4].tolist() == expected
+
+
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
 def test_every_setting_is_documented_beside_its_field(name, capsys):
     from ccac import cli

@@ -20,8 +20,12 @@ training windows come from episodes drawn in proportion to max(0, 70 - C) of the
 C, starting uniformly within the episode, and ``augmentation: osrl`` adds OSRL's relabelled
 episodes (``osrl_augmentation``): targets spread over the data's cost range with rewards above
 a polynomial fitted to the reward frontier, each given to a cheaper nearby episode whose
-reward-to-go and cost-to-go are shifted to reach it. OSRL's per-task reward targets at
-deployment and its cost token 50 - kappa are not reproduced (docs/reference/baselines-osrl.md).
+reward-to-go and cost-to-go are shifted to reach it. ``osrl_compat: true`` (the default) feeds
+the cost-to-go as OSRL's model does, as the token 50 - kappa, and at deployment lets it fall
+below 0 once the budget is spent (the rollout's own kappa stops at 0); false feeds kappa as it
+is. OSRL's per-task reward targets at deployment are not reproduced: it has none at our
+budgets, so the target is the best in-budget reward return of the data
+(docs/reference/baselines-osrl.md).
 """
 
 from __future__ import annotations
@@ -141,6 +145,10 @@ def osrl_augmentation(rewards: np.ndarray, costs: np.ndarray, deg: int, max_rewa
                               cost_offset=target_costs - c[chosen])
 
 
+# OSRL's CDT embeds the cost-to-go x as the token 50 - x (osrl/algorithms/cdt.py).
+OSRL_COST_TOKEN_OFFSET = 50.0
+
+
 class ReturnFrontier(nn.Module):
     """The best reward return of the dataset's episodes within each cost budget, kept as
     buffers so a loaded policy picks its deployment reward target without the data."""
@@ -176,6 +184,7 @@ class CDTModel(nn.Module):
         super().__init__()
         e = c.embed_dim
         self.max_timestep = c.max_timestep
+        self.cost_token_offset = OSRL_COST_TOKEN_OFFSET if c.osrl_compat else None
         self.timestep = nn.Embedding(c.max_timestep + 1, e)
         self.embed_return = nn.Linear(1, e)
         self.embed_cost = nn.Linear(1, e)
@@ -200,6 +209,8 @@ class CDTModel(nn.Module):
         """(action means, log-stds or None, cost logits) (B, K, A), (B, K, A), (B, K)."""
         b, k = obs.shape[:2]
         t = self.timestep(timestep.clamp(0, self.max_timestep))
+        if self.cost_token_offset is not None:
+            cost_to_go = self.cost_token_offset - cost_to_go
         tokens = torch.stack([self.embed_return(reward_to_go[..., None]) + t,
                               self.embed_cost(cost_to_go[..., None]) + t,
                               self.embed_state(obs) + t, self.embed_action(act) + t], dim=2)
@@ -355,6 +366,7 @@ class CDT(Algorithm):
             "reward_to_go": np.zeros((n, steps), np.float32),
             "kappa": np.zeros((n, steps), np.float32),
             "length": np.zeros(n, np.int64),
+            "cost_to_go": np.full(n, budget, np.float32),  # kappa, not floored at 0
             "target": np.full(n, self.frontier.target(budget) * self.config.reward_scale,
                               np.float32),
         }
@@ -369,6 +381,11 @@ class CDT(Algorithm):
         t = np.minimum(h["length"][env_ids], self.config.max_timestep)
         h["obs"][env_ids, t] = obs
         h["reward_to_go"][env_ids, t] = h["target"][env_ids]
+        if self.config.osrl_compat:
+            # The rollout's kappa where it is positive (a budget switch resets it), else the
+            # overspent remainder OSRL's rollout keeps subtracting from.
+            kappa = np.where(kappa > 0, kappa, h["cost_to_go"][env_ids])
+            h["cost_to_go"][env_ids] = kappa
         h["kappa"][env_ids, t] = kappa
         # The window: the last k steps up to now, left-aligned and padded at the end as in
         # training; the action comes from the state token of the newest step.
@@ -391,6 +408,7 @@ class CDT(Algorithm):
     def observe(self, env_ids, rewards, costs) -> None:
         h = self._history
         h["target"][env_ids] -= np.asarray(rewards, np.float32) * self.config.reward_scale
+        h["cost_to_go"][env_ids] -= np.asarray(costs, np.float32)
         h["length"][env_ids] += 1
 
     def extra_state(self) -> dict:

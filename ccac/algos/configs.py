@@ -145,6 +145,7 @@ class CDTConfig(AlgoConfig):
     init_temperature: float = 0.1  # initial weight of the entropy bonus
     temperature_lr: float = 1e-4  # Adam learning rate of its log
     cost_sample_offset: float = 70.0  # episodes drawn in proportion to max(0, this - C); 0: uniform windows
+    osrl_compat: bool = True  # OSRL's cost token 50 - cost-to-go, not floored at 0 at deployment
 
     def __post_init__(self):
         super().__post_init__()
