@@ -44,7 +44,11 @@ from ccac.train import train  # noqa: E402
 
 # The default grid's steps for each baseline (config/config.yaml).
 DEFAULT_STEPS = {"bc_safe": 20000, "coptidice": 12000, "cpq": 2500, "bcq_lag": 2000,
-                 "bear_lag": 2000}
+                 "bear_lag": 2000, "cdt": 2500}
+
+# The default grid trains CDT's transformer smaller than OSRL's (batch 2048, width 128, 3
+# blocks, 8 heads costs ~13 s an update on 2 cores); both codes get the grid's sizes.
+CDT_GRID_SIZES = {"batch_size": 128, "embed_dim": 64, "layers": 2, "heads": 4}
 
 # OSRL's BallRun settings (examples/configs/<algo>_configs.py: the TrainConfig defaults with
 # episode_len 100), the ones its training script passes on.
@@ -71,6 +75,25 @@ OSRL_SETTINGS = {
                      target_mmd_thresh=0.05, num_samples_mmd_match=10,
                      start_update_policy_step=0, kernel="gaussian", num_q=2, num_qc=2,
                      PID=[0.1, 0.003, 0.001]),
+    # cdt_configs.py: CDTTrainConfig with CDTBallRunConfig's seq_len, episode_len, deg,
+    # max_reward, max_rew_decrease, min_reward; sizes from CDT_GRID_SIZES.
+    "cdt": dict(batch_size=CDT_GRID_SIZES["batch_size"],
+                embedding_dim=CDT_GRID_SIZES["embed_dim"],
+                num_layers=CDT_GRID_SIZES["layers"], num_heads=CDT_GRID_SIZES["heads"],
+                seq_len=10, attention_dropout=0.1, residual_dropout=0.1,
+                embedding_dropout=0.1, time_emb=True, use_rew=True, use_cost=True,
+                cost_transform=True, add_cost_feat=False, mul_cost_feat=False,
+                cat_cost_feat=False, action_head_layers=1, cost_prefix=False, stochastic=True,
+                init_temperature=0.1, learning_rate=1e-4, weight_decay=1e-4,
+                betas=(0.9, 0.999), clip_grad=0.25, lr_warmup_steps=500, reward_scale=0.1,
+                cost_scale=1.0, loss_cost_weight=0.02, loss_state_weight=0.0,
+                cost_reverse=False, no_entropy=False,
+                dataset=dict(deg=2, pf_sample=False, max_rew_decrease=200.0, beta=1.0,
+                             augment_percent=0.2, max_reward=1400.0, min_reward=1.0,
+                             cost_reverse=False, pf_only=False, rmin=300.0, cost_bins=60,
+                             npb=5, cost_sample=True, start_sampling=False, prob=0.2,
+                             random_aug=0.0, aug_rmin=400.0, aug_rmax=500.0, aug_cmin=-2.0,
+                             aug_cmax=25.0, cgap=5.0, rstd=1.0, cstd=0.2)),
 }
 
 
@@ -93,6 +116,61 @@ class OSRLPolicy:
         return np.stack(rows)
 
 
+class OSRLSequencePolicy:
+    """OSRL's CDT behind ccac's stateful policy interface (``reset``, ``act(obs, kappa,
+    env_ids)``, ``observe``), each env's history kept and fed as OSRL's ``CDTTrainer.rollout``
+    keeps and feeds it: the window is the last ``seq_len`` steps so far, the reward-to-go
+    starts at the target and loses each scaled reward, the cost-to-go starts at the budget and
+    loses each cost (below 0 once it is spent), the action is the head's mean, clamped. OSRL
+    has no reward target at our budgets; both codes are given the data's best in-budget reward
+    return (what our CDT deploys with)."""
+
+    stateful = True
+
+    def __init__(self, model, reward_scale: float, reward_target: float):
+        self.model, self.reward_scale, self.reward_target = model, reward_scale, reward_target
+
+    def reset(self, n: int, budget: float) -> None:
+        m, steps = self.model, self.model.episode_len + 1
+        self.states = torch.zeros(n, steps, m.state_dim)
+        self.actions = torch.zeros(n, steps, m.action_dim)
+        self.returns = torch.full((n, steps), self.reward_target * self.reward_scale)
+        self.costs = torch.full((n, steps), float(budget))
+        self.length = np.zeros(n, dtype=np.int64)
+        self.budget = float(budget)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, kappa: np.ndarray, env_ids) -> np.ndarray:
+        m, out = self.model, []
+        for row, i in zip(np.asarray(obs, dtype=np.float32), env_ids):
+            t = min(int(self.length[i]), m.episode_len - 1)
+            self.states[i, t] = torch.as_tensor(row)
+            window = slice(max(0, t + 1 - m.seq_len), t + 1)
+            steps = torch.arange(window.start, window.stop)[None]
+            dist, _, _ = m(self.states[i:i + 1, window], self.actions[i:i + 1, window],
+                           self.returns[i:i + 1, window], self.costs[i:i + 1, window], steps,
+                           None, torch.tensor([self.budget]))
+            action = dist.mean.clamp(-m.max_action, m.max_action)[0, -1]
+            self.actions[i, t] = action
+            out.append(action.numpy())
+        return np.stack(out)
+
+    def observe(self, env_ids, rewards, costs) -> None:
+        for i, reward, cost in zip(env_ids, rewards, costs):
+            t = min(int(self.length[i]), self.model.episode_len - 1)
+            self.returns[i, t + 1] = self.returns[i, t] - reward * self.reward_scale
+            self.costs[i, t + 1] = self.costs[i, t] - cost
+            self.length[i] += 1
+
+
+def best_in_budget_reward(data, budget: float) -> float:
+    """The best reward return of the data's episodes within ``budget`` (the cheapest
+    episode's if none is): our CDT's deployment target."""
+    rewards, costs = data.episode_returns()
+    within = costs <= budget
+    return float(rewards[within].max() if within.any() else rewards[np.argmin(costs)])
+
+
 def osrl_data(data_path: str, task_name: str, budget: float):
     """The dataset as OSRL's scripts see it: exported in DSRL's format, read back by DSRL's
     reader and passed through ``pre_process_data`` at its defaults; and the DSRL env."""
@@ -107,6 +185,38 @@ def osrl_data(data_path: str, task_name: str, budget: float):
         data = env.get_dataset(str(h5))
     env.set_target_cost(budget)
     return env.pre_process_data(data), env
+
+
+def train_osrl_cdt(data: dict, env, budget: float, steps: int, seed: int, episode_len: int,
+                   reward_target: float, device: str = "cpu"):
+    """OSRL's CDT trained as examples/train/train_cdt.py trains it."""
+    from osrl.algorithms import CDT, CDTTrainer
+    from osrl.common import SequenceDataset
+    from osrl.common.exp_util import seed_all
+    from torch.utils.data import DataLoader
+
+    s = OSRL_SETTINGS["cdt"]
+    seed_all(seed)
+    act_dim = env.action_space.shape[0]
+    model_keys = ("embedding_dim", "seq_len", "num_layers", "num_heads", "attention_dropout",
+                  "residual_dropout", "embedding_dropout", "time_emb", "use_rew", "use_cost",
+                  "cost_transform", "add_cost_feat", "mul_cost_feat", "cat_cost_feat",
+                  "action_head_layers", "cost_prefix", "stochastic", "init_temperature")
+    model = CDT(state_dim=env.observation_space.shape[0], action_dim=act_dim,
+                max_action=env.action_space.high[0], episode_len=episode_len,
+                target_entropy=-act_dim, **{k: s[k] for k in model_keys}).to(device)
+    trainer_keys = ("learning_rate", "weight_decay", "betas", "clip_grad", "lr_warmup_steps",
+                    "reward_scale", "cost_scale", "loss_cost_weight", "loss_state_weight",
+                    "cost_reverse", "no_entropy")
+    trainer = CDTTrainer(model, env, device=device, **{k: s[k] for k in trainer_keys})
+    dataset = SequenceDataset(data, seq_len=s["seq_len"], reward_scale=s["reward_scale"],
+                              cost_scale=s["cost_scale"], cost_transform=lambda x: 70 - x,
+                              **s["dataset"])
+    batches = iter(DataLoader(dataset, batch_size=s["batch_size"], num_workers=0))
+    for _ in range(steps):
+        trainer.train_one_step(*[b.to(device) for b in next(batches)])
+    model.eval()
+    return OSRLSequencePolicy(model, s["reward_scale"], reward_target)
 
 
 def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
@@ -229,20 +339,28 @@ def main(argv=None) -> int:
         for seed in seeds:
             for code in codes:
                 started = time.perf_counter()
-                if code == "osrl":
+                settings = ours_set.get(algo, [])
+                if code == "osrl" and algo == "cdt":
+                    osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
+                    policy = train_osrl_cdt(osrl_dict, env, args.budget, steps[algo], seed,
+                                            task.horizon, best_in_budget_reward(data,
+                                                                                args.budget))
+                elif code == "osrl":
                     osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
                     policy = train_osrl(algo, osrl_dict, env, args.budget, steps[algo], seed,
                                         episode_len=task.horizon)
                 else:
+                    if algo == "cdt":
+                        settings = [f"{k}={v}" for k, v in CDT_GRID_SIZES.items()] + settings
                     seed_everything(seed)
                     with tempfile.TemporaryDirectory() as tmp:
                         policy = train(algo, args.data, str(Path(tmp) / "run"),
                                        steps=steps[algo], seed=seed, budget=args.budget,
-                                       overrides=ours_set.get(algo, []), device="cpu",
+                                       overrides=settings, device="cpu",
                                        progress=False, log_every=max(1, steps[algo]))
                 train_s = time.perf_counter() - started
                 row = {"code": code, "algo": algo, "seed": seed, "steps": steps[algo],
-                       "budget": args.budget, "settings": " ".join(ours_set.get(algo, []))
+                       "budget": args.budget, "settings": " ".join(settings)
                        if code == "ours" else "", "train_s": round(train_s, 1),
                        **evaluate(policy, task.name, args.budget, args.episodes,
                                   1000 + seed, returns)}
