@@ -1,16 +1,17 @@
 #!/usr/bin/env bash
 # What only a GPU can show, in one prepared run (under 8 minutes on one GPU): each algorithm's
 # update and act call on the device (FISOR's and TREBI's act is their planning per state), the
-# CCAC recipe step against its naive and plain variants, and a 20-episode rollout. On a
+# CCAC recipe step against its naive and plain variants, K runs per process (stacked) against
+# K apart for every algorithm with a stacked form, and a 20-episode rollout. On a
 # machine without CUDA it measures the CPU instead, and says so in env.txt.
 #
 #   bash benchmarks/device.sh           # the full run
 #   bash benchmarks/device.sh --dry     # a few seconds on tiny work: checks the script itself
 #
 # Outputs go to $OUT (default results/device/): env.txt, algorithms.txt, ccac-recipe.txt,
-# rollout.txt, each with the command that wrote it. The dataset is $DATA (default BallRun's
+# stacked.txt, rollout.txt, each with the command that wrote it. The dataset is $DATA (default BallRun's
 # results/data/BallRun/full.parquet); where it is missing a small one is collected first.
-# The recipe step runs one run per process (K = 1): several runs per process are not built yet.
+# The recipe step runs one run per process (K = 1): CCAC has no stacked form yet.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,10 +23,10 @@ data=${DATA:-results/data/BallRun/full.parquet}
 mkdir -p "$out"
 
 if [ "$dry" = 1 ]; then
-    steps=1; repeats=1; collect_steps=2000; episodes=2
+    steps=1; repeats=1; collect_steps=2000; episodes=2; ks=1,2
     algos=bc_safe,ccac,coptidice
 else
-    steps=20; repeats=3; collect_steps=50000; episodes=20
+    steps=20; repeats=3; collect_steps=50000; episodes=20; ks=1,4,16,64
     algos=$($py -c "from ccac.algos.registry import ALGORITHMS; print(','.join(ALGORITHMS))")
 fi
 if [ ! -f "$data" ]; then
@@ -58,6 +59,8 @@ cuda_flag=()
 if [ "$device" = cpu ]; then cuda_flag=(--no-cuda); fi
 run ccac-recipe.txt $py benchmarks/update_speed.py --steps "$steps" --repeats "$repeats" \
     --threads 1 "${cuda_flag[@]}"
+run stacked.txt $py benchmarks/stacked_speed.py --ks "$ks" --steps "$steps" \
+    --repeats "$repeats" --threads 1 "${cuda_flag[@]}"
 run rollout.txt $py benchmarks/rollout_speed.py --tasks BallRun --episodes "$episodes" \
     --repeats 1
-echo "wrote $out/{env,algorithms,ccac-recipe,rollout}.txt"
+echo "wrote $out/{env,algorithms,ccac-recipe,stacked,rollout}.txt"

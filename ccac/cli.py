@@ -26,6 +26,16 @@ DEVICE_HELP = ("torch device: auto (the first CUDA device if torch can use one, 
                "or cuda:N")
 
 
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}")
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"seeds must differ, got {text!r}")
+    return seeds
+
+
 def _budgets(text: str) -> list[float]:
     parts = text.split(",")
     if any(not part.strip() for part in parts):
@@ -215,9 +225,20 @@ def cmd_dataset_merge(args) -> None:
 
 
 def cmd_train(args) -> None:
-    from ccac.train import train
+    from ccac.train import train, train_stacked
 
-    train(algo=args.algo, data_path=args.data, out_dir=args.out, steps=args.steps,
+    if args.seeds is not None:
+        if args.generator is not None:
+            raise ValueError("--seeds: no algorithm with a generator trains stacked runs yet")
+        train_stacked(algo=args.algo, data_path=args.data, out_dirs=args.out, seeds=args.seeds,
+                      steps=args.steps, budget=args.budget, overrides=args.set,
+                      device=args.device, progress=not args.quiet, log_every=args.log_every,
+                      checkpoint_every=args.checkpoint_every, eval_every=args.eval_every,
+                      eval_episodes=args.eval_episodes, eval_budgets=args.eval_budgets)
+        return
+    if len(args.out) != 1:
+        raise ValueError(f"{len(args.out)} --out folders for one run; several runs take --seeds")
+    train(algo=args.algo, data_path=args.data, out_dir=args.out[0], steps=args.steps,
           seed=args.seed, budget=args.budget, overrides=args.set, device=args.device,
           progress=not args.quiet, log_every=args.log_every,
           checkpoint_every=args.checkpoint_every, generator=args.generator,
@@ -465,10 +486,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train an offline policy")
     p.add_argument("--algo", required=True, help="algorithm, e.g. bc_safe")
     p.add_argument("--data", required=True, help="training dataset (.parquet)")
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--out", required=True, action="append",
+                   help="run directory (with --seeds, once per seed, in their order)")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="gradient steps (default: the algorithm's authors')")
     _loop_options(p, "train_log.csv: mean update metrics", "checkpoint.pt")
+    p.add_argument("--seeds", type=_seeds, default=None, metavar="S,S,...",
+                   help="several runs in one process, their networks stacked (an algorithm "
+                   "with a stacked form: bc_safe); each folder holds what a run alone writes")
     p.add_argument("--budget", type=float, default=None,
                    help="cost budget for fixed-threshold methods (default: the task's)")
     p.add_argument("--generator", default=None, metavar="G.pt",

@@ -155,6 +155,36 @@ class EnsembleMLP(nn.Module):
             x = layer(x, detach_params).relu_()
         return self.layers[-1](x, detach_params)
 
+    @classmethod
+    def stack(cls, nets: list[nn.Sequential]) -> EnsembleMLP:
+        """One member per plain ``mlp`` (linear layers, ReLU between), its weights copied:
+        several runs' networks as one ensemble."""
+        layers = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
+        first = layers[0]
+        ensemble = cls(len(nets), first[0].in_features, first[-1].out_features,
+                       tuple(linear.out_features for linear in first[:-1]))
+        ensemble.to(first[0].weight.device)
+        with torch.no_grad():
+            for index, linears in enumerate(layers):
+                ensemble.set_member_tensors(list(ensemble.parameters()), index,
+                                            [p for linear in linears for p in linear.parameters()])
+        return ensemble
+
+    def member_tensors(self, stacked: list[torch.Tensor], index: int) -> list[torch.Tensor]:
+        """Of tensors shaped like this ensemble's parameters, in their order (the weights
+        themselves, or an optimiser's moments of them), member ``index``'s, shaped and ordered
+        like the parameters of the plain ``mlp`` it stands for."""
+        return [t[index].T if i % 2 == 0 else t[index, 0] for i, t in enumerate(stacked)]
+
+    @torch.no_grad()
+    def set_member_tensors(self, stacked: list[torch.Tensor], index: int,
+                           tensors: list[torch.Tensor]) -> None:
+        """The inverse of :meth:`member_tensors`: write a plain mlp's tensors into member
+        ``index`` of ``stacked``."""
+        for i, (slot, tensor) in enumerate(zip(stacked, tensors, strict=True)):
+            (slot[index] if i % 2 == 0 else slot[index, 0]).copy_(
+                tensor.T if i % 2 == 0 else tensor)
+
     def member(self, index: int) -> nn.Sequential:
         """A standalone copy of one member as a plain ``mlp`` (for checks and comparisons)."""
         linears = []
@@ -407,6 +437,39 @@ def fused_adam(params, lr: float) -> torch.optim.Optimizer:
 
 
 @torch.no_grad()
+def split_adam_state(stacked: dict, index: int, to_member, param_groups: list) -> dict:
+    """Run ``index``'s Adam state dict out of one Adam over stacked parameters: each moment
+    through ``to_member(tensors, index)`` (a list over the parameters, in order), the shared
+    step count copied, ``param_groups`` the run's own optimiser's (its settings and ids). Adam
+    is elementwise, so one Adam over K stacked runs is K Adams."""
+    state = stacked["state"]
+    ids = sorted(state)
+    out = {i: {"step": state[i]["step"].clone()} for i in ids}
+    for key in ("exp_avg", "exp_avg_sq"):
+        for i, tensor in zip(ids, to_member([state[i][key] for i in ids], index)):
+            out[i][key] = tensor.clone()
+    return {"state": out, "param_groups": param_groups}
+
+
+def merge_adam_states(optimizer: torch.optim.Optimizer, states: list[dict], set_member) -> None:
+    """Load K runs' Adam state dicts into ``optimizer`` over their stacked parameters, each
+    run's moments written by ``set_member(slots, index, tensors)``. States without moments
+    (an optimiser that has not stepped) leave ``optimizer`` fresh."""
+    if not states[0]["state"]:
+        return
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    ids = sorted(states[0]["state"])
+    merged = {}
+    for i, param in zip(ids, params, strict=True):
+        merged[i] = {"step": states[0]["state"][i]["step"].clone(),
+                     "exp_avg": torch.zeros_like(param), "exp_avg_sq": torch.zeros_like(param)}
+    for index, state in enumerate(states):
+        for key in ("exp_avg", "exp_avg_sq"):
+            set_member([merged[i][key] for i in ids], index, [state["state"][i][key] for i in ids])
+    optimizer.load_state_dict({"state": merged,
+                               "param_groups": optimizer.state_dict()["param_groups"]})
+
+
 def polyak_update(pairs, tau: float) -> None:
     """target <- (1 - tau) target + tau online for each (target, online) module pair, in one
     fused pass over all their parameters."""

@@ -210,15 +210,19 @@ class TrainingLoop:
         self.csv_path, self.text_path, self.run = csv_path, text_path, run
         self.resume_keys, self.progress = resume_keys, progress
         self.start_step, self.elapsed_before = 0, 0.0
+        self._started = time.perf_counter()
+        self.saved_rng: dict | None = None
         self.rows: list[dict] = []
         self.lines: list[str] = []
         self.sums: dict[str, float | torch.Tensor] = {}
         self.count = 0
         self.log = line_logger(self.lines, progress)
 
-    def restore(self) -> dict | None:
+    def restore(self, global_rng: bool = True) -> dict | None:
         """Resume from the checkpoint if there is one (checked to continue this run): the
-        loop's state and the global generators are restored, the stage's state returned."""
+        loop's state is restored, and the global generators unless ``global_rng`` is false
+        (runs sharing a process keep theirs apart: ``saved_rng`` then holds the saved state);
+        the stage's state is returned."""
         state = load_checkpoint(self.checkpoint_path) if self.checkpoint_every else None
         if state is None:
             return None
@@ -227,7 +231,9 @@ class TrainingLoop:
         self.start_step, self.elapsed_before = state["step"], state["elapsed_s"]
         self.rows, self.sums, self.count = state["log_rows"], state["log_sums"], state["log_count"]
         self.lines[:] = state["log_lines"]
-        set_rng_state(state["rng"])
+        self.saved_rng = state["rng"]
+        if global_rng:
+            set_rng_state(state["rng"])
         return state["stage"]
 
     @property
@@ -237,48 +243,72 @@ class TrainingLoop:
     def write_text_log(self) -> None:
         write_text(self.text_path, "\n".join(self.lines) + "\n")
 
-    def _save(self, step: int, elapsed: float, stage: dict) -> None:
-        # Tensors, numbers, strings and lists only: loadable with weights_only=True.
-        save_torch({"run": plain(self.run), "step": step, "elapsed_s": elapsed,
-                    "rng": rng_state(), "log_rows": plain(self.rows), "log_lines": self.lines,
+    def save(self, step: int, stage: dict, rng: dict | None = None) -> None:
+        """The checkpoint at ``step``: the loop's state, ``rng`` (default: the global
+        generators') and the stage's state. Tensors, numbers, strings and lists only, so it
+        loads with weights_only=True."""
+        save_torch({"run": plain(self.run), "step": step, "elapsed_s": self.elapsed(),
+                    "rng": rng_state() if rng is None else rng, "log_rows": plain(self.rows),
+                    "log_lines": self.lines,
                     "log_sums": {key: float(value) for key, value in self.sums.items()},
                     "log_count": self.count, "stage": stage}, self.checkpoint_path)
+
+    def checkpoint_due(self, step: int) -> bool:
+        return bool(self.checkpoint_every) and (step % self.checkpoint_every == 0
+                                                or step == self.steps)
+
+    def start(self) -> None:
+        """Start the clock of this process's part of the run."""
+        self._started = time.perf_counter()
+
+    def elapsed(self) -> float:
+        return self.elapsed_before + time.perf_counter() - self._started
+
+    def record(self, step: int, metrics: dict,
+               log_metrics: Callable[[], dict] | None = None) -> dict | None:
+        """Add one step's metrics (0-d tensors are summed on their device and read back only
+        at log steps); at a log step write the row (with ``log_metrics()``'s figures) and
+        return it."""
+        for key, value in metrics.items():
+            self.sums[key] = self.sums.get(key, 0.0) + value
+        self.count += 1
+        if step % self.log_every and step != self.steps:
+            return None
+        means = {key: float(total) / self.count for key, total in self.sums.items()}
+        if log_metrics is not None:
+            means.update(log_metrics())
+        elapsed = self.elapsed()
+        self.rows.append({"step": step, "time_s": round(elapsed, 3), **means})
+        self.sums, self.count = {}, 0
+        self.log(f"step {step}/{self.steps}  "
+                 + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
+                 + f"  ({elapsed:.1f} s)")
+        write_csv(self.csv_path, self.rows)
+        self.write_text_log()
+        return means
+
+    def finish(self) -> None:
+        # A run resumed from its final checkpoint takes no step, so its rows are written here.
+        if self.rows:
+            write_csv(self.csv_path, self.rows)
 
     def run_steps(self, update: Callable[[], dict], stage_state: Callable[[], dict],
                   log_metrics: Callable[[], dict] | None = None,
                   after_step: Callable[[int], None] | None = None) -> None:
         """From the first step not yet taken to ``steps``: ``update()`` returns the step's
-        metrics (0-d tensors are summed on their device and read back only at log steps);
-        ``log_metrics()`` adds evaluated figures to each log row (a held-out loss);
+        metrics; ``log_metrics()`` adds evaluated figures to each log row (a held-out loss);
         ``after_step(step)`` runs after the step's logging, before its checkpoint."""
-        started = time.perf_counter()
+        self.start()
         bar = tqdm(total=self.steps, initial=self.start_step, disable=not self.progress,
                    desc=self.desc, dynamic_ncols=True)
         for step in range(self.start_step + 1, self.steps + 1):
-            for key, value in update().items():
-                self.sums[key] = self.sums.get(key, 0.0) + value
-            self.count += 1
+            means = self.record(step, update(), log_metrics)
             bar.update(1)
-            if step % self.log_every == 0 or step == self.steps:
-                means = {key: float(total) / self.count for key, total in self.sums.items()}
-                if log_metrics is not None:
-                    means.update(log_metrics())
-                elapsed = self.elapsed_before + time.perf_counter() - started
-                self.rows.append({"step": step, "time_s": round(elapsed, 3), **means})
-                self.sums, self.count = {}, 0
-                self.log(f"step {step}/{self.steps}  "
-                         + "  ".join(f"{k}={v:.5g}" for k, v in means.items())
-                         + f"  ({elapsed:.1f} s)")
+            if means is not None:
                 bar.set_postfix(means)
-                write_csv(self.csv_path, self.rows)
-                self.write_text_log()
             if after_step is not None:
                 after_step(step)
-            if self.checkpoint_every and (step % self.checkpoint_every == 0
-                                          or step == self.steps):
-                self._save(step, self.elapsed_before + time.perf_counter() - started,
-                           stage_state())
+            if self.checkpoint_due(step):
+                self.save(step, stage_state())
         bar.close()
-        # Again here: a run resumed from its final checkpoint takes no step above.
-        if self.rows:
-            write_csv(self.csv_path, self.rows)
+        self.finish()

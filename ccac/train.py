@@ -20,20 +20,23 @@ from __future__ import annotations
 import json
 import random
 import sys
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from tqdm import tqdm
+
 from ccac.algos.base import Algorithm, get_algorithm
-from ccac.algos.registry import DEFAULT_STEPS
+from ccac.algos.registry import ALGORITHMS, DEFAULT_STEPS
 from ccac.config import apply_overrides
 from ccac.data import dataset
+from ccac.data.sampling import stack_batches
 from ccac.io import save_torch, write_csv, write_text
-from ccac.runtime import (TrainingLoop, check_positive, flush_denormals, plain,
-                          resolve_device, seed_everything)
+from ccac.runtime import (ResumeError, TrainingLoop, check_positive, flush_denormals, plain,
+                          resolve_device, rng_state, seed_everything)
 from ccac.tasks import get_task
 
 
@@ -138,6 +141,60 @@ RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved",
                "generator_resolved")
 
 
+def settle_run(cls, data_path, overrides, budget, steps, device, **positive):
+    """The run's settings, dataset, task, budget (default: the task's), steps (default: the
+    authors'), device; ``positive`` checked before any run folder exists (the loop checks its
+    own again when it starts)."""
+    config = apply_overrides(cls.Config(), list(overrides))
+    data = dataset.load(data_path)
+    task = get_task(data.task)
+    budget = task.eval_budget if budget is None else float(budget)
+    steps = DEFAULT_STEPS[cls.name] if steps is None else int(steps)
+    check_positive(steps=steps, **positive)
+    return (config, data, task, budget, steps, *resolve_device(device))
+
+
+def run_record(cls, config, task, data, train_data, data_path, budget: float, seed: int,
+               steps: int, generator, torch_device) -> dict:
+    """What config.json says of a run."""
+    return {
+        "algorithm": cls.name, "config": asdict(config), "task": task.name,
+        "obs_dim": data.obs_dim, "act_dim": data.act_dim, "budget": budget,
+        "budget_adaptive": cls.budget_adaptive, "seed": seed, "steps": steps,
+        "data": str(data_path), "data_resolved": str(Path(data_path).resolve()),
+        "generator": None if generator is None else str(generator),
+        "generator_resolved": None if generator is None else str(Path(generator).resolve()),
+        "device": str(torch_device), "torch": torch.__version__,
+        "dataset": {"episodes": data.n_episodes, "transitions": len(data),
+                    "train_episodes": train_data.n_episodes,
+                    "train_transitions": len(train_data)},
+    }
+
+
+def run_loop(cls, out: Path, run: dict, steps: int, log_every: int,
+             checkpoint_every: int | None, progress: bool) -> TrainingLoop:
+    return TrainingLoop(desc=cls.name, steps=steps, log_every=log_every,
+                        checkpoint_every=checkpoint_every, checkpoint_path=out / "checkpoint.pt",
+                        csv_path=out / "train_log.csv", text_path=out / "train.log", run=run,
+                        resume_keys=RESUME_KEYS, progress=progress)
+
+
+def open_run(loop: TrainingLoop, out: Path, run: dict, device_line: str, train_data,
+             data) -> None:
+    """The run's header lines and its config.json, once its checkpoint (if any) is loaded."""
+    if not loop.resumed:
+        loop.log(f"{run['algorithm']} on {run['data']} (task {run['task']}, budget "
+                 f"{run['budget']:g}, seed {run['seed']}, device {run['device']})")
+        loop.log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
+                 f"{len(train_data)} transitions; config {json.dumps(run['config'])}")
+    else:
+        loop.log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
+    loop.log(device_line)
+    (out / "policy.pt").unlink(missing_ok=True)  # an earlier run's; config.json is this one's
+    write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
+    loop.write_text_log()
+
+
 def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
           budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
           device: str = "auto", progress: bool = True, log_every: int = 1000,
@@ -154,15 +211,9 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
     default the training budget) to eval_log.csv, for training curves only.
     """
     cls = get_algorithm(algo)
-    config = apply_overrides(cls.Config(), list(overrides))
-    data = dataset.load(data_path)
-    task = get_task(data.task)
-    budget = task.eval_budget if budget is None else float(budget)
-    steps = DEFAULT_STEPS[cls.name] if steps is None else int(steps)
-    # Checked before any run folder exists; the loop checks its own three again when it starts.
-    check_positive(steps=steps, log_every=log_every, checkpoint_every=checkpoint_every,
-                   eval_every=eval_every, eval_episodes=eval_episodes)
-    torch_device, device_line = resolve_device(device)
+    config, data, task, budget, steps, torch_device, device_line = settle_run(
+        cls, data_path, overrides, budget, steps, device, log_every=log_every,
+        checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes)
     out = Path(out_dir)
     with unfinished_run_removed_on_failure(out):
 
@@ -176,23 +227,9 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
         train_data = agent.prepare_data(data, source=str(data_path))
         sampler = agent.make_sampler(train_data, torch_device, seed)
 
-        run = {
-            "algorithm": cls.name, "config": asdict(config), "task": task.name,
-            "obs_dim": data.obs_dim, "act_dim": data.act_dim, "budget": budget,
-            "budget_adaptive": cls.budget_adaptive, "seed": seed, "steps": steps,
-            "data": str(data_path), "data_resolved": str(Path(data_path).resolve()),
-            "generator": None if generator is None else str(generator),
-            "generator_resolved": None if generator is None else str(Path(generator).resolve()),
-            "device": str(torch_device), "torch": torch.__version__,
-            "dataset": {"episodes": data.n_episodes, "transitions": len(data),
-                        "train_episodes": train_data.n_episodes,
-                        "train_transitions": len(train_data)},
-        }
-        loop = TrainingLoop(desc=cls.name, steps=steps, log_every=log_every,
-                            checkpoint_every=checkpoint_every,
-                            checkpoint_path=out / "checkpoint.pt",
-                            csv_path=out / "train_log.csv", text_path=out / "train.log",
-                            run=run, resume_keys=RESUME_KEYS, progress=progress)
+        run = run_record(cls, config, task, data, train_data, data_path, budget, seed, steps,
+                         generator, torch_device)
+        loop = run_loop(cls, out, run, steps, log_every, checkpoint_every, progress)
         eval_rows: list[dict] = []
         saved = loop.restore()
         if saved is not None:
@@ -201,18 +238,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
             eval_rows = saved["eval_rows"]
 
         log = loop.log
-        if not loop.resumed:
-            log(f"{cls.name} on {data_path} (task {task.name}, budget {budget:g}, seed {seed}, "
-                f"device {torch_device})")
-            log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
-                f"{len(train_data)} transitions; config {json.dumps(asdict(config))}")
-        else:
-            log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
-        log(device_line)
-        (out / "policy.pt").unlink(missing_ok=True)  # an earlier run's; config.json is this one's
-        write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
-        loop.write_text_log()
-
+        open_run(loop, out, run, device_line, train_data, data)
         evaluate = None
         if eval_every:
             evaluate = PeriodicEvaluation(task, eval_budgets or [budget], eval_episodes,
@@ -238,3 +264,109 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
         log(f"wrote {out / 'policy.pt'}")
         loop.write_text_log()
         return agent
+
+
+def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[int],
+                  steps: int | None = None, budget: float | None = None,
+                  overrides: list[str] | tuple[str, ...] = (), device: str = "auto",
+                  progress: bool = True, log_every: int = 1000,
+                  checkpoint_every: int | None = None, eval_every: int | None = None,
+                  eval_episodes: int = 5,
+                  eval_budgets: list[float] | None = None) -> list[Algorithm]:
+    """K runs of ``algo`` on one dataset in one process, seed ``seeds[k]`` into
+    ``out_dirs[k]``: the algorithm's ``Stacked`` form steps them together (its networks'
+    parameters stacked along a run axis, one optimiser step for all), each run keeps its own
+    sampler, and each folder gets exactly what ``train`` writes for that seed alone (a run's
+    checkpoint resumes it in either). Same arguments as ``train`` otherwise; returns the K
+    trained agents."""
+    cls = get_algorithm(algo)
+    if len(out_dirs) != len(seeds) or not seeds:
+        raise ValueError(f"one run folder per seed: {len(seeds)} seeds, {len(out_dirs)} "
+                         "folders")
+    if len(set(map(str, out_dirs))) != len(out_dirs):
+        raise ValueError("each run needs its own folder")
+    if cls.Stacked is None:
+        raise ValueError(f"{cls.name} trains one run per process: give it one seed "
+                         "(runs_per_job: 1); stacked runs: "
+                         + ", ".join(n for n in ALGORITHMS if get_algorithm(n).Stacked))
+    config, data, task, budget, steps, torch_device, device_line = settle_run(
+        cls, data_path, overrides, budget, steps, device, log_every=log_every,
+        checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes)
+    outs = [Path(out) for out in out_dirs]
+    with ExitStack() as cleanup:
+        for out in outs:
+            cleanup.enter_context(unfinished_run_removed_on_failure(out))
+        flush_denormals()
+        agents, samplers, loops, rngs, evals = [], [], [], [], []
+        for seed, out in zip(seeds, outs):
+            seed_everything(seed)  # each run is built as it would be alone
+            agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
+            train_data = agent.prepare_data(data, source=str(data_path))
+            sampler = agent.make_sampler(train_data, torch_device, seed)
+            run = run_record(cls, config, task, data, train_data, data_path, budget, seed,
+                             steps, None, torch_device)
+            loop = run_loop(cls, out, run, steps, log_every, checkpoint_every, progress)
+            saved = loop.restore(global_rng=False)
+            eval_rows: list[dict] = []
+            if saved is not None:
+                agent.load_state_dict(saved["algo"])
+                sampler.set_state(saved["sampler"])
+                eval_rows = saved["eval_rows"]
+            open_run(loop, out, run, device_line, train_data, data)
+            evaluate = None
+            if eval_every:
+                evaluate = PeriodicEvaluation(task, eval_budgets or [budget], eval_episodes,
+                                              seed=EVAL_SEED_OFFSET + seed, data=data)
+            agents.append(agent)
+            samplers.append(sampler)
+            loops.append(loop)
+            # The generators' state the run would hold alone, saved in its checkpoints.
+            rngs.append(loop.saved_rng if saved is not None else rng_state())
+            evals.append((evaluate, eval_rows))
+        starts = {loop.start_step for loop in loops}
+        if len(starts) > 1:
+            raise ResumeError("the runs' checkpoints are at different steps ("
+                              + ", ".join(f"{o}: {l.start_step}" for o, l in zip(outs, loops))
+                              + "); resume them one at a time or delete the checkpoints")
+        stacked = cls.Stacked(agents)
+
+        def stage_state(k: int) -> dict:
+            return {"algo": agents[k].state_dict(optimizers=True),
+                    "sampler": samplers[k].get_state(), "eval_rows": plain(evals[k][1])}
+
+        for loop in loops:
+            loop.start()
+        bar = tqdm(total=steps, initial=loops[0].start_step, disable=not progress,
+                   desc=f"{cls.name} x{len(agents)}", dynamic_ncols=True)
+        for step in range(loops[0].start_step + 1, steps + 1):
+            batch = stack_batches([s.sample(config.batch_size) for s in samplers])
+            for loop, metrics in zip(loops, stacked.update(batch)):
+                loop.record(step, metrics)
+            bar.update(1)
+            due = [k for k, (evaluate, _) in enumerate(evals)
+                   if evaluate is not None and (step % eval_every == 0 or step == steps)]
+            if due or loops[0].checkpoint_due(step):
+                stacked.unstack()
+            for k in due:
+                evaluate, eval_rows = evals[k]
+                eval_rows.extend(evaluate(agents[k], step))
+                last = eval_rows[-1]
+                loops[k].log(f"eval at step {step}: budget {last['budget']:g}  "
+                             f"reward {last['reward_return']:.1f}  cost "
+                             f"{last['cost_return']:.2f}")
+                write_csv(outs[k] / "eval_log.csv", eval_rows)
+            if loops[0].checkpoint_due(step):
+                for k, loop in enumerate(loops):
+                    loop.save(step, stage_state(k), rng=rngs[k])
+        bar.close()
+        stacked.unstack()
+        for k, (agent, loop, out) in enumerate(zip(agents, loops, outs)):
+            evaluate, eval_rows = evals[k]
+            if evaluate is not None:
+                evaluate.close()
+                write_csv(out / "eval_log.csv", eval_rows)
+            loop.finish()
+            save_torch(agent.state_dict(optimizers=False), out / "policy.pt")
+            loop.log(f"wrote {out / 'policy.pt'}")
+            loop.write_text_log()
+        return agents

@@ -45,6 +45,10 @@ class Algorithm(ABC):
     # episodes, act(obs, kappa, env_ids) with the envs' ids, and observe(env_ids, rewards,
     # costs) after each step.
     stateful: ClassVar[bool] = False
+    # K runs of the algorithm trained as one (``ccac.train.train_stacked``): a class built
+    # from the K agents, with ``update(batch with a leading run axis) -> [metrics per run]``,
+    # ``unstack()`` and ``restack()``; None where the algorithm trains one run per process.
+    Stacked: ClassVar[type | None] = None
     # Optimisers whose gradients ``step`` zeroes instead of dropping (set_to_none=False), so
     # Adam also moves, by its momentum, parameters that the pass's loss does not involve.
     grads_zeroed_not_dropped: frozenset[str] = frozenset()

@@ -15,7 +15,7 @@ from ccac.algos.configs import BCSafeConfig
 from ccac.algos.base import Algorithm
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
-from ccac.nets import DeterministicActor
+from ccac.nets import DeterministicActor, EnsembleMLP, merge_adam_states, split_adam_state
 
 
 class NoSafeTrajectoryError(ValueError):
@@ -32,10 +32,56 @@ def bc_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return F.mse_loss(predicted, target)
 
 
+class StackedBCSafe:
+    """K BC-safe runs trained as one: their actors are the members of one ensemble MLP and
+    one Adam steps them all, so a step is one batched matmul per layer instead of K. Each
+    run's loss is its own batch's mean, and the sum's gradient in a member is that run's
+    gradient, so the K runs are the runs trained apart (to rounding; tests/test_stacked.py).
+
+    ``update(batch)`` takes a :class:`Batch` whose fields carry a leading run axis and returns
+    each run's metrics; ``unstack()`` writes weights and optimiser states back into the K
+    agents (whose files are then a single run's), ``restack()`` reads them from there."""
+
+    def __init__(self, agents: list[BCSafe]):
+        self.agents = agents
+        self.actor = EnsembleMLP.stack([agent.actor.net for agent in agents])
+        self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=agents[0].config.lr)
+        self.restack()  # the agents' optimiser states too (a resumed run's)
+
+    def update(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
+        predicted = torch.tanh(self.actor(batch.obs))
+        losses = (predicted - batch.act).pow(2).mean(dim=(1, 2))
+        self.optimizer.zero_grad(set_to_none=True)
+        losses.sum().backward()
+        self.optimizer.step()
+        return [{"loss": loss} for loss in losses.detach()]
+
+    def unstack(self) -> None:
+        stacked = list(self.actor.parameters())
+        state = self.optimizer.state_dict()
+        for index, agent in enumerate(self.agents):
+            with torch.no_grad():
+                for param, value in zip(agent.actor.net.parameters(),
+                                        self.actor.member_tensors(stacked, index)):
+                    param.copy_(value)
+            if state["state"]:
+                agent.actor_optim.load_state_dict(split_adam_state(
+                    state, index, self.actor.member_tensors,
+                    agent.actor_optim.state_dict()["param_groups"]))
+
+    def restack(self) -> None:
+        stacked = list(self.actor.parameters())
+        for index, agent in enumerate(self.agents):
+            self.actor.set_member_tensors(stacked, index, list(agent.actor.net.parameters()))
+        merge_adam_states(self.optimizer, [a.actor_optim.state_dict() for a in self.agents],
+                          self.actor.set_member_tensors)
+
+
 class BCSafe(Algorithm):
     name = "bc_safe"
     Config = BCSafeConfig
     budget_adaptive = False
+    Stacked = StackedBCSafe
 
     def __init__(self, config: BCSafeConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):

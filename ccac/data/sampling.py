@@ -42,6 +42,12 @@ class Batch:
         return self.obs.shape[0]
 
 
+def stack_batches(batches: list[Batch]) -> Batch:
+    """K runs' batches as one, each field with a leading run axis ``(K, B, ...)``."""
+    return Batch(**{f.name: torch.stack([getattr(b, f.name) for b in batches])
+                    for f in fields(Batch)})
+
+
 def random_batch(n: int, obs_dim: int, act_dim: int, generator: torch.Generator,
                  kappa_high: int = 10, cost_rate: float = 0.3, done_rate: float = 0.2) -> Batch:
     """A synthetic batch for tests and benchmarks: integer cost-to-go labels in

@@ -1,0 +1,97 @@
+"""Steps per second per run when K runs of one algorithm share a process: stacked (the
+algorithm's ``Stacked`` form: one batched update for all K, ``ccac.train.train_stacked``)
+against apart (the same K runs' updates one after another in the process).
+
+For each algorithm with a stacked form, at its default sizes (BallRun: obs 7, act 2) on
+synthetic batches, K = 1, 2, 4, 8: wall ms per step of all K runs (median of --repeats blocks
+of --steps steps), the steps per second each run gets (1000 / that), and stacked's speed-up
+over apart. Interleaved, stacked and apart block by block, so a busy machine slows both alike.
+With CUDA the same on the GPU, naming the card.
+
+Usage: python benchmarks/stacked_speed.py [--ks 1,2,4,8] [--threads 1] [--steps 50]
+       [--repeats 5]                                    (~1 min on 2 cores)
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from ccac.algos.base import get_algorithm
+from ccac.algos.registry import ALGORITHMS
+from ccac.data.sampling import random_batch, stack_batches
+
+OBS_DIM, ACT_DIM = 7, 2  # BallRun
+
+
+def timed(step, steps: int, sync) -> float:
+    started = time.perf_counter()
+    for _ in range(steps):
+        step()
+    sync()
+    return (time.perf_counter() - started) / steps * 1e3
+
+
+def measure(name: str, k: int, device: torch.device, steps: int, repeats: int):
+    cls = get_algorithm(name)
+    config = cls.Config()
+    agents = []
+    for seed in range(k):
+        torch.manual_seed(seed)
+        agents.append(cls(config, OBS_DIM, ACT_DIM, budget=5.0, device=device))
+    g = torch.Generator().manual_seed(0)
+    batches = [random_batch(config.batch_size, OBS_DIM, ACT_DIM, g) for _ in range(k)]
+    batches = [type(b)(**{f: getattr(b, f).to(device) for f in vars(b)}) for b in batches]
+    stacked_batch = stack_batches(batches)
+    stacked = cls.Stacked(agents)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+    def apart():
+        for agent, batch in zip(agents, batches):
+            agent.update(batch)
+
+    def together():
+        stacked.update(stacked_batch)
+
+    for _ in range(5):  # warm-up: allocator, Adam state
+        apart(), together()
+    sync()
+    walls = {"apart": [], "stacked": []}
+    for _ in range(repeats):
+        walls["apart"].append(timed(apart, steps, sync))
+        walls["stacked"].append(timed(together, steps, sync))
+    return {key: statistics.median(values) for key, values in walls.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--ks", default="1,2,4,8", help="runs per process")
+    parser.add_argument("--threads", default="1", help="CPU thread counts")
+    parser.add_argument("--steps", type=int, default=50, help="steps per timed block")
+    parser.add_argument("--repeats", type=int, default=5, help="timed blocks (median)")
+    parser.add_argument("--no-cuda", action="store_true")
+    args = parser.parse_args()
+    names = [n for n in ALGORITHMS if get_algorithm(n).Stacked is not None]
+    devices = [(torch.device("cpu"), f"CPU, {t} thread(s)", int(t))
+               for t in args.threads.split(",")]
+    if torch.cuda.is_available() and not args.no_cuda:
+        devices.append((torch.device("cuda"), torch.cuda.get_device_name(0)[:23], None))
+    print(f"stacked forms: {', '.join(names)}; torch {torch.__version__}")
+    print(f"{'device':<24}{'algorithm':<10}{'K':>3}{'apart ms':>10}{'stacked ms':>12}"
+          f"{'steps/s/run apart':>19}{'stacked':>9}{'speed-up':>10}")
+    for device, label, threads in devices:
+        if threads:
+            torch.set_num_threads(threads)
+        for name in names:
+            for k in (int(k) for k in args.ks.split(",")):
+                ms = measure(name, k, device, args.steps, args.repeats)
+                print(f"{label:<24}{name:<10}{k:>3}{ms['apart']:>10.2f}{ms['stacked']:>12.2f}"
+                      f"{1e3 / ms['apart']:>19.0f}{1e3 / ms['stacked']:>9.0f}"
+                      f"{ms['apart'] / ms['stacked']:>9.2f}x", flush=True)
+
+
+if __name__ == "__main__":
+    main()

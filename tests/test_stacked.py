@@ -1,0 +1,132 @@
+"""K runs of one algorithm in one process (``ccac.train.train_stacked``) against the same
+runs trained apart: same logged losses and weights, a single run's files, resumable."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+import torch
+
+from ccac.algos.bc_safe import StackedBCSafe
+from ccac.io import load_weights
+from ccac.nets import EnsembleMLP, merge_adam_states, mlp, split_adam_state
+from ccac.train import train, train_stacked
+
+SEEDS = (0, 1, 2)
+SMALL = ["batch_size=32", "hidden_dim=32"]
+
+
+def _losses(run) -> list[float]:
+    return pd.read_csv(run / "train_log.csv")["loss"].tolist()
+
+
+def _weights(run) -> dict[str, torch.Tensor]:
+    return load_weights(run / "policy.pt")["nets"]["actor"]
+
+
+def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
+    return ((a - b).norm() / b.norm().clamp(min=1e-12)).item()
+
+
+def test_ensemble_stack_computes_each_mlp_and_round_trips_adam_moments():
+    torch.manual_seed(0)
+    nets = [mlp(3, 2, (5, 4)) for _ in range(3)]
+    ensemble = EnsembleMLP.stack(nets)
+    x = torch.randn(3, 7, 3)
+    for k, net in enumerate(nets):
+        torch.testing.assert_close(ensemble(x)[k], net(x[k]))
+    # Adam moments of one stacked optimiser split into each run's layout and merged back.
+    optimizer = torch.optim.Adam(ensemble.parameters(), lr=0.1)
+    ensemble(x).sum().backward()
+    optimizer.step()
+    singles = [torch.optim.Adam(net.parameters(), lr=0.1) for net in nets]
+    states = [split_adam_state(optimizer.state_dict(), k, ensemble.member_tensors,
+                               single.state_dict()["param_groups"])
+              for k, single in enumerate(singles)]
+    for state, net in zip(states, nets):
+        shapes = [tuple(p.shape) for p in net.parameters()]
+        assert [tuple(s["exp_avg"].shape) for s in state["state"].values()] == shapes
+    fresh = torch.optim.Adam(EnsembleMLP.stack(nets).parameters(), lr=0.1)
+    merge_adam_states(fresh, states, ensemble.set_member_tensors)
+    for a, b in zip(fresh.state_dict()["state"].values(), optimizer.state_dict()["state"].values()):
+        assert all(torch.equal(a[key], b[key]) for key in ("step", "exp_avg", "exp_avg_sq"))
+
+
+def test_three_stacked_bc_safe_runs_equal_three_runs_apart(tmp_path, data_file):
+    common = dict(algo="bc_safe", data_path=data_file, steps=200, overrides=SMALL,
+                  device="cpu", progress=False, log_every=20)
+    for seed in SEEDS:
+        train(out_dir=tmp_path / f"apart{seed}", seed=seed, **common)
+    agents = train_stacked(out_dirs=[tmp_path / f"stacked{s}" for s in SEEDS],
+                           seeds=list(SEEDS), **common)
+    assert len(agents) == 3
+    for seed in SEEDS:
+        apart, stacked = tmp_path / f"apart{seed}", tmp_path / f"stacked{seed}"
+        assert _losses(stacked) == pytest.approx(_losses(apart), rel=1e-5)
+        weights_apart, weights_stacked = _weights(apart), _weights(stacked)
+        assert weights_apart.keys() == weights_stacked.keys()
+        for name in weights_apart:
+            assert _relative(weights_stacked[name], weights_apart[name]) < 1e-5, name
+        assert sorted(p.name for p in stacked.iterdir()) == sorted(p.name for p in apart.iterdir())
+    # Different seeds gave different runs: the runs were not one run copied.
+    assert _losses(tmp_path / "stacked0") != _losses(tmp_path / "stacked1")
+
+
+def test_stacked_runs_resume_from_their_checkpoints(tmp_path, data_file):
+    common = dict(algo="bc_safe", data_path=data_file, overrides=SMALL, device="cpu",
+                  progress=False, log_every=10, checkpoint_every=20)
+    whole = [tmp_path / f"whole{s}" for s in SEEDS[:2]]
+    broken = [tmp_path / f"broken{s}" for s in SEEDS[:2]]
+    train_stacked(out_dirs=whole, seeds=list(SEEDS[:2]), steps=60, **common)
+    train_stacked(out_dirs=broken, seeds=list(SEEDS[:2]), steps=40, **common)
+    assert all(torch.load(b / "checkpoint.pt", weights_only=True)["step"] == 40 for b in broken)
+    train_stacked(out_dirs=broken, seeds=list(SEEDS[:2]), steps=60, **common)
+    for w, b in zip(whole, broken):
+        assert all(torch.equal(_weights(w)[n], _weights(b)[n]) for n in _weights(w))
+        assert _losses(w) == _losses(b)
+        assert "resumed from" in (b / "train.log").read_text()
+    # A stacked run's checkpoint is a single run's: `train` alone resumes it.
+    alone = tmp_path / "alone"
+    train_stacked(out_dirs=[alone, tmp_path / "other"], seeds=[0, 1], steps=40, **common)
+    train(out_dir=alone, seed=0, steps=60, **common)
+    for name, value in _weights(whole[0]).items():
+        assert _relative(_weights(alone)[name], value) < 1e-5
+
+
+def test_an_algorithm_without_a_stacked_form_refuses_several_runs(tmp_path, data_file):
+    outs = [tmp_path / "a", tmp_path / "b"]
+    with pytest.raises(ValueError, match="bcq_lag trains one run per process.*bc_safe"):
+        train_stacked("bcq_lag", data_file, outs, [0, 1], steps=2, device="cpu",
+                      progress=False)
+    assert not any(out.exists() for out in outs)
+    with pytest.raises(ValueError, match="one run folder per seed"):
+        train_stacked("bc_safe", data_file, outs, [0], steps=2, device="cpu", progress=False)
+
+
+def test_stacked_bc_safe_is_registered():
+    from ccac.algos.base import get_algorithm
+
+    assert get_algorithm("bc_safe").Stacked is StackedBCSafe
+
+
+def test_cli_trains_several_seeds_in_one_process(tmp_path, data_file, capsys):
+    from ccac import cli
+
+    outs = [tmp_path / "s3", tmp_path / "s4"]
+    argv = ["train", "--algo", "bc_safe", "--data", str(data_file), "--steps", "5", "--quiet",
+            "--set", "batch_size=16", "--seeds", "3,4", "--out", str(outs[0]), "--out",
+            str(outs[1])]
+    assert cli.main(argv) == 0
+    import json
+
+    assert [json.loads((o / "config.json").read_text())["seed"] for o in outs] == [3, 4]
+    assert all((o / "policy.pt").exists() for o in outs)
+    # One folder short, an algorithm without a stacked form: clear errors, nothing written.
+    assert cli.main(argv[:-2]) == 2
+    assert "one run folder per seed" in capsys.readouterr().err
+    other = [tmp_path / "c0", tmp_path / "c1"]
+    assert cli.main(["train", "--algo", "cpq", "--data", str(data_file), "--steps", "2",
+                     "--quiet", "--seeds", "0,1", "--out", str(other[0]), "--out",
+                     str(other[1])]) == 2
+    assert "cpq trains one run per process" in capsys.readouterr().err
+    assert not any(o.exists() for o in other)
