@@ -103,10 +103,12 @@ def test_an_algorithm_without_a_stacked_form_refuses_several_runs(tmp_path, data
         train_stacked("bc_safe", data_file, outs, [0], steps=2, device="cpu", progress=False)
 
 
-def test_stacked_bc_safe_is_registered():
-    from ccac.algos.base import get_algorithm
+def test_the_registry_names_the_algorithms_with_a_stacked_form():
+    from ccac.algos.base import ALGORITHMS, get_algorithm
+    from ccac.algos.registry import STACKED
 
     assert get_algorithm("bc_safe").Stacked is StackedBCSafe
+    assert STACKED == {name for name in ALGORITHMS if get_algorithm(name).Stacked is not None}
 
 
 def test_cli_trains_several_seeds_in_one_process(tmp_path, data_file, capsys):

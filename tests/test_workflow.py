@@ -444,6 +444,48 @@ def test_grid_with_fractions_and_an_ablation_entry(tmp_path):
     assert "results/runs/BallRun/bc_safe_wide/full-p0.5/seed1/policy.pt" in output
 
 
+def test_runs_per_job_groups_the_seeds_of_stacked_methods_into_one_job(tmp_path):
+    grid = write_config(tmp_path / "grouped.yaml", seeds=[0, 1, 2], **{"train.runs_per_job": 2})
+    result = dry_run(tmp_path, grid)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    runs = "results/runs/BallRun/bc_safe/full-p1.0"
+    grouped = [line for line in output.splitlines() if "ccac train --algo bc_safe" in line
+               and "full-p1.0" in line]
+    assert len(grouped) == 2, grouped
+    assert f"--out {runs}/seed0 --out {runs}/seed1 " in grouped[0] + grouped[1]
+    assert any("--seeds 0,1 " in line for line in grouped)
+    assert any("--seeds 2 " in line and "--out " + runs + "/seed2 " in line for line in grouped)
+    # Methods without a stacked form keep one job per seed; every run is still rolled out.
+    counts = job_counts(output)
+    assert counts["train_seeds_0_1"] == counts["train_seeds_2"] == 2  # bc_safe: fractions 1, 0.5
+    cpq = [line for line in output.splitlines() if "ccac train --algo cpq" in line]
+    assert len(cpq) == 3 and not any("--seeds" in line for line in cpq)
+    for seed in (0, 1, 2):
+        assert f"results/rollouts/BallRun/bc_safe/full-p1.0/seed{seed}.parquet" in output
+
+
+def test_a_stacked_job_trains_its_seeds_into_their_own_folders(tmp_path, make_dataset):
+    grid = write_config(tmp_path / "grouped.yaml", seeds=[0, 1], **{"train.runs_per_job": 2})
+    data = tmp_path / "results" / "data" / "BallRun" / "full.parquet"
+    data.parent.mkdir(parents=True)
+    costs = [[1.0] * (2 * k) + [0.0] * (20 - 2 * k) for k in range(6)]
+    dataset.save(make_dataset(costs), data)
+    runs = tmp_path / "results" / "runs" / "BallRun" / "bc_safe" / "full-p1.0"
+    targets = [f"results/runs/BallRun/bc_safe/full-p1.0/seed{s}/policy.pt" for s in (0, 1)]
+    # --allowed-rules takes several values: the targets go before it.
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-j1",
+                       *targets, "--configfile", str(grid), "--allowed-rules", "train_seeds_0_1")
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    for seed in (0, 1):
+        run = json.loads((runs / f"seed{seed}" / "config.json").read_text())
+        assert run["seed"] == seed and run["algorithm"] == "bc_safe"
+        assert (runs / f"seed{seed}" / "train_log.csv").exists()
+    log = tmp_path / "results" / "logs" / "train" / "BallRun" / "bc_safe" / "full-p1.0"
+    assert (log / "seeds0_1.log").exists()
+
+
 def test_ccac_ablation_without_ood_pairs_needs_no_generator(tmp_path):
     config = write_config(
         tmp_path / "grid.yaml", filters=["full"], fractions=[1.0],

@@ -82,6 +82,9 @@ BUDGET_ADAPTIVE = _with_variants({"ccac", "cdt", "cql_saute", "trebi"})
 
 # The CCAC family: they train beside a generator (unless their settings say otherwise).
 CCAC_FAMILY = _with_variants({"ccac"})
+# The algorithms with a stacked form (several seeds in one process: `ccac train --seeds`, the
+# workflow's `train.runs_per_job`); the class says so too (``Algorithm.Stacked``), tested.
+STACKED = frozenset({"bc_safe"})
 
 
 def get_config_class(name: str):

@@ -2,6 +2,7 @@
 # Rules call the `ccac` command line; the package never knows about Snakemake.
 
 import math
+import re
 import os
 import shlex
 import sys
@@ -10,7 +11,7 @@ from types import SimpleNamespace
 
 import yaml
 
-from ccac.algos.registry import BUDGET_ADAPTIVE, CCAC_FAMILY
+from ccac.algos.registry import BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
 from ccac.tasks import TASKS, get_task
 
 # Jobs run the `ccac` console script that sits beside the interpreter running Snakemake (the
@@ -97,6 +98,33 @@ def grid_runs():
         for p in method_fractions(m)
         for s in SEEDS
     ]
+
+
+def seed_groups():
+    """The seeds one stacked job trains together: the grid's, in order, in groups of
+    `train.runs_per_job`; empty when it is 1 (every run its own job)."""
+    size = int(config["train"].get("runs_per_job") or 1)
+    if size == 1:
+        return []
+    return [SEEDS[i:i + size] for i in range(0, len(SEEDS), size)]
+
+
+def stacked_methods():
+    """The grid's methods trained in stacked jobs: their algorithm has a stacked form and
+    `train.runs_per_job` is above 1."""
+    if not seed_groups():
+        return []
+    return [m for m in METHODS if config["methods"][m]["algo"] in STACKED]
+
+
+# The names of `stacked_methods()` as one regex alternation ("" when there are none).
+STACKED_METHODS = "|".join(re.escape(m) for m in stacked_methods())
+
+
+def stacked_outputs(seeds, name):
+    """File ``name`` of each seed's run folder, the task, method and data left as wildcards."""
+    return [f"results/runs/{{task}}/{{method}}/{{filter}}-p{{fraction}}/seed{seed}/{name}"
+            for seed in seeds]
 
 
 def method_tasks(method):
