@@ -436,7 +436,6 @@ def fused_adam(params, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr)
 
 
-@torch.no_grad()
 def split_adam_state(stacked: dict, index: int, to_member, param_groups: list) -> dict:
     """Run ``index``'s Adam state dict out of one Adam over stacked parameters: each moment
     through ``to_member(tensors, index)`` (a list over the parameters, in order), the shared
@@ -470,6 +469,7 @@ def merge_adam_states(optimizer: torch.optim.Optimizer, states: list[dict], set_
                                "param_groups": optimizer.state_dict()["param_groups"]})
 
 
+@torch.no_grad()
 def polyak_update(pairs, tau: float) -> None:
     """target <- (1 - tau) target + tau online for each (target, online) module pair, in one
     fused pass over all their parameters."""
