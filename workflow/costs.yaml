@@ -25,8 +25,8 @@ update_ms:
   ccac_variant: 199.0  # as ccac's (with every departure off it is the same update)
   ccac_tuned: 199.0  # as ccac's, not measured apart: an upper bound (its generator is frozen)
   cdt: 27054.6       # the reference transformer at batch 2048 (the default grid's small one ~0.2 s)
-  coptidice: 30.6
-  coptidice_fixed: 30.6  # as coptidice's
+  coptidice: 61.0        # OSRL's update (two nu and two chi networks), from 2026-12-20: 67.8 / 54.1
+  coptidice_fixed: 61.0  # as coptidice's (the same computation; the two measured beside other runs)
   cpq: 217.1
   cpq_fixed: 217.1  # as cpq's
   cql_saute: 257.3
@@ -73,8 +73,8 @@ update_ops:
   ccac_variant: 650
   ccac_tuned: 650
   cdt: 901
-  coptidice: 542
-  coptidice_fixed: 542  # as coptidice's
+  coptidice: 519
+  coptidice_fixed: 519  # as coptidice's
   cpq: 668
   cpq_fixed: 668  # as cpq's
   cql_saute: 409
@@ -91,8 +91,8 @@ update_gflop:
   ccac_variant: 8.43
   ccac_tuned: 8.43
   cdt: 305.20
-  coptidice: 1.44
-  coptidice_fixed: 1.44  # as coptidice's
+  coptidice: 2.13
+  coptidice_fixed: 2.13  # as coptidice's
   cpq: 9.36
   cpq_fixed: 9.36  # as cpq's
   cql_saute: 10.11
