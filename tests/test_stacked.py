@@ -132,3 +132,21 @@ def test_cli_trains_several_seeds_in_one_process(tmp_path, data_file, capsys):
                      str(other[1])]) == 2
     assert "cpq trains one run per process" in capsys.readouterr().err
     assert not any(o.exists() for o in other)
+
+
+@pytest.mark.slow
+def test_stacked_runs_log_the_periodic_evaluation_of_runs_apart(tmp_path, data_file):
+    common = dict(algo="bc_safe", data_path=data_file, steps=20, overrides=SMALL, device="cpu",
+                  progress=False, log_every=10, eval_every=10, eval_episodes=2)
+    for seed in (0, 1):
+        train(out_dir=tmp_path / f"apart{seed}", seed=seed, **common)
+    train_stacked(out_dirs=[tmp_path / "stacked0", tmp_path / "stacked1"], seeds=[0, 1],
+                  **common)
+    for seed in (0, 1):
+        apart = pd.read_csv(tmp_path / f"apart{seed}" / "eval_log.csv")
+        stacked = pd.read_csv(tmp_path / f"stacked{seed}" / "eval_log.csv")
+        assert stacked["step"].tolist() == apart["step"].tolist() == [10, 20]
+        assert stacked["cost_return"].tolist() == pytest.approx(
+            apart["cost_return"].tolist(), abs=1e-6)
+        assert stacked["reward_return"].tolist() == pytest.approx(
+            apart["reward_return"].tolist(), rel=1e-4)
