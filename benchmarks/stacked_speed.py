@@ -9,7 +9,7 @@ over apart. Interleaved, stacked and apart block by block, so a busy machine slo
 With CUDA the same on the GPU, naming the card.
 
 Usage: python benchmarks/stacked_speed.py [--ks 1,2,4,8] [--threads 1] [--steps 50]
-       [--repeats 5]                                    (~1 min on 2 cores)
+       [--repeats 5] [--set hidden_dim=64 ...]          (~1 min on 2 cores)
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import torch
 
 from ccac.algos.base import get_algorithm
 from ccac.algos.registry import ALGORITHMS
+from ccac.config import apply_overrides
 from ccac.data.sampling import random_batch, stack_batches
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
@@ -35,9 +36,10 @@ def timed(step, steps: int, sync) -> float:
     return (time.perf_counter() - started) / steps * 1e3
 
 
-def measure(name: str, k: int, device: torch.device, steps: int, repeats: int):
+def measure(name: str, k: int, device: torch.device, steps: int, repeats: int,
+            settings: list[str]):
     cls = get_algorithm(name)
-    config = cls.Config()
+    config = apply_overrides(cls.Config(), settings)
     agents = []
     for seed in range(k):
         torch.manual_seed(seed)
@@ -72,6 +74,8 @@ def main() -> None:
     parser.add_argument("--threads", default="1", help="CPU thread counts")
     parser.add_argument("--steps", type=int, default=50, help="steps per timed block")
     parser.add_argument("--repeats", type=int, default=5, help="timed blocks (median)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a setting of the algorithms measured (e.g. smaller networks)")
     parser.add_argument("--no-cuda", action="store_true")
     args = parser.parse_args()
     names = [n for n in ALGORITHMS if get_algorithm(n).Stacked is not None]
@@ -79,7 +83,8 @@ def main() -> None:
                for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:
         devices.append((torch.device("cuda"), torch.cuda.get_device_name(0)[:23], None))
-    print(f"stacked forms: {', '.join(names)}; torch {torch.__version__}")
+    print(f"stacked forms: {', '.join(names)}; torch {torch.__version__}; settings "
+          f"{' '.join(args.set) or 'the defaults'}")
     print(f"{'device':<24}{'algorithm':<10}{'K':>3}{'apart ms':>10}{'stacked ms':>12}"
           f"{'steps/s/run apart':>19}{'stacked':>9}{'speed-up':>10}")
     for device, label, threads in devices:
@@ -87,7 +92,7 @@ def main() -> None:
             torch.set_num_threads(threads)
         for name in names:
             for k in (int(k) for k in args.ks.split(",")):
-                ms = measure(name, k, device, args.steps, args.repeats)
+                ms = measure(name, k, device, args.steps, args.repeats, args.set)
                 print(f"{label:<24}{name:<10}{k:>3}{ms['apart']:>10.2f}{ms['stacked']:>12.2f}"
                       f"{1e3 / ms['apart']:>19.0f}{1e3 / ms['stacked']:>9.0f}"
                       f"{ms['apart'] / ms['stacked']:>9.2f}x", flush=True)
