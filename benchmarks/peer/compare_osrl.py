@@ -332,14 +332,25 @@ def main(argv=None) -> int:
     codes = args.codes.split(",")
     if "osrl" in codes:  # read once; each run trains on its own copy (OSRL's code edits it)
         osrl_base, env = osrl_data(args.data, task.name, args.budget)
-    rows = []
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    # Rows already in --out (a stopped call's) are kept and not run again, so the same command
+    # continues; a row counts as done only with the same steps and settings.
+    rows = pd.read_csv(out, keep_default_na=False).to_dict("records") if out.exists() else []
+    done = {(r["code"], r["algo"], int(r["seed"]), int(r["steps"]), str(r["settings"]))
+            for r in rows}
     for algo in algos:
         for seed in seeds:
             for code in codes:
-                started = time.perf_counter()
                 settings = ours_set.get(algo, [])
+                if algo == "cdt" and code == "ours":
+                    settings = [f"{k}={v}" for k, v in CDT_GRID_SIZES.items()] + settings
+                run_key = (code, algo, seed, steps[algo],
+                           " ".join(settings) if code == "ours" else "")
+                if run_key in done:
+                    print(f"kept from {out}: {code} {algo} seed {seed}", flush=True)
+                    continue
+                started = time.perf_counter()
                 if code == "osrl" and algo == "cdt":
                     osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
                     policy = train_osrl_cdt(osrl_dict, env, args.budget, steps[algo], seed,
@@ -350,8 +361,6 @@ def main(argv=None) -> int:
                     policy = train_osrl(algo, osrl_dict, env, args.budget, steps[algo], seed,
                                         episode_len=task.horizon)
                 else:
-                    if algo == "cdt":
-                        settings = [f"{k}={v}" for k, v in CDT_GRID_SIZES.items()] + settings
                     seed_everything(seed)
                     with tempfile.TemporaryDirectory() as tmp:
                         policy = train(algo, args.data, str(Path(tmp) / "run"),
