@@ -8,11 +8,12 @@ Both models start from the same weights (OSRL's, copied into ours) and take the 
 (drawn here, uniformly with replacement, as OSRL's `TransitionDataset` draws them). The
 behaviour cloning's input noise, the one random draw inside an update, is switched off on both
 sides (OSRL's noise is 0.1 times the std it is given: it is given zeros), so the updates are
-deterministic functions of weights and batch. After every update the script compares the
-logged figures and every parameter: the largest relative difference over all tensors,
+deterministic functions of weights and batch. After every update the script compares every
+parameter: the largest relative difference over all tensors,
 ||ours - OSRL|| / ||OSRL||, is printed per step and must stay under ``--tolerance``; the exit
-status says whether it did. COptiDICE only, for now: the one baseline whose curves OSRL's code
-and ours disagreed on.
+status says whether it did. COptiDICE (the baseline whose runs first disagreed) and BC-safe
+(whose kept transitions are compared first); the others draw noise inside their updates
+(VAE samples, proposals), which both codes would have to be fed alike first.
 """
 
 from __future__ import annotations
@@ -92,37 +93,50 @@ def relative_difference(pairs) -> tuple[float, str]:
     return worst, where
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", required=True, help="our dataset (.parquet)")
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--budget", type=float, default=5.0)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tolerance", type=float, default=1e-5)
-    parser.add_argument("--verbose", action="store_true", help="print every step")
-    parser.add_argument("--float64", action="store_true",
-                        help="both in double precision, where rounding stops mattering")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="a setting of our entry (osrl_compat=false shows the departures)")
-    args = parser.parse_args(argv)
+def batches(data, dones, first, dtype, size: int, steps: int, seed: int):
+    """``steps`` uniform batches of ``size`` rows of ``data``, with replacement, as OSRL's
+    ``TransitionDataset`` draws them: our ``Batch`` and its fields by name."""
+    rng = np.random.default_rng(seed)
+    arrays = {"obs": data.observations, "act": data.actions, "reward": data.rewards,
+              "cost": data.costs, "next_obs": data.next_observations, "done": dones,
+              "first": first, "kappa": data.kappa, "next_kappa": data.next_kappa}
+    tensors = {k: torch.as_tensor(np.asarray(v), dtype=dtype) for k, v in arrays.items()}
+    for _ in range(steps):
+        index = torch.as_tensor(rng.integers(len(data), size=size))
+        fields = {k: v[index] for k, v in tensors.items()}
+        yield Batch(next_act=fields["act"], **fields), fields
 
+
+def check(pairs, steps, tolerance: float, verbose: bool, step_both) -> bool:
+    """Step both codes ``steps`` times (``step_both() -> extra text``), comparing every
+    parameter pair after each; True when the largest relative difference stays within
+    ``tolerance``."""
+    worst, where = relative_difference(pairs)
+    print(f"step 0: largest relative difference {worst:.2e} ({where or 'none'})")
+    for step in range(1, steps + 1):
+        extra = step_both()
+        worst, where = relative_difference(pairs)
+        if verbose or step == 1 or step % 20 == 0 or worst > tolerance:
+            print(f"step {step}: largest relative difference {worst:.2e} ({where}){extra}",
+                  flush=True)
+        if worst > tolerance:
+            return False
+    return True
+
+
+def check_coptidice(args, data, task, dtype) -> bool:
     from osrl.algorithms import COptiDICE, COptiDICETrainer
 
-    torch.set_num_threads(1)
-    torch.manual_seed(args.seed)
-    dtype = torch.float64 if args.float64 else torch.float32
-    torch.set_default_dtype(dtype)
-    data = ccac_dataset.load(args.data)
-    task = get_task(data.task)
     s = OSRL_SETTINGS["coptidice"]
     obs_dim, act_dim = data.obs_dim, data.act_dim
     dones = data.dones.astype(np.float32)
     first = np.r_[1.0, dones[:-1]].astype(np.float32)  # OSRL's is_init: the row after a done
     first_share = float(first.mean())
+    zeros = np.float64 if args.float64 else np.float32
     osrl = COptiDICE(state_dim=obs_dim, action_dim=act_dim, max_action=1.0,
                      f_type=s["f_type"], init_state_propotion=first_share,
-                     observations_std=np.zeros((1, obs_dim), args.float64 and np.float64 or np.float32),
-                     actions_std=np.zeros((1, act_dim), args.float64 and np.float64 or np.float32),
+                     observations_std=np.zeros((1, obs_dim), zeros),
+                     actions_std=np.zeros((1, act_dim), zeros),
                      a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
                      gamma=s["gamma"], alpha=s["alpha"], cost_ub_epsilon=s["cost_ub_epsilon"],
                      num_nu=s["num_nu"], num_chi=s["num_chi"], cost_limit=args.budget,
@@ -138,36 +152,93 @@ def main(argv=None) -> int:
     ours._cost_threshold = float(osrl.qc_thres)
     ours.first_share = first_share
     copy_coptidice(osrl, ours)
-    pairs = coptidice_pairs(osrl, ours)
-    worst, where = relative_difference(pairs)
-    print(f"step 0: largest relative difference {worst:.2e} ({where or 'none'})")
+    stream = batches(data, dones, first, dtype, s["batch_size"], args.steps, args.seed)
 
-    rng = np.random.default_rng(args.seed)
-    arrays = {"obs": data.observations, "act": data.actions, "reward": data.rewards,
-              "cost": data.costs, "next_obs": data.next_observations, "done": dones,
-              "first": first, "kappa": data.kappa, "next_kappa": data.next_kappa}
-    tensors = {k: torch.as_tensor(np.asarray(v), dtype=dtype) for k, v in arrays.items()}
-    failed = False
-    for step in range(1, args.steps + 1):
-        index = torch.as_tensor(rng.integers(len(data), size=s["batch_size"]))
-        b = {k: v[index] for k, v in tensors.items()}
-        batch = Batch(next_act=b["act"], **b)
+    def step_both() -> str:
+        batch, b = next(stream)
         trainer.train_one_step((b["obs"], b["next_obs"], b["act"],
                                 b["reward"] * s["reward_scale"], b["cost"] * s["cost_scale"],
                                 b["done"], b["first"]))
-        logged = {k: float(v) for k, v in ours.update(batch).items()}
-        worst, where = relative_difference(pairs)
-        lam_osrl = torch.nn.functional.softplus(osrl.lmbda.detach()).item()
-        line = (f"step {step}: largest relative difference {worst:.2e} ({where}); lambda "
-                f"OSRL {lam_osrl:.6f} ours {ours.lagrangian().item():.6f}; cost estimate "
-                f"ours {logged['cost_estimate']:.5f}")
-        if args.verbose or step == 1 or step % 20 == 0 or worst > args.tolerance:
-            print(line, flush=True)
-        if worst > args.tolerance:
-            failed = True
-            break
-    print("agree" if not failed else f"differ beyond {args.tolerance:g}")
-    return 1 if failed else 0
+        logged = ours.update(batch)
+        lam = torch.nn.functional.softplus(osrl.lmbda.detach()).item()
+        return (f"; lambda OSRL {lam:.6f} ours {ours.lagrangian().item():.6f}; cost "
+                f"estimate ours {float(logged['cost_estimate']):.5f}")
+
+    return check(coptidice_pairs(osrl, ours), args.steps, args.tolerance, args.verbose,
+                 step_both)
+
+
+def check_bc_safe(args, data, task, dtype) -> bool:
+    """The trajectories each code keeps (OSRL's ``process_bc_dataset`` in its "safe" mode at
+    gamma 1, the undiscounted cost return within the budget), then the updates on them."""
+    from osrl.algorithms import BC, BCTrainer
+    from osrl.common.dataset import process_bc_dataset
+
+    s = OSRL_SETTINGS["bc_safe"]
+    osrl_data = {"observations": data.observations, "next_observations": data.next_observations,
+                 "actions": data.actions, "rewards": data.rewards, "costs": data.costs,
+                 "terminals": data.terminals.astype(np.float32),
+                 "timeouts": data.timeouts.astype(np.float32)}
+    osrl_data = {k: np.copy(v) for k, v in osrl_data.items()}
+    process_bc_dataset(osrl_data, args.budget, s["gamma"], s["bc_mode"])
+    cls = get_algorithm("bc_safe")
+    ours = cls(apply_overrides(cls.Config(), args.set), data.obs_dim, data.act_dim,
+               budget=args.budget)
+    kept = ours.prepare_data(data)
+    same_rows = (len(kept) == len(osrl_data["observations"])
+                 and np.array_equal(kept.observations, osrl_data["observations"]))
+    print(f"kept: OSRL {len(osrl_data['observations'])} transitions, ours {len(kept)} "
+          f"({kept.n_episodes} episodes); the same rows: {same_rows}")
+    osrl = BC(state_dim=data.obs_dim, action_dim=data.act_dim, max_action=1.0,
+              a_hidden_sizes=s["a_hidden_sizes"], episode_len=task.horizon)
+    trainer = BCTrainer(osrl, None, actor_lr=s["actor_lr"], bc_mode=s["bc_mode"],
+                        cost_limit=args.budget)
+    theirs = linears(osrl.actor.pi)
+    mine = linears(ours.actor.net)
+    with torch.no_grad():
+        for a, b in zip(theirs, mine, strict=True):
+            b.weight.copy_(a.weight)
+            b.bias.copy_(a.bias)
+    pairs = {f"actor.{i}.{name}": (getattr(a, name), getattr(b, name))
+             for i, (a, b) in enumerate(zip(theirs, mine)) for name in ("weight", "bias")}
+    dones = kept.dones.astype(np.float32)
+    stream = batches(kept, dones, dones, dtype, s["batch_size"], args.steps, args.seed)
+
+    def step_both() -> str:
+        batch, b = next(stream)
+        trainer.train_one_step(b["obs"], b["act"])
+        ours.update(batch)
+        return ""
+
+    return same_rows and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
+
+
+CHECKS = {"coptidice": check_coptidice, "bc_safe": check_bc_safe}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", required=True, help="our dataset (.parquet)")
+    parser.add_argument("--algo", default="coptidice", choices=sorted(CHECKS))
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--budget", type=float, default=5.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tolerance", type=float, default=1e-5)
+    parser.add_argument("--verbose", action="store_true", help="print every step")
+    parser.add_argument("--float64", action="store_true",
+                        help="both in double precision, where rounding stops mattering")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a setting of our entry (osrl_compat=false shows the departures)")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    dtype = torch.float64 if args.float64 else torch.float32
+    torch.set_default_dtype(dtype)
+    data = ccac_dataset.load(args.data)
+    agree = CHECKS[args.algo](args, data, get_task(data.task), dtype)
+    print("agree" if agree else f"differ beyond {args.tolerance:g}")
+    return 0 if agree else 1
 
 
 if __name__ == "__main__":
