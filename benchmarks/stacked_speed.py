@@ -46,7 +46,7 @@ def measure(name: str, k: int, device: torch.device, steps: int, repeats: int,
         agents.append(cls(config, OBS_DIM, ACT_DIM, budget=5.0, device=device))
     g = torch.Generator().manual_seed(0)
     batches = [random_batch(config.batch_size, OBS_DIM, ACT_DIM, g) for _ in range(k)]
-    batches = [type(b)(**{f: getattr(b, f).to(device) for f in vars(b)}) for b in batches]
+    batches = [batch.to(device) for batch in batches]
     stacked_batch = stack_batches(batches)
     stacked = cls.Stacked(agents)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)

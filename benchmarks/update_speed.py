@@ -44,7 +44,6 @@ import argparse
 import os
 import statistics
 import time
-from dataclasses import fields
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -94,7 +93,7 @@ def synthetic_batches(count: int, batch_size: int, device: torch.device, seed: i
     for _ in range(count):
         batch = random_batch(batch_size, OBS_DIM, ACT_DIM, g, kappa_high=61, cost_rate=0.1,
                              done_rate=0.005)
-        batches.append(Batch(**{f.name: getattr(batch, f.name).to(device) for f in fields(Batch)}))
+        batches.append(batch.to(device))
     return batches
 
 

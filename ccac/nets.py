@@ -164,10 +164,9 @@ class EnsembleMLP(nn.Module):
         ensemble = cls(len(nets), first[0].in_features, first[-1].out_features,
                        tuple(linear.out_features for linear in first[:-1]))
         ensemble.to(first[0].weight.device)
-        with torch.no_grad():
-            for index, linears in enumerate(layers):
-                ensemble.set_member_tensors(list(ensemble.parameters()), index,
-                                            [p for linear in linears for p in linear.parameters()])
+        for index, linears in enumerate(layers):
+            ensemble.set_member_tensors(list(ensemble.parameters()), index,
+                                        [p for linear in linears for p in linear.parameters()])
         return ensemble
 
     def member_tensors(self, stacked: list[torch.Tensor], index: int) -> list[torch.Tensor]:
@@ -187,13 +186,11 @@ class EnsembleMLP(nn.Module):
 
     def member(self, index: int) -> nn.Sequential:
         """A standalone copy of one member as a plain ``mlp`` (for checks and comparisons)."""
-        linears = []
-        for layer in self.layers:
-            linear = nn.Linear(layer.in_dim, layer.out_dim)
-            with torch.no_grad():
-                linear.weight.copy_(layer.weight[index].T)
-                linear.bias.copy_(layer.bias[index, 0])
-            linears.append(linear)
+        linears = [nn.Linear(layer.in_dim, layer.out_dim) for layer in self.layers]
+        with torch.no_grad():
+            for param, value in zip((p for linear in linears for p in linear.parameters()),
+                                    self.member_tensors(list(self.parameters()), index)):
+                param.copy_(value)
         modules: list[nn.Module] = []
         for linear in linears[:-1]:
             modules += [linear, nn.ReLU()]

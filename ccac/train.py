@@ -26,11 +26,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from tqdm import tqdm
 
 from ccac.algos.base import Algorithm, get_algorithm
-from ccac.algos.registry import ALGORITHMS, DEFAULT_STEPS
+from ccac.algos.registry import DEFAULT_STEPS, STACKED
 from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.sampling import stack_batches
@@ -287,8 +286,7 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
         raise ValueError("each run needs its own folder")
     if cls.Stacked is None:
         raise ValueError(f"{cls.name} trains one run per process: give it one seed "
-                         "(runs_per_job: 1); stacked runs: "
-                         + ", ".join(n for n in ALGORITHMS if get_algorithm(n).Stacked))
+                         "(runs_per_job: 1); stacked runs: " + ", ".join(sorted(STACKED)))
     config, data, task, budget, steps, torch_device, device_line = settle_run(
         cls, data_path, overrides, budget, steps, device, log_every=log_every,
         checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes)
@@ -343,19 +341,19 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
             for loop, metrics in zip(loops, stacked.update(batch)):
                 loop.record(step, metrics)
             bar.update(1)
-            due = [k for k, (evaluate, _) in enumerate(evals)
-                   if evaluate is not None and (step % eval_every == 0 or step == steps)]
-            if due or loops[0].checkpoint_due(step):
+            # The runs share one schedule: they evaluate and checkpoint at the same steps.
+            evaluating = bool(eval_every) and (step % eval_every == 0 or step == steps)
+            checkpointing = loops[0].checkpoint_due(step)
+            if evaluating or checkpointing:
                 stacked.unstack()
-            for k in due:
-                evaluate, eval_rows = evals[k]
+            for k, (evaluate, eval_rows) in enumerate(evals if evaluating else []):
                 eval_rows.extend(evaluate(agents[k], step))
                 last = eval_rows[-1]
                 loops[k].log(f"eval at step {step}: budget {last['budget']:g}  "
                              f"reward {last['reward_return']:.1f}  cost "
                              f"{last['cost_return']:.2f}")
                 write_csv(outs[k] / "eval_log.csv", eval_rows)
-            if loops[0].checkpoint_due(step):
+            if checkpointing:
                 for k, loop in enumerate(loops):
                     loop.save(step, stage_state(k), rng=rngs[k])
         bar.close()

@@ -164,11 +164,13 @@ class OSRLSequencePolicy:
 
 
 def best_in_budget_reward(data, budget: float) -> float:
-    """The best reward return of the data's episodes within ``budget`` (the cheapest
-    episode's if none is): our CDT's deployment target."""
-    rewards, costs = data.episode_returns()
-    within = costs <= budget
-    return float(rewards[within].max() if within.any() else rewards[np.argmin(costs)])
+    """Our CDT's deployment target: the best reward return of the data's episodes within
+    ``budget`` (``ReturnFrontier``, the cheapest episode's if none is)."""
+    from ccac.algos.cdt import ReturnFrontier
+
+    frontier = ReturnFrontier()
+    frontier.fit(*data.episode_returns())
+    return frontier.target(budget)
 
 
 def osrl_data(data_path: str, task_name: str, budget: float):

@@ -61,9 +61,8 @@ class StackedBCSafe:
         state = self.optimizer.state_dict()
         for index, agent in enumerate(self.agents):
             with torch.no_grad():
-                for param, value in zip(agent.actor.net.parameters(),
-                                        self.actor.member_tensors(stacked, index)):
-                    param.copy_(value)
+                agent.actor.net.load_state_dict(dict(zip(
+                    agent.actor.net.state_dict(), self.actor.member_tensors(stacked, index))))
             if state["state"]:
                 agent.actor_optim.load_state_dict(split_adam_state(
                     state, index, self.actor.member_tensors,

@@ -41,6 +41,9 @@ class Batch:
     def __len__(self) -> int:
         return self.obs.shape[0]
 
+    def to(self, device: str | torch.device) -> Batch:
+        return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(Batch)})
+
 
 def stack_batches(batches: list[Batch]) -> Batch:
     """K runs' batches as one, each field with a leading run axis ``(K, B, ...)``."""
@@ -98,7 +101,7 @@ class TransitionSampler(_SeededSampler):
             "cost": data.costs, "next_obs": data.next_observations,
             "next_act": data.actions[np.where(continues, rows + 1, rows)], "done": data.dones,
             "kappa": data.kappa, "next_kappa": data.next_kappa,
-            "first": np.isin(rows, data.episode_starts()),
+            "first": np.r_[True, data.episode[1:] != data.episode[:-1]],
         }
         self.tensors = {name: torch.as_tensor(array, dtype=torch.float32).to(self.device)
                         for name, array in arrays.items()}

@@ -2,8 +2,8 @@
 # Rules call the `ccac` command line; the package never knows about Snakemake.
 
 import math
-import re
 import os
+import re
 import shlex
 import sys
 from pathlib import Path
