@@ -2,10 +2,10 @@
 algorithm's ``Stacked`` form: one batched update for all K, ``ccac.train.train_stacked``)
 against apart (the same K runs' updates one after another in the process).
 
-For each algorithm with a stacked form, at its default sizes (BallRun: obs 7, act 2) on
-synthetic batches, K = 1, 2, 4, 8: wall ms per step of all K runs (median of --repeats blocks
-of --steps steps), the steps per second each run gets (1000 / that), and stacked's speed-up
-over apart. Interleaved, stacked and apart block by block, so a busy machine slows both alike.
+For each algorithm with a stacked form (named variants aside), at its default sizes (BallRun:
+obs 7, act 2) on synthetic batches, K = 1, 2, 4, 8: wall ms per step of all K runs (median of
+--repeats blocks of --steps steps), the steps per second each run gets (1000 / that), and
+stacked's speed-up over apart. Interleaved, stacked and apart block by block, so a busy machine slows both alike.
 With CUDA the same on the GPU, naming the card.
 
 Usage: python benchmarks/stacked_speed.py [--ks 1,2,4,8] [--threads 1] [--steps 50]
@@ -18,14 +18,22 @@ import argparse
 import statistics
 import time
 
+import numpy as np
 import torch
 
 from ccac.algos.base import get_algorithm
-from ccac.algos.registry import ALGORITHMS
+from ccac.algos.registry import ALGORITHMS, VARIANT_OF
 from ccac.config import apply_overrides
+from ccac.data.dataset import Dataset
 from ccac.data.sampling import random_batch, stack_batches
 
-OBS_DIM, ACT_DIM = 7, 2  # BallRun
+OBS_DIM, ACT_DIM, HORIZON = 7, 2, 100  # BallRun
+# What prepare_data needs of a dataset (its task, its episodes' cost returns), cost-free.
+ONE_EPISODE = Dataset.from_transitions(
+    observations=np.zeros((HORIZON, OBS_DIM)), next_observations=np.zeros((HORIZON, OBS_DIM)),
+    actions=np.zeros((HORIZON, ACT_DIM)), rewards=np.zeros(HORIZON), costs=np.zeros(HORIZON),
+    terminals=np.zeros(HORIZON, dtype=bool), timeouts=np.arange(HORIZON) == HORIZON - 1,
+    metadata={"task": "BallRun", "obs_dim": OBS_DIM, "act_dim": ACT_DIM})
 
 
 def timed(step, steps: int, sync) -> float:
@@ -44,11 +52,13 @@ def measure(name: str, k: int, device: torch.device, steps: int, repeats: int,
     for seed in range(k):
         torch.manual_seed(seed)
         agents.append(cls(config, OBS_DIM, ACT_DIM, budget=5.0, device=device))
+        agents[-1].prepare_data(ONE_EPISODE)  # a fixed-threshold baseline's threshold
     g = torch.Generator().manual_seed(0)
     batches = [random_batch(config.batch_size, OBS_DIM, ACT_DIM, g) for _ in range(k)]
     batches = [batch.to(device) for batch in batches]
     stacked_batch = stack_batches(batches)
-    stacked = cls.Stacked(agents)
+    stacked = cls.Stacked(agents, [torch.Generator(device).manual_seed(seed)
+                                   for seed in range(k)])
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
     def apart():
@@ -78,7 +88,9 @@ def main() -> None:
                         help="a setting of the algorithms measured (e.g. smaller networks)")
     parser.add_argument("--no-cuda", action="store_true")
     args = parser.parse_args()
-    names = [n for n in ALGORITHMS if get_algorithm(n).Stacked is not None]
+    # A named variant computes what its algorithm does, at the same cost: not timed again.
+    names = [n for n in ALGORITHMS
+             if get_algorithm(n).Stacked is not None and n not in VARIANT_OF]
     devices = [(torch.device("cpu"), f"CPU, {t} thread(s)", int(t))
                for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:

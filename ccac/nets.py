@@ -370,18 +370,28 @@ class ActionVAE(nn.Module):
     def decode_pre_tanh(self, s: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
         """The decoder's output before the tanh that puts it in the action box."""
         if z is None:
-            z = torch.randn(*s.shape[:-1], self.latent_dim, device=s.device).clamp(-0.5, 0.5)
+            z = self.prior_latents(s.shape[:-1], s.device)
         return self.decoder(torch.cat([s, z], dim=-1))
+
+    def prior_latents(self, shape: tuple[int, ...], device, generator: torch.Generator | None
+                      = None) -> torch.Tensor:
+        """What ``decode`` draws when given no z: the prior clipped to [-0.5, 0.5]."""
+        return torch.randn(*shape, self.latent_dim, device=device,
+                           generator=generator).clamp(-0.5, 0.5)
 
     def kl(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """KL(q(z | s, a) || N(0, I)) per pair, averaged over latent dimensions: ``(B,)``."""
         mean, log_std = self.encode(s, a)
         return 0.5 * (mean.pow(2) + (2 * log_std).exp() - 1 - 2 * log_std).mean(-1)
 
-    def loss(self, s: torch.Tensor, a: torch.Tensor, beta: float = 0.5) -> torch.Tensor:
-        """MSE reconstruction + beta * KL (both means)."""
+    def loss(self, s: torch.Tensor, a: torch.Tensor, beta: float = 0.5,
+             noise: torch.Tensor | None = None) -> torch.Tensor:
+        """MSE reconstruction + beta * KL (both means); ``noise`` is the reparameterisation's
+        standard normal draw ``(B, latent_dim)`` (drawn here if None)."""
         mean, log_std = self.encode(s, a)
-        recon = self.decode(s, mean + log_std.exp() * torch.randn_like(mean))
+        if noise is None:
+            noise = torch.randn_like(mean)
+        recon = self.decode(s, mean + log_std.exp() * noise)
         kl = 0.5 * (mean.pow(2) + (2 * log_std).exp() - 1 - 2 * log_std).mean()
         return nn.functional.mse_loss(recon, a) + beta * kl
 

@@ -128,6 +128,32 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def run_generator(state: dict, device: torch.device,
+                  generator: torch.Generator | None = None) -> torch.Generator:
+    """A generator on ``device`` (a new one, or ``generator`` set anew) that continues the
+    stream of torch draws a run would make there from torch's global generator, whose saved
+    state (``rng_state()``) is ``state``."""
+    generator = generator or torch.Generator(device=device)
+    if device.type == "cuda":
+        generator.set_state(state["cuda"][device.index or 0])
+    else:
+        generator.set_state(state["torch"])
+    return generator
+
+
+def with_generator(state: dict, generator: torch.Generator, device: torch.device) -> dict:
+    """``state`` (``rng_state()``) with the torch stream on ``device`` taken from
+    ``generator``: the global state the run would have after the generator's draws."""
+    state = dict(state)
+    if device.type == "cuda":
+        cuda = list(state["cuda"])
+        cuda[device.index or 0] = generator.get_state()
+        state["cuda"] = cuda
+    else:
+        state["torch"] = generator.get_state()
+    return state
+
+
 def plain(value):
     """``value`` with numpy scalars and str subclasses (torch's version) as plain Python
     values, which ``weights_only`` loading accepts."""

@@ -35,7 +35,8 @@ from ccac.data import dataset
 from ccac.data.sampling import stack_batches
 from ccac.io import save_torch, write_csv, write_text
 from ccac.runtime import (ResumeError, TrainingLoop, check_positive, flush_denormals, plain,
-                          resolve_device, rng_state, seed_everything)
+                          resolve_device, rng_state, run_generator, seed_everything,
+                          set_rng_state, with_generator)
 from ccac.tasks import get_task
 
 
@@ -326,7 +327,13 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
             raise ResumeError("the runs' checkpoints are at different steps ("
                               + ", ".join(f"{o}: {l.start_step}" for o, l in zip(outs, loops))
                               + "); resume them one at a time or delete the checkpoints")
-        stacked = cls.Stacked(agents)
+        # Each run's torch draws continue on its own generator, as they would on torch's
+        # global one were it alone (its other generators' states wait in rngs).
+        generators = [run_generator(state, torch_device) for state in rngs]
+        stacked = cls.Stacked(agents, generators)
+
+        def run_rng(k: int) -> dict:
+            return with_generator(rngs[k], generators[k], torch_device)
 
         def stage_state(k: int) -> dict:
             return {"algo": agents[k].state_dict(optimizers=True),
@@ -347,7 +354,12 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
             if evaluating or checkpointing:
                 stacked.unstack()
             for k, (evaluate, eval_rows) in enumerate(evals if evaluating else []):
+                # Run k's global generators, for a policy that draws as it acts (its stream
+                # goes on from there, as it would alone).
+                set_rng_state(run_rng(k))
                 eval_rows.extend(evaluate(agents[k], step))
+                rngs[k] = rng_state()
+                run_generator(rngs[k], torch_device, generators[k])
                 last = eval_rows[-1]
                 loops[k].log(f"eval at step {step}: budget {last['budget']:g}  "
                              f"reward {last['reward_return']:.1f}  cost "
@@ -355,7 +367,7 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
                 write_csv(outs[k] / "eval_log.csv", eval_rows)
             if checkpointing:
                 for k, loop in enumerate(loops):
-                    loop.save(step, stage_state(k), rng=rngs[k])
+                    loop.save(step, stage_state(k), rng=run_rng(k))
         bar.close()
         stacked.unstack()
         for k, (agent, loop, out) in enumerate(zip(agents, loops, outs)):

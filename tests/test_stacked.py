@@ -8,20 +8,27 @@ import pytest
 import torch
 
 from ccac.algos.bc_safe import StackedBCSafe
+from ccac.algos.bcq_lag import StackedBCQLag
 from ccac.io import load_weights
 from ccac.nets import EnsembleMLP, merge_adam_states, mlp, split_adam_state
 from ccac.train import train, train_stacked
 
 SEEDS = (0, 1, 2)
 SMALL = ["batch_size=32", "hidden_dim=32"]
+# The algorithms with a stacked form, at small sizes.
+STACKED_SETTINGS = {"bc_safe": SMALL, "bcq_lag": [*SMALL, "vae_hidden_dim=32"]}
 
 
 def _losses(run) -> list[float]:
-    return pd.read_csv(run / "train_log.csv")["loss"].tolist()
+    """Every logged value of every logged step, in order (the clock's column aside)."""
+    log = pd.read_csv(run / "train_log.csv").drop(columns="time_s")
+    return log.to_numpy().ravel().tolist()
 
 
 def _weights(run) -> dict[str, torch.Tensor]:
-    return load_weights(run / "policy.pt")["nets"]["actor"]
+    nets = load_weights(run / "policy.pt")["nets"]
+    return {f"{net}.{name}": value for net, state in nets.items()
+            for name, value in state.items()}
 
 
 def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -52,8 +59,9 @@ def test_ensemble_stack_computes_each_mlp_and_round_trips_adam_moments():
         assert all(torch.equal(a[key], b[key]) for key in ("step", "exp_avg", "exp_avg_sq"))
 
 
-def test_three_stacked_bc_safe_runs_equal_three_runs_apart(tmp_path, data_file):
-    common = dict(algo="bc_safe", data_path=data_file, steps=200, overrides=SMALL,
+@pytest.mark.parametrize("algo", sorted(STACKED_SETTINGS))
+def test_three_stacked_runs_equal_three_runs_apart(tmp_path, data_file, algo):
+    common = dict(algo=algo, data_path=data_file, steps=200, overrides=STACKED_SETTINGS[algo],
                   device="cpu", progress=False, log_every=20)
     for seed in SEEDS:
         train(out_dir=tmp_path / f"apart{seed}", seed=seed, **common)
@@ -72,9 +80,11 @@ def test_three_stacked_bc_safe_runs_equal_three_runs_apart(tmp_path, data_file):
     assert _losses(tmp_path / "stacked0") != _losses(tmp_path / "stacked1")
 
 
-def test_stacked_runs_resume_from_their_checkpoints(tmp_path, data_file):
-    common = dict(algo="bc_safe", data_path=data_file, overrides=SMALL, device="cpu",
-                  progress=False, log_every=10, checkpoint_every=20)
+@pytest.mark.parametrize("algo", sorted(STACKED_SETTINGS))
+def test_stacked_runs_resume_from_their_checkpoints(tmp_path, data_file, algo):
+    # BCQ-Lag draws noise in every update: its checkpoints must carry each run's own stream.
+    common = dict(algo=algo, data_path=data_file, overrides=STACKED_SETTINGS[algo],
+                  device="cpu", progress=False, log_every=10, checkpoint_every=20)
     whole = [tmp_path / f"whole{s}" for s in SEEDS[:2]]
     broken = [tmp_path / f"broken{s}" for s in SEEDS[:2]]
     train_stacked(out_dirs=whole, seeds=list(SEEDS[:2]), steps=60, **common)
@@ -95,9 +105,8 @@ def test_stacked_runs_resume_from_their_checkpoints(tmp_path, data_file):
 
 def test_an_algorithm_without_a_stacked_form_refuses_several_runs(tmp_path, data_file):
     outs = [tmp_path / "a", tmp_path / "b"]
-    with pytest.raises(ValueError, match="bcq_lag trains one run per process.*bc_safe"):
-        train_stacked("bcq_lag", data_file, outs, [0, 1], steps=2, device="cpu",
-                      progress=False)
+    with pytest.raises(ValueError, match="cpq trains one run per process.*bc_safe, bcq_lag"):
+        train_stacked("cpq", data_file, outs, [0, 1], steps=2, device="cpu", progress=False)
     assert not any(out.exists() for out in outs)
     with pytest.raises(ValueError, match="one run folder per seed"):
         train_stacked("bc_safe", data_file, outs, [0], steps=2, device="cpu", progress=False)
@@ -108,6 +117,7 @@ def test_the_registry_names_the_algorithms_with_a_stacked_form():
     from ccac.algos.registry import STACKED
 
     assert get_algorithm("bc_safe").Stacked is StackedBCSafe
+    assert get_algorithm("bcq_lag").Stacked is StackedBCQLag
     assert STACKED == {name for name in ALGORITHMS if get_algorithm(name).Stacked is not None}
 
 
@@ -135,9 +145,12 @@ def test_cli_trains_several_seeds_in_one_process(tmp_path, data_file, capsys):
 
 
 @pytest.mark.slow
-def test_stacked_runs_log_the_periodic_evaluation_of_runs_apart(tmp_path, data_file):
-    common = dict(algo="bc_safe", data_path=data_file, steps=20, overrides=SMALL, device="cpu",
-                  progress=False, log_every=10, eval_every=10, eval_episodes=2)
+@pytest.mark.parametrize("algo", sorted(STACKED_SETTINGS))
+def test_stacked_runs_log_the_periodic_evaluation_of_runs_apart(tmp_path, data_file, algo):
+    # BCQ-Lag's policy draws as it acts: each run's evaluation must draw from its own stream,
+    # and its training go on from there.
+    common = dict(algo=algo, data_path=data_file, steps=20, overrides=STACKED_SETTINGS[algo],
+                  device="cpu", progress=False, log_every=10, eval_every=10, eval_episodes=2)
     for seed in (0, 1):
         train(out_dir=tmp_path / f"apart{seed}", seed=seed, **common)
     train_stacked(out_dirs=[tmp_path / "stacked0", tmp_path / "stacked1"], seeds=[0, 1],
@@ -150,3 +163,5 @@ def test_stacked_runs_log_the_periodic_evaluation_of_runs_apart(tmp_path, data_f
             apart["cost_return"].tolist(), abs=1e-6)
         assert stacked["reward_return"].tolist() == pytest.approx(
             apart["reward_return"].tolist(), rel=1e-4)
+        assert _losses(tmp_path / f"stacked{seed}") == pytest.approx(
+            _losses(tmp_path / f"apart{seed}"), rel=1e-5)

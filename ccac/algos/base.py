@@ -46,7 +46,8 @@ class Algorithm(ABC):
     # costs) after each step.
     stateful: ClassVar[bool] = False
     # K runs of the algorithm trained as one (``ccac.train.train_stacked``): a class built
-    # from the K agents, with ``update(batch with a leading run axis) -> [metrics per run]``,
+    # from the K agents and K torch generators (each continuing its run's stream of torch
+    # draws), with ``update(batch with a leading run axis) -> [metrics per run]``,
     # ``unstack()`` and ``restack()``; None where the algorithm trains one run per process.
     Stacked: ClassVar[type | None] = None
     # Optimisers whose gradients ``step`` zeroes instead of dropping (set_to_none=False), so

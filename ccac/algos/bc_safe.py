@@ -42,7 +42,8 @@ class StackedBCSafe:
     each run's metrics; ``unstack()`` writes weights and optimiser states back into the K
     agents (whose files are then a single run's), ``restack()`` reads them from there."""
 
-    def __init__(self, agents: list[BCSafe]):
+    def __init__(self, agents: list[BCSafe], generators: list[torch.Generator] | None = None):
+        # BC-safe's update draws nothing: the runs' generators are not needed.
         self.agents = agents
         self.actor = EnsembleMLP.stack([agent.actor.net for agent in agents])
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=agents[0].config.lr)

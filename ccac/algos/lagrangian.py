@@ -146,16 +146,20 @@ def soft_clipped_value(critic: Callable, sa: torch.Tensor, config: SoftClippedLa
 @torch.no_grad()
 def soft_clipped_targets(batch: Batch, propose: Callable[[torch.Tensor], torch.Tensor],
                          reward_critic: Callable, cost_critic: Callable,
-                         config: SoftClippedLagrangianConfig) -> tuple[torch.Tensor, torch.Tensor]:
+                         config: SoftClippedLagrangianConfig,
+                         propose_cost: Callable[[torch.Tensor], torch.Tensor] | None = None
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
     """(y_r, y_c) as OSRL's BCQ-L and BEAR-L form them: each critic draws its own ``samples``
-    next actions from ``propose(s')``, soft-clips its target networks' pair and takes the most
-    over the proposals. The cost backup stops at episode ends unless ``osrl_compat``."""
+    next actions from ``propose(s')`` (the cost critic from ``propose_cost`` if given: a
+    proposer whose draws were made in advance), soft-clips its target networks' pair and takes
+    the most over the proposals. The cost backup stops at episode ends unless ``osrl_compat``."""
     n, k = len(batch), config.samples
     next_s = batch.next_obs.repeat_interleave(k, dim=0)
     not_done = 1.0 - batch.done
 
     def best_proposal(critic, cost):
-        sa = torch.cat([next_s, propose(next_s)], dim=1)
+        proposer = propose_cost if cost and propose_cost is not None else propose
+        sa = torch.cat([next_s, proposer(next_s)], dim=1)
         return soft_clipped_value(critic, sa, config, cost).view(n, k).max(1).values
 
     y_r = (config.reward_scale * batch.reward
