@@ -128,8 +128,8 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def run_generator(state: dict, device: torch.device,
-                  generator: torch.Generator | None = None) -> torch.Generator:
+def torch_stream(state: dict, device: torch.device,
+                 generator: torch.Generator | None = None) -> torch.Generator:
     """A generator on ``device`` (a new one, or ``generator`` set anew) that continues the
     stream of torch draws a run would make there from torch's global generator, whose saved
     state (``rng_state()``) is ``state``."""
@@ -141,7 +141,8 @@ def run_generator(state: dict, device: torch.device,
     return generator
 
 
-def with_generator(state: dict, generator: torch.Generator, device: torch.device) -> dict:
+def with_torch_stream(state: dict, generator: torch.Generator, device: torch.device
+                      ) -> dict:
     """``state`` (``rng_state()``) with the torch stream on ``device`` taken from
     ``generator``: the global state the run would have after the generator's draws."""
     state = dict(state)
