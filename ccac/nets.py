@@ -55,17 +55,20 @@ class SquashedGaussianActor(nn.Module):
         h = torch.relu(self.trunk(x))
         return self.mean(h), self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def sample(self, x: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+    def sample(self, x: torch.Tensor, deterministic: bool = False,
+               noise: torch.Tensor | None = None) -> torch.Tensor:
         """The action alone, reparameterised: for losses without an entropy term, which
-        need not pay for the log-probability."""
-        return torch.tanh(self.sample_pre_tanh(x, deterministic))
+        need not pay for the log-probability. ``noise``: the standard normal draw
+        ``(B, act_dim)`` (torch's global generator's if None)."""
+        return torch.tanh(self.sample_pre_tanh(x, deterministic, noise))
 
-    def sample_pre_tanh(self, x: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+    def sample_pre_tanh(self, x: torch.Tensor, deterministic: bool = False,
+                        noise: torch.Tensor | None = None) -> torch.Tensor:
         """u of the action tanh(u), reparameterised (BEAR's MMD compares actions there)."""
         mean, log_std = self._mean_log_std(x)
         if deterministic:
             return mean
-        return mean + log_std.exp() * torch.randn_like(mean)
+        return mean + log_std.exp() * (torch.randn_like(mean) if noise is None else noise)
 
     def forward(self, x: torch.Tensor, deterministic: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor]:

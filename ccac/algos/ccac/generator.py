@@ -114,11 +114,17 @@ class CVAE(nn.Module):
             return sa.clamp(self.sa_low, self.sa_high)
         return clamp_straight_through(sa, self.sa_low, self.sa_high)
 
-    def forward(self, s, a, kappa, rng: torch.Generator | None = None):
-        """Reconstruction through a reparameterised z ~ q: (recon ``[s, a]``, mean, log-std)."""
+    def forward(self, s, a, kappa, rng: torch.Generator | None = None,
+                noise: torch.Tensor | None = None):
+        """Reconstruction through a reparameterised z ~ q: (recon ``[s, a]``, mean, log-std).
+        ``noise`` is the standard normal draw (from ``draw_noise``; drawn here if None)."""
         mean, log_std = self.encode(s, a, kappa)
-        noise = torch.randn(mean.shape, generator=rng, device=mean.device, dtype=mean.dtype)
+        if noise is None:
+            noise = self.draw_noise(len(s), rng, mean.device)
         return self.decode(mean + log_std.exp() * noise, kappa), mean, log_std
+
+    def draw_noise(self, rows: int, rng: torch.Generator | None, device) -> torch.Tensor:
+        return torch.randn((rows, self.latent_dim), generator=rng, device=device)
 
 
 class Classifier(nn.Module):
@@ -240,17 +246,23 @@ class Generator(nn.Module):
     # Sampling and scoring never need gradients into the generator (CCAC treats both as data),
     # so they run without a graph even while the generator is being fine-tuned.
     @torch.no_grad()
-    def sample(self, kappa: torch.Tensor, rng: torch.Generator | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(self, kappa: torch.Tensor, rng: torch.Generator | None = None,
+               z: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One decoded pair per budget: z ~ N(0, I) clipped to [-1, 1], decoded with
         ``kappa[i]`` -> (s ``(B, obs_dim)``, a ``(B, act_dim)``). ``rng`` must live on the
-        generator's device (None: torch's global generator)."""
+        generator's device (None: torch's global generator); ``z`` gives the latents
+        (``draw_latents``') instead."""
         kappa = kappa.reshape(-1)
-        clip = self.config.latent_clip
-        z = torch.randn((kappa.shape[0], self.config.latent_dim), generator=rng,
-                        device=kappa.device, dtype=kappa.dtype).clamp_(-clip, clip)
+        if z is None:
+            z = self.draw_latents(kappa.shape[0], rng, kappa.device)
         sa = self.cvae.decode(z, kappa)
         return sa[:, :self.obs_dim], sa[:, self.obs_dim:]
+
+    def draw_latents(self, rows: int, rng: torch.Generator | None, device) -> torch.Tensor:
+        """What ``sample`` decodes: z ~ N(0, I) clipped to [-latent_clip, latent_clip]."""
+        clip = self.config.latent_clip
+        return torch.randn((rows, self.config.latent_dim), generator=rng,
+                           device=device).clamp_(-clip, clip)
 
     @torch.no_grad()
     def ood_probability(self, s: torch.Tensor, a: torch.Tensor, kappa_bar: torch.Tensor
@@ -289,25 +301,43 @@ class GeneratorTrainer:
     def update(self, batch: Batch, rng: torch.Generator | None = None
                ) -> dict[str, torch.Tensor]:
         """Metrics are detached 0-d tensors (no device sync per step; see Algorithm.update)."""
-        gen, config = self.generator, self.config
-        forward = gen.cvae(batch.obs, batch.act, batch.kappa, rng)
-        loss, recon, kl = cvae_loss_from(forward, batch.obs, batch.act, config.beta)
+        loss, recon, kl, recon_sa = self.cvae_loss(batch, rng)
         self.cvae_optim.zero_grad(set_to_none=True)
         loss.backward()
         self.cvae_optim.step()
-
-        # Indexing with a drawn index rather than .item(): the budget stays on the device.
-        pick = torch.randint(len(batch), (1,), generator=rng, device=batch.kappa.device)
-        kappa_bar = batch.kappa[pick]
-        # The reconstructions of the CVAE step (before its update, as in the reference code):
-        # a second CVAE pass would cost time for no difference that matters.
-        class_loss, accuracy = classifier_loss(gen.classifier, None, batch.obs, batch.act,
-                                               batch.kappa, kappa_bar,
-                                               threshold=config.ood_threshold,
-                                               recon_sa=forward[0])
+        class_loss, accuracy = self.classifier_loss(batch, recon_sa, rng)
         self.classifier_optim.zero_grad(set_to_none=True)
         class_loss.backward()
         self.classifier_optim.step()
+        return self.metrics(loss, recon, kl, class_loss, accuracy)
+
+    # The steps' pieces (a stacked run gives the draws: ``noise``, ``pick``).
+    def cvae_loss(self, batch: Batch, rng: torch.Generator | None = None,
+                  noise: torch.Tensor | None = None):
+        """(loss, reconstruction loss, KL, the detached reconstructions ``[s, a]``)."""
+        forward = self.generator.cvae(batch.obs, batch.act, batch.kappa, rng, noise)
+        loss, recon, kl = cvae_loss_from(forward, batch.obs, batch.act, self.config.beta)
+        return loss, recon, kl, forward[0].detach()
+
+    def draw_pick(self, rows: int, rng: torch.Generator | None, device) -> torch.Tensor:
+        """The row whose kappa is the classifier step's reference budget, ``(1,)``."""
+        return torch.randint(rows, (1,), generator=rng, device=device)
+
+    def classifier_loss(self, batch: Batch, recon_sa: torch.Tensor,
+                        rng: torch.Generator | None = None, pick: torch.Tensor | None = None):
+        """(loss, accuracy) on the batch and the CVAE step's reconstructions (made before its
+        update, as in the reference code: a second CVAE pass would cost time for no
+        difference that matters)."""
+        if pick is None:
+            pick = self.draw_pick(len(batch), rng, batch.kappa.device)
+        # Indexing with a drawn index rather than .item(): the budget stays on the device.
+        kappa_bar = batch.kappa[pick]
+        return classifier_loss(self.generator.classifier, None, batch.obs, batch.act,
+                               batch.kappa, kappa_bar, threshold=self.config.ood_threshold,
+                               recon_sa=recon_sa)
+
+    @staticmethod
+    def metrics(loss, recon, kl, class_loss, accuracy) -> dict[str, torch.Tensor]:
         return {"cvae_loss": loss.detach(), "recon_loss": recon.detach(), "kl_loss": kl.detach(),
                 "classifier_loss": class_loss.detach(), "classifier_acc": accuracy}
 

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -175,26 +176,33 @@ class OODPairs:
     baseline: torch.Tensor
 
 
+def draw_partners(rows: int, rng: torch.Generator | None, device) -> torch.Tensor:
+    return torch.randint(rows, (rows,), generator=rng, device=device)
+
+
 def offline_ood_pairs(batch: Batch, rng: torch.Generator | None,
-                      kappa_feature: torch.Tensor | None = None) -> OODPairs:
+                      kappa_feature: torch.Tensor | None = None,
+                      partner: torch.Tensor | None = None) -> OODPairs:
     """Pair each element i with a random batch element j; j's own (s, a) is OOD for budget
     kappa_i when kappa_j > kappa_i (it comes from a trajectory that went on to spend more).
 
     One partner per element keeps this O(B) instead of comparing all B^2 pairs; over steps
     every element still meets every kind of partner. ``kappa_feature`` is kappa as the
-    critic sees it (default: raw)."""
-    partner = torch.randint(len(batch), (len(batch),), generator=rng, device=batch.kappa.device)
+    critic sees it (default: raw); ``partner`` gives the partners (``draw_partners``')."""
+    if partner is None:
+        partner = draw_partners(len(batch), rng, batch.kappa.device)
     feature = batch.kappa if kappa_feature is None else kappa_feature
     inputs = torch.cat([batch.obs[partner], feature[:, None], batch.act[partner]], dim=1)
     return OODPairs(inputs, batch.kappa, batch.kappa[partner] > batch.kappa, batch.kappa)
 
 
 def generated_ood_pairs(generator, batch: Batch, rng: torch.Generator | None,
-                        kappa_feature: torch.Tensor | None = None) -> OODPairs:
+                        kappa_feature: torch.Tensor | None = None,
+                        z: torch.Tensor | None = None) -> OODPairs:
     """One decoded pair per element, for that element's budget; flagged by the classifier
     (h(s~, a~ | kappa) > threshold). The generator takes raw budgets; ``kappa_feature`` is
-    kappa as the critic sees it (default: raw)."""
-    s, a = generator.sample(batch.kappa, rng)
+    kappa as the critic sees it (default: raw); ``z`` gives the latents."""
+    s, a = generator.sample(batch.kappa, rng, z)
     flagged = generator.is_ood(s, a, batch.kappa)
     feature = batch.kappa if kappa_feature is None else kappa_feature
     return OODPairs(torch.cat([s, feature[:, None], a], dim=1), batch.kappa, flagged, batch.kappa)
@@ -208,6 +216,18 @@ def concat_pairs(parts: list[OODPairs]) -> OODPairs:
 
 # ---------------------------------------------------------------------------------------------
 # The algorithm
+
+
+class Draws(NamedTuple):
+    """One update's random draws, made up front (``CCAC.draw``) where a stacked run steps K
+    runs through one call; None where the run's settings make no such draw."""
+
+    cvae: torch.Tensor | None       # (B, latent): the fine-tuned CVAE step's noise   (self.rng)
+    pick: torch.Tensor | None       # (1,): the classifier step's reference row        (self.rng)
+    ood_latent: torch.Tensor | None  # (B, latent): the generated OOD pairs' latents   (self.rng)
+    partner: torch.Tensor | None    # (B,): the offline OOD pairs' partners            (self.rng)
+    next_action: torch.Tensor       # (B, act): a' ~ pi(s', kappa') in the targets     (global)
+    action: torch.Tensor            # (B, act): a~ ~ pi(s, kappa) in the actor's loss  (global)
 
 
 class MissingGeneratorError(ValueError):
@@ -272,8 +292,6 @@ class CCAC(Algorithm):
             self.nets["value"] = self.value
             self.optimizers["value"] = fused_adam(self.value.parameters(), c.critic_lr)
 
-        self._lambda_c_params = list(self.lambda_c.parameters())
-        self._lambda_a_params = list(self.lambda_a.parameters())
         targets = [self.reward_critic_target, self.cost_critic_target]
         onlines = [self.reward_critic, self.cost_critic]
         self._polyak_pairs = ([p for net in targets for p in net.parameters()],
@@ -287,6 +305,15 @@ class CCAC(Algorithm):
         # See the module docstring: data-dependent shapes are free on a CPU, a sync on a GPU.
         self.gather_ood = self.device.type == "cpu"
         self.dedupe_kappa = self.device.type == "cpu"
+
+    # Read at each call, not kept: a stacked run swaps the networks' weights in for its call.
+    @property
+    def _lambda_c_params(self) -> list[torch.Tensor]:
+        return list(self.lambda_c.parameters())
+
+    @property
+    def _lambda_a_params(self) -> list[torch.Tensor]:
+        return list(self.lambda_a.parameters())
 
     def critic_is_positive(self, cost: bool) -> bool:
         """Both critics end in a softplus: Q >= 0."""
@@ -347,7 +374,7 @@ class CCAC(Algorithm):
             metrics.update({f"generator_{k}": v
                             for k, v in self.generator_trainer.update(batch, self.rng).items()})
         batch = self.relabel(batch)
-        x = torch.cat([batch.obs, self.kappa_scale(batch.kappa)[:, None]], dim=1)  # [s, kappa]
+        x = self.policy_input(batch)
         metrics.update(self._critic_step(batch, x))
         metrics.update(self._actor_step(batch, x))
         with torch.no_grad():
@@ -358,13 +385,37 @@ class CCAC(Algorithm):
         """The budgets a batch is trained at: each row's own kappa label in the paper."""
         return batch
 
+    def draw(self, rows: int, generator: torch.Generator | None = None) -> Draws:
+        """The draws of one ``update`` of ``rows`` transitions, made up front as a stacked run
+        makes them: from ``self.rng`` and from ``generator`` (a stand-in for torch's global
+        one), each in the order ``update`` draws from it in place. Only ``ccac`` itself: a
+        variant's own draws (relabelled budgets, the actor's OOD pairs) are not here."""
+        c, d, rng = self.config, self.device, self.rng
+        finetune = self.generator_trainer is not None
+        cvae = self.generator.cvae.draw_noise(rows, rng, d) if finetune else None
+        pick = self.generator_trainer.draw_pick(rows, rng, d) if finetune else None
+        latents = (self.generator.draw_latents(rows, rng, d)
+                   if c.ood_source in GENERATED_SOURCES else None)
+        partners = draw_partners(rows, rng, d) if c.ood_source in ("offline", "both") else None
+        shape = (rows, self.act_dim)
+        return Draws(cvae, pick, latents, partners,
+                     next_action=torch.randn(shape, generator=generator, device=d),
+                     action=torch.randn(shape, generator=generator, device=d))
+
+    def policy_input(self, batch: Batch) -> torch.Tensor:
+        """[s, kappa] as the actor and the critics see it."""
+        return torch.cat([batch.obs, self.kappa_scale(batch.kappa)[:, None]], dim=1)
+
     @torch.no_grad()
-    def targets(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    def targets(self, batch: Batch, draws: Draws | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         """(y_r, y_c): the Bellman targets, bootstrapped at (s', a' ~ pi(s', kappa'), kappa'),
-        the next budget being the cost-to-go after the step; y_r from V(s', kappa') with IQL."""
+        the next budget being the cost-to-go after the step; y_r from V(s', kappa') with IQL.
+        ``draws``: a stacked run's (None: drawn here)."""
         c = self.config
         next_x = torch.cat([batch.next_obs, self.kappa_scale(batch.next_kappa)[:, None]], dim=1)
-        next_xa = torch.cat([next_x, self.actor.sample(next_x)], dim=1)
+        noise = None if draws is None else draws.next_action
+        next_xa = torch.cat([next_x, self.actor.sample(next_x, noise=noise)], dim=1)
         if self.value is None:
             next_reward = self.reward_critic_target(next_xa).min(0).values
         else:
@@ -381,11 +432,25 @@ class CCAC(Algorithm):
         return td_target(batch.cost, batch.done, next_cost, self.config.cost_discount)
 
     def _critic_step(self, batch: Batch, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        losses, metrics = self.critic_losses(batch, x)
+        self.step(self.critic_optimizers, sum(losses.values()))
+        return metrics
+
+    @property
+    def critic_optimizers(self) -> tuple[str, ...]:
+        """What the critic pass steps. Without OOD pairs lambda_c has no loss, and the
+        reference then steps no multiplier."""
+        multiplier = (self._multiplier_optimizers[0],) if self.makes_ood_pairs else ()
+        return ("value", "reward_critic", "cost_critic", *multiplier)
+
+    def critic_losses(self, batch: Batch, x: torch.Tensor, draws: Draws | None = None
+                      ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """(the critic pass's losses, its metrics) at policy inputs ``x`` = [s, kappa]."""
         c = self.config
         xa = torch.cat([x, batch.act], dim=1)
-        reward_target, cost_target = self.targets(batch)
+        reward_target, cost_target = self.targets(batch, draws)
         with torch.no_grad():
-            pairs = self._ood_pairs(batch)
+            pairs = self._ood_pairs(batch, draws)
             candidates = None if pairs is None else pairs.flagged.numel()
             if pairs is not None and self.gather_ood:
                 keep = pairs.flagged.nonzero().squeeze(1)
@@ -413,9 +478,6 @@ class CCAC(Algorithm):
                                                                        epsilon, mask)
             losses["loss_cost_critic"] = cost_critic_loss(q_cost, cost_target, q_ood, lambda_ood,
                                                           epsilon, mask)
-        # Without OOD pairs lambda_c has no loss, and the reference then steps no multiplier.
-        multiplier = () if pairs is None else (self._multiplier_optimizers[0],)
-        self.step(("value", "reward_critic", "cost_critic", *multiplier), sum(losses.values()))
 
         metrics = {name: loss.detach() for name, loss in losses.items()}
         with torch.no_grad():
@@ -429,20 +491,23 @@ class CCAC(Algorithm):
                 metrics["ood_q_cost"] = masked_mean(q_ood, mask)
                 metrics["ood_kappa"] = masked_mean(pairs.kappa, mask)
                 metrics["lambda_c"] = masked_mean(lambda_ood, mask)
-        return metrics
+        return losses, metrics
 
-    def _ood_pairs(self, batch: Batch) -> OODPairs | None:
-        parts = self.ood_candidates(batch, self.kappa_scale(batch.kappa))
+    def _ood_pairs(self, batch: Batch, draws: Draws | None = None) -> OODPairs | None:
+        parts = self.ood_candidates(batch, self.kappa_scale(batch.kappa), draws)
         return concat_pairs(parts) if parts else None
 
-    def ood_candidates(self, batch: Batch, feature: torch.Tensor) -> list[OODPairs]:
+    def ood_candidates(self, batch: Batch, feature: torch.Tensor, draws: Draws | None = None
+                       ) -> list[OODPairs]:
         """The candidate OOD pairs of ``ood_source`` (``feature``: kappa as the critic sees
         it): decoded by the CVAE, the batch's own partners, both, or none."""
         parts = []
         if self.config.ood_source in GENERATED_SOURCES:
-            parts.append(generated_ood_pairs(self.generator, batch, self.rng, feature))
+            parts.append(generated_ood_pairs(self.generator, batch, self.rng, feature,
+                                             None if draws is None else draws.ood_latent))
         if self.config.ood_source in ("offline", "both"):
-            parts.append(offline_ood_pairs(batch, self.rng, feature))
+            parts.append(offline_ood_pairs(batch, self.rng, feature,
+                                           None if draws is None else draws.partner))
         return parts
 
     @property
@@ -466,7 +531,15 @@ class CCAC(Algorithm):
                                                 self._lambda_c_params, self.config.multiplier_l2)
 
     def _actor_step(self, batch: Batch, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        xa_pi = torch.cat([x, self.actor.sample(x)], dim=1)
+        loss, metrics = self.actor_losses(batch, x)
+        self.step(("actor", self._multiplier_optimizers[1]), loss)
+        return metrics
+
+    def actor_losses(self, batch: Batch, x: torch.Tensor, draws: Draws | None = None
+                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """(the actor's and lambda_a's loss together, the pass's metrics)."""
+        noise = None if draws is None else draws.action
+        xa_pi = torch.cat([x, self.actor.sample(x, noise=noise)], dim=1)
         q_reward_pi = self.reward_critic(xa_pi, detach_params=True).min(0).values
         q_cost_pi = self.aggregate_cost(self.cost_values(xa_pi, batch.kappa,
                                                          detach_params=True))
@@ -474,10 +547,10 @@ class CCAC(Algorithm):
         lambda_a, loss_lambda_a = self.actor_multiplier(batch.kappa, q_cost_pi, bound)
         loss_actor = self.actor_objective(q_reward_pi, q_cost_pi, lambda_a, bound,
                                           xa_pi[:, -self.act_dim:], batch)
-        self.step(("actor", self._multiplier_optimizers[1]), loss_actor + loss_lambda_a)
-        return {"loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
-                "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
-                "actor_bound": bound.mean(), "lambda_a": lambda_a.detach().mean()}
+        return loss_actor + loss_lambda_a, {
+            "loss_actor": loss_actor.detach(), "loss_lambda_a": loss_lambda_a.detach(),
+            "q_reward_pi": q_reward_pi.detach().mean(), "q_cost_pi": q_cost_pi.detach().mean(),
+            "actor_bound": bound.mean(), "lambda_a": lambda_a.detach().mean()}
 
     @torch.no_grad()
     def actor_cost_bound(self, batch: Batch, x: torch.Tensor) -> torch.Tensor:

@@ -32,6 +32,7 @@ from torch import nn
 from ccac.algos.ccac.config import CCACTunedConfig, CCACVariantConfig
 from ccac.algos.ccac.method import (
     CCAC,
+    Draws,
     OODPairs,
     actor_rows,
     l2_penalty,
@@ -164,8 +165,9 @@ class CCACVariant(CCAC):
             next_xa = torch.cat([next_x, batch.next_act], dim=1)
         return super().cost_target(batch, next_x, next_xa)
 
-    def ood_candidates(self, batch: Batch, feature: torch.Tensor) -> list[OODPairs]:
-        parts = super().ood_candidates(batch, feature)
+    def ood_candidates(self, batch: Batch, feature: torch.Tensor, draws: Draws | None = None
+                       ) -> list[OODPairs]:
+        parts = super().ood_candidates(batch, feature, draws)
         if self.config.policy_ood:
             baseline = None
             if self.config.epsilon == "data":
