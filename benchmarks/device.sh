@@ -11,7 +11,7 @@
 # Outputs go to $OUT (default results/device/): env.txt, algorithms.txt, ccac-recipe.txt,
 # stacked.txt, rollout.txt, each with the command that wrote it. The dataset is $DATA (default BallRun's
 # results/data/BallRun/full.parquet); where it is missing a small one is collected first.
-# The recipe step runs one run per process (K = 1): CCAC has no stacked form yet.
+# stacked.txt has the CCAC recipe step (generator fine-tuned) at K = 1, 4, 16, 64 too.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -9,7 +9,7 @@ stacked's speed-up over apart. Interleaved, stacked and apart block by block, so
 With CUDA the same on the GPU, naming the card.
 
 Usage: python benchmarks/stacked_speed.py [--ks 1,2,4,8] [--threads 1] [--steps 50]
-       [--repeats 5] [--set hidden_dim=64 ...]          (~1 min on 2 cores)
+       [--repeats 5] [--algos bc_safe,...] [--set hidden_dim=64 ...]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ccac.algos.base import get_algorithm
+from ccac.algos.ccac.generator import Generator
 from ccac.algos.registry import ALGORITHMS, VARIANT_OF
 from ccac.config import apply_overrides
 from ccac.data.dataset import Dataset
@@ -51,8 +52,11 @@ def measure(name: str, k: int, device: torch.device, steps: int, repeats: int,
     agents = []
     for seed in range(k):
         torch.manual_seed(seed)
-        agents.append(cls(config, OBS_DIM, ACT_DIM, budget=5.0, device=device))
-        agents[-1].prepare_data(ONE_EPISODE)  # a fixed-threshold baseline's threshold
+        agent = cls(config, OBS_DIM, ACT_DIM, budget=5.0, device=device)
+        if hasattr(agent, "attach_generator"):  # CCAC's, fine-tuned in the reference recipe
+            agent.attach_generator(Generator.for_dataset(ONE_EPISODE), ONE_EPISODE)
+        agent.prepare_data(ONE_EPISODE)  # a fixed-threshold baseline's threshold
+        agents.append(agent)
     g = torch.Generator().manual_seed(0)
     batches = [random_batch(config.batch_size, OBS_DIM, ACT_DIM, g) for _ in range(k)]
     batches = [batch.to(device) for batch in batches]
@@ -86,11 +90,19 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed blocks (median)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a setting of the algorithms measured (e.g. smaller networks)")
+    parser.add_argument("--algos", default=None,
+                        help="comma-separated algorithms (default: every stacked form)")
     parser.add_argument("--no-cuda", action="store_true")
     args = parser.parse_args()
     # A named variant computes what its algorithm does, at the same cost: not timed again.
     names = [n for n in ALGORITHMS
              if get_algorithm(n).Stacked is not None and n not in VARIANT_OF]
+    if args.algos:
+        unknown = set(args.algos.split(",")) - set(names)
+        if unknown:
+            parser.error(f"no stacked form: {', '.join(sorted(unknown))}; stacked forms: "
+                         + ", ".join(names))
+        names = args.algos.split(",")
     devices = [(torch.device("cpu"), f"CPU, {t} thread(s)", int(t))
                for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:

@@ -228,20 +228,23 @@ def cmd_train(args) -> None:
     from ccac.train import train, train_stacked
 
     if args.seeds is not None:
-        if args.generator is not None:
-            raise ValueError("--seeds: no algorithm with a generator trains stacked runs yet")
         train_stacked(algo=args.algo, data_path=args.data, out_dirs=args.out, seeds=args.seeds,
                       steps=args.steps, budget=args.budget, overrides=args.set,
                       device=args.device, progress=not args.quiet, log_every=args.log_every,
                       checkpoint_every=args.checkpoint_every, eval_every=args.eval_every,
-                      eval_episodes=args.eval_episodes, eval_budgets=args.eval_budgets)
+                      eval_episodes=args.eval_episodes, eval_budgets=args.eval_budgets,
+                      generators=args.generator)
         return
     if len(args.out) != 1:
         raise ValueError(f"{len(args.out)} --out folders for one run; several runs take --seeds")
+    if args.generator is not None and len(args.generator) != 1:
+        raise ValueError(f"{len(args.generator)} --generator files for one run; several runs "
+                         "take --seeds")
     train(algo=args.algo, data_path=args.data, out_dir=args.out[0], steps=args.steps,
           seed=args.seed, budget=args.budget, overrides=args.set, device=args.device,
           progress=not args.quiet, log_every=args.log_every,
-          checkpoint_every=args.checkpoint_every, generator=args.generator,
+          checkpoint_every=args.checkpoint_every,
+          generator=None if args.generator is None else args.generator[0],
           eval_every=args.eval_every, eval_episodes=args.eval_episodes,
           eval_budgets=args.eval_budgets)
 
@@ -493,12 +496,13 @@ def build_parser() -> argparse.ArgumentParser:
     _loop_options(p, "train_log.csv: mean update metrics", "checkpoint.pt")
     p.add_argument("--seeds", type=_seeds, default=None, metavar="S,S,...",
                    help="several runs in one process, their networks stacked (an algorithm "
-                   "with a stacked form: bc_safe); each folder holds what a run alone writes")
+                   "with a stacked form: bc_safe, bcq_lag, ccac); each folder holds what a run "
+                   "alone writes")
     p.add_argument("--budget", type=float, default=None,
                    help="cost budget for fixed-threshold methods (default: the task's)")
-    p.add_argument("--generator", default=None, metavar="G.pt",
+    p.add_argument("--generator", default=None, action="append", metavar="G.pt",
                    help="generator file from `ccac train-generator` (CCAC's OOD pairs; needed "
-                   "unless --set ood_source=offline or none)")
+                   "unless --set ood_source=offline or none; with --seeds, once per seed)")
     _device_option(p)
     _settings_option(p, "the algorithm (`ccac settings ALGO` lists them)")
     p.add_argument("--eval-every", type=_positive_int, default=None, metavar="K",

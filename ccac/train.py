@@ -195,6 +195,15 @@ def open_run(loop: TrainingLoop, out: Path, run: dict, device_line: str, train_d
     loop.write_text_log()
 
 
+def attach_generator(agent: Algorithm, generator: str | None, data) -> None:
+    """Give the agent its generator file, if any (checked to fit ``data``)."""
+    if generator is None:
+        return
+    if not hasattr(agent, "attach_generator"):
+        raise ValueError(f"{agent.name} does not use a generator; drop --generator")
+    agent.attach_generator(generator, data)
+
+
 def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
           budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
           device: str = "auto", progress: bool = True, log_every: int = 1000,
@@ -220,10 +229,7 @@ def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, see
         flush_denormals()
         seed_everything(seed)
         agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
-        if generator is not None:
-            if not hasattr(agent, "attach_generator"):
-                raise ValueError(f"{cls.name} does not use a generator; drop --generator")
-            agent.attach_generator(generator, data)
+        attach_generator(agent, generator, data)
         train_data = agent.prepare_data(data, source=str(data_path))
         sampler = agent.make_sampler(train_data, torch_device, seed)
 
@@ -271,18 +277,22 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
                   overrides: list[str] | tuple[str, ...] = (), device: str = "auto",
                   progress: bool = True, log_every: int = 1000,
                   checkpoint_every: int | None = None, eval_every: int | None = None,
-                  eval_episodes: int = 5,
-                  eval_budgets: list[float] | None = None) -> list[Algorithm]:
+                  eval_episodes: int = 5, eval_budgets: list[float] | None = None,
+                  generators: list[str] | None = None) -> list[Algorithm]:
     """K runs of ``algo`` on one dataset in one process, seed ``seeds[k]`` into
-    ``out_dirs[k]``: the algorithm's ``Stacked`` form steps them together (its networks'
-    parameters stacked along a run axis, one optimiser step for all), each run keeps its own
-    sampler, and each folder gets exactly what ``train`` writes for that seed alone (a run's
+    ``out_dirs[k]`` (with generator file ``generators[k]`` where the algorithm uses one): the
+    algorithm's ``Stacked`` form steps them together (its networks' parameters stacked along
+    a run axis, one optimiser step for all), each run keeps its own sampler and random
+    streams, and each folder gets exactly what ``train`` writes for that seed alone (a run's
     checkpoint resumes it in either). Same arguments as ``train`` otherwise; returns the K
     trained agents."""
     cls = get_algorithm(algo)
     if len(out_dirs) != len(seeds) or not seeds:
         raise ValueError(f"one run folder per seed: {len(seeds)} seeds, {len(out_dirs)} "
                          "folders")
+    if generators is not None and len(generators) != len(seeds):
+        raise ValueError(f"one generator file per seed: {len(seeds)} seeds, "
+                         f"{len(generators)} generators")
     if len(set(map(str, out_dirs))) != len(out_dirs):
         raise ValueError("each run needs its own folder")
     if cls.Stacked is None:
@@ -297,13 +307,15 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
             cleanup.enter_context(unfinished_run_removed_on_failure(out))
         flush_denormals()
         agents, samplers, loops, rngs, evals = [], [], [], [], []
-        for seed, out in zip(seeds, outs):
+        for k, (seed, out) in enumerate(zip(seeds, outs)):
+            generator = None if generators is None else generators[k]
             seed_everything(seed)  # each run is built as it would be alone
             agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
+            attach_generator(agent, generator, data)
             train_data = agent.prepare_data(data, source=str(data_path))
             sampler = agent.make_sampler(train_data, torch_device, seed)
             run = run_record(cls, config, task, data, train_data, data_path, budget, seed,
-                             steps, None, torch_device)
+                             steps, generator, torch_device)
             loop = run_loop(cls, out, run, steps, log_every, checkpoint_every, progress)
             saved = loop.restore(global_rng=False)
             eval_rows: list[dict] = []

@@ -9,14 +9,36 @@ import torch
 
 from ccac.algos.bc_safe import StackedBCSafe
 from ccac.algos.bcq_lag import StackedBCQLag
+from ccac.algos.ccac.generator import Generator, GeneratorConfig, save_generator
+from ccac.algos.ccac.method import StackedCCAC
+from ccac.data import dataset
 from ccac.io import load_weights
 from ccac.nets import EnsembleMLP, merge_adam_states, mlp, split_adam_state
 from ccac.train import train, train_stacked
 
 SEEDS = (0, 1, 2)
 SMALL = ["batch_size=32", "hidden_dim=32"]
-# The algorithms with a stacked form, at small sizes.
-STACKED_SETTINGS = {"bc_safe": SMALL, "bcq_lag": [*SMALL, "vae_hidden_dim=32"]}
+CCAC_SMALL = ["batch_size=32", "hidden_dim=16", "multiplier_hidden_dim=16"]
+# The algorithms with a stacked form, at small sizes: case -> (algorithm, settings). CCAC's
+# reference recipe fine-tunes each run's generator; a frozen one must be each run's too.
+CASES = {"bc_safe": ("bc_safe", SMALL), "bcq_lag": ("bcq_lag", [*SMALL, "vae_hidden_dim=32"]),
+         "ccac": ("ccac", CCAC_SMALL),
+         "ccac_frozen_generator": ("ccac", [*CCAC_SMALL, "generator_mode=frozen"])}
+
+
+def _generators(tmp_path, data_file, algo, seeds) -> list[str] | None:
+    """A generator file per seed for CCAC, each a different network (None otherwise)."""
+    if algo != "ccac":
+        return None
+    paths = []
+    for seed in seeds:
+        torch.manual_seed(100 + seed)
+        path = tmp_path / f"G{seed}.pt"
+        save_generator(Generator.for_dataset(dataset.load(data_file),
+                                             GeneratorConfig(latent_dim=4, hidden_dim=16)),
+                       path, data_path=data_file)
+        paths.append(str(path))
+    return paths
 
 
 def _losses(run) -> list[float]:
@@ -59,14 +81,17 @@ def test_ensemble_stack_computes_each_mlp_and_round_trips_adam_moments():
         assert all(torch.equal(a[key], b[key]) for key in ("step", "exp_avg", "exp_avg_sq"))
 
 
-@pytest.mark.parametrize("algo", sorted(STACKED_SETTINGS))
-def test_three_stacked_runs_equal_three_runs_apart(tmp_path, data_file, algo):
-    common = dict(algo=algo, data_path=data_file, steps=200, overrides=STACKED_SETTINGS[algo],
+@pytest.mark.parametrize("case", CASES)
+def test_three_stacked_runs_equal_three_runs_apart(tmp_path, data_file, case):
+    algo, settings = CASES[case]
+    common = dict(algo=algo, data_path=data_file, steps=200, overrides=settings,
                   device="cpu", progress=False, log_every=20)
+    generators = _generators(tmp_path, data_file, algo, SEEDS)
     for seed in SEEDS:
-        train(out_dir=tmp_path / f"apart{seed}", seed=seed, **common)
+        train(out_dir=tmp_path / f"apart{seed}", seed=seed,
+              generator=generators and generators[seed], **common)
     agents = train_stacked(out_dirs=[tmp_path / f"stacked{s}" for s in SEEDS],
-                           seeds=list(SEEDS), **common)
+                           seeds=list(SEEDS), generators=generators, **common)
     assert len(agents) == 3
     for seed in SEEDS:
         apart, stacked = tmp_path / f"apart{seed}", tmp_path / f"stacked{seed}"
@@ -80,25 +105,31 @@ def test_three_stacked_runs_equal_three_runs_apart(tmp_path, data_file, algo):
     assert _losses(tmp_path / "stacked0") != _losses(tmp_path / "stacked1")
 
 
-@pytest.mark.parametrize("algo", sorted(STACKED_SETTINGS))
-def test_stacked_runs_resume_from_their_checkpoints(tmp_path, data_file, algo):
-    # BCQ-Lag draws noise in every update: its checkpoints must carry each run's own stream.
-    common = dict(algo=algo, data_path=data_file, overrides=STACKED_SETTINGS[algo],
-                  device="cpu", progress=False, log_every=10, checkpoint_every=20)
+@pytest.mark.parametrize("case", ["bc_safe", "bcq_lag", "ccac"])
+def test_stacked_runs_resume_from_their_checkpoints(tmp_path, data_file, case):
+    # BCQ-Lag and CCAC draw noise in every update: the checkpoints carry each run's streams.
+    algo, settings = CASES[case]
+    generators = _generators(tmp_path, data_file, algo, SEEDS[:2])
+    common = dict(algo=algo, data_path=data_file, overrides=settings, device="cpu",
+                  progress=False, log_every=10, checkpoint_every=20)
     whole = [tmp_path / f"whole{s}" for s in SEEDS[:2]]
     broken = [tmp_path / f"broken{s}" for s in SEEDS[:2]]
-    train_stacked(out_dirs=whole, seeds=list(SEEDS[:2]), steps=60, **common)
-    train_stacked(out_dirs=broken, seeds=list(SEEDS[:2]), steps=40, **common)
+    train_stacked(out_dirs=whole, seeds=list(SEEDS[:2]), steps=60, generators=generators,
+                  **common)
+    train_stacked(out_dirs=broken, seeds=list(SEEDS[:2]), steps=40, generators=generators,
+                  **common)
     assert all(torch.load(b / "checkpoint.pt", weights_only=True)["step"] == 40 for b in broken)
-    train_stacked(out_dirs=broken, seeds=list(SEEDS[:2]), steps=60, **common)
+    train_stacked(out_dirs=broken, seeds=list(SEEDS[:2]), steps=60, generators=generators,
+                  **common)
     for w, b in zip(whole, broken):
         assert all(torch.equal(_weights(w)[n], _weights(b)[n]) for n in _weights(w))
         assert _losses(w) == _losses(b)
         assert "resumed from" in (b / "train.log").read_text()
     # A stacked run's checkpoint is a single run's: `train` alone resumes it.
     alone = tmp_path / "alone"
-    train_stacked(out_dirs=[alone, tmp_path / "other"], seeds=[0, 1], steps=40, **common)
-    train(out_dir=alone, seed=0, steps=60, **common)
+    train_stacked(out_dirs=[alone, tmp_path / "other"], seeds=[0, 1], steps=40,
+                  generators=generators, **common)
+    train(out_dir=alone, seed=0, steps=60, generator=generators and generators[0], **common)
     for name, value in _weights(whole[0]).items():
         assert _relative(_weights(alone)[name], value) < 1e-5
 
@@ -118,6 +149,8 @@ def test_the_registry_names_the_algorithms_with_a_stacked_form():
 
     assert get_algorithm("bc_safe").Stacked is StackedBCSafe
     assert get_algorithm("bcq_lag").Stacked is StackedBCQLag
+    assert get_algorithm("ccac").Stacked is StackedCCAC
+    assert get_algorithm("ccac_variant").Stacked is None  # its hooks draw in place
     assert STACKED == {name for name in ALGORITHMS if get_algorithm(name).Stacked is not None}
 
 
@@ -145,11 +178,11 @@ def test_cli_trains_several_seeds_in_one_process(tmp_path, data_file, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", sorted(STACKED_SETTINGS))
+@pytest.mark.parametrize("algo", ["bc_safe", "bcq_lag"])
 def test_stacked_runs_log_the_periodic_evaluation_of_runs_apart(tmp_path, data_file, algo):
     # BCQ-Lag's policy draws as it acts: each run's evaluation must draw from its own stream,
     # and its training go on from there.
-    common = dict(algo=algo, data_path=data_file, steps=20, overrides=STACKED_SETTINGS[algo],
+    common = dict(algo=algo, data_path=data_file, steps=20, overrides=CASES[algo][1],
                   device="cpu", progress=False, log_every=10, eval_every=10, eval_episodes=2)
     for seed in (0, 1):
         train(out_dir=tmp_path / f"apart{seed}", seed=seed, **common)

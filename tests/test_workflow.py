@@ -456,9 +456,17 @@ def test_runs_per_job_groups_the_seeds_of_stacked_methods_into_one_job(tmp_path)
     assert f"--out {runs}/seed0 --out {runs}/seed1 " in grouped[0] + grouped[1]
     assert any("--seeds 0,1 " in line for line in grouped)
     assert any("--seeds 2 " in line and "--out " + runs + "/seed2 " in line for line in grouped)
+    # A stacked CCAC job gets each seed's generator, in the seeds' order.
+    stacked_ccac = [line for line in output.splitlines() if "ccac train --algo ccac " in line
+                    and "--seeds 0,1 " in line and "ccac/full-p1.0/seed0 " in line]
+    assert len(stacked_ccac) == 1, stacked_ccac
+    assert ("--generator results/generators/BallRun/full-p1.0/seed0.pt --generator "
+            "results/generators/BallRun/full-p1.0/seed1.pt ") in stacked_ccac[0]
     # Methods without a stacked form keep one job per seed; every run is still rolled out.
     counts = job_counts(output)
-    assert counts["train_seeds_0_1"] == counts["train_seeds_2"] == 2  # bc_safe: fractions 1, 0.5
+    assert counts["train_seeds_0_1"] == counts["train_seeds_2"]
+    tuned = [line for line in output.splitlines() if "ccac train --algo ccac_tuned" in line]
+    assert len(tuned) == 3 and not any("--seeds" in line for line in tuned)
     cpq = [line for line in output.splitlines() if "ccac train --algo cpq" in line]
     assert len(cpq) == 3 and not any("--seeds" in line for line in cpq)
     for seed in (0, 1, 2):

@@ -84,7 +84,7 @@ BUDGET_ADAPTIVE = _with_variants({"ccac", "cdt", "cql_saute", "trebi"})
 CCAC_FAMILY = _with_variants({"ccac"})
 # The algorithms with a stacked form (several seeds in one process: `ccac train --seeds`, the
 # workflow's `train.runs_per_job`); the class says so too (``Algorithm.Stacked``), tested.
-STACKED = _with_variants({"bc_safe", "bcq_lag"})
+STACKED = _with_variants({"bc_safe", "bcq_lag"}) | {"ccac"}  # not CCAC's variants
 
 
 def get_config_class(name: str):

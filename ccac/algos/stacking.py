@@ -20,6 +20,7 @@ from dataclasses import fields
 import torch
 from torch import nn
 from torch.func import functional_call, vmap
+from torch.utils._pytree import tree_map
 
 from ccac.data.sampling import Batch
 
@@ -52,10 +53,14 @@ class StackedRuns:
     ``unstack()`` writes the weights and optimiser states back into the K agents, whose files
     are then a single run's, ``restack()`` reads them from there."""
 
-    def __init__(self, agents: list):
+    def __init__(self, agents: list, modules=None):
+        """``modules(agent)``: the networks each run has its own of, by name (default the
+        agent's ``nets``; add those that are not trained or saved, such as a frozen
+        generator, or the first run's would serve every run)."""
+        modules = modules or (lambda agent: agent.nets)
         self.agents = agents
-        self.template = _Apply(agents[0].nets)
-        self._wrapped = [_Apply(agent.nets) for agent in agents]
+        self.template = _Apply(modules(agents[0]))
+        self._wrapped = [_Apply(modules(agent)) for agent in agents]
         named = [dict(w.named_parameters()) for w in self._wrapped]
         self.params = {name: _stack([n[name] for n in named], p.requires_grad)
                        for name, p in named[0].items()}
@@ -80,7 +85,11 @@ class StackedRuns:
             run_args = [_as_batch(a) for a in run_args]
             return functional_call(self.template, (params, buffers), (fn, *run_args))
 
-        return vmap(one_run)(self.params, self.buffers, *(_as_fields(a) for a in args))
+        args = [_as_fields(a) for a in args]
+        # Tensors carry the run axis; None (a draw a run's settings do not make) carries none.
+        in_dims = tree_map(lambda leaf: None if leaf is None else 0, (self.params, self.buffers,
+                                                                      *args))
+        return vmap(one_run, in_dims=in_dims)(self.params, self.buffers, *args)
 
     def step(self, names: tuple[str, ...] | str, loss: torch.Tensor) -> None:
         """``Algorithm.step`` for the K runs: ``loss`` is the sum of the runs' losses, whose

@@ -426,9 +426,11 @@ def training_data(wildcards):
     return dataset_path(wildcards.task, wildcards.filter, wildcards.fraction)
 
 
-def generator_input(wildcards):
-    """CCAC's generator for this run, unless its OOD pairs come from elsewhere (docs/reference/ccac.md)."""
+def generator_input(wildcards, seed=None):
+    """CCAC's generator for this run (of ``seed``, default the wildcard's), unless its OOD
+    pairs come from elsewhere (docs/reference/ccac.md)."""
     method = wildcards.method
+    seed = wildcards.seed if seed is None else seed
     ood_source = _override(method, "ood_source", "cvae")
     policy_ood = _override(method, "policy_ood", False).lower() in ("true", "1")
     if config["methods"][method]["algo"] not in CCAC_FAMILY or (
@@ -437,12 +439,17 @@ def generator_input(wildcards):
         return []
     return [
         f"results/generators/{wildcards.task}/{wildcards.filter}-p{wildcards.fraction}/"
-        f"seed{wildcards.seed}.pt"
+        f"seed{seed}.pt"
     ]
 
 
 def generator_option(wildcards):
     return " ".join(f"--generator {shlex.quote(path)}" for path in generator_input(wildcards))
+
+
+def seed_group_generators(seeds):
+    """The input function of a stacked job's generators: each seed's, in the seeds' order."""
+    return lambda wildcards: [path for seed in seeds for path in generator_input(wildcards, seed)]
 
 
 def reference_data(wildcards):

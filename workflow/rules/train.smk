@@ -49,6 +49,7 @@ for _seeds in seed_groups() if STACKED_METHODS else []:
             method=f"(?:{STACKED_METHODS})",
         input:
             data=training_data,
+            generators=seed_group_generators(_seeds),
         output:
             policy=stacked_outputs(_seeds, "policy.pt"),
             config=stacked_outputs(_seeds, "config.json"),
@@ -64,6 +65,8 @@ for _seeds in seed_groups() if STACKED_METHODS else []:
             budget=lambda wildcards: method_setting(wildcards, "budget", eval_budget(wildcards.task)),
             overrides=lambda wildcards: set_options(method_setting(wildcards, "overrides")),
             options=train_options,
+            generators=lambda wildcards, input: " ".join(
+                f"--generator {shlex.quote(path)}" for path in input.generators),
         priority: train_priority
         threads: 1
         resources:
@@ -76,4 +79,4 @@ for _seeds in seed_groups() if STACKED_METHODS else []:
             "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
             "ccac train --algo {params.algo} --data {input.data:q} {params.outs} "
             "--steps {params.steps} --seeds {params.seeds} --budget {params.budget} "
-            "{params.options} {params.overrides} --quiet > {log:q} 2>&1"
+            "{params.generators} {params.options} {params.overrides} --quiet > {log:q} 2>&1"

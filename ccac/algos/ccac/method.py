@@ -52,6 +52,7 @@ import torch
 from torch import nn
 
 from ccac.algos.base import Algorithm
+from ccac.algos.stacking import StackedRuns
 from ccac.algos.ccac.config import GENERATED_SOURCES, CCACConfig
 from ccac.algos.ccac.diagnostics import evaluation_metrics
 from ccac.algos.ccac.generator import GeneratorTrainer, check_matches, load_generator
@@ -230,6 +231,72 @@ class Draws(NamedTuple):
     action: torch.Tensor            # (B, act): a~ ~ pi(s, kappa) in the actor's loss  (global)
 
 
+class StackedCCAC:
+    """K ``ccac`` runs stepped as one (``ccac.algos.stacking``): ``CCAC.update``'s passes in
+    its order (the fine-tuned generator's CVAE and classifier steps, the critics with
+    lambda_c, the actor with lambda_a, Polyak averaging), each run's draws made up front from
+    its own streams (``CCAC.draw``). Under vmap every row goes through with a mask, as on a
+    GPU, not gathered (a data-dependent number of rows cannot be batched); the losses are the
+    same. The named variants draw in their own hooks and train one run per process."""
+
+    def __init__(self, agents: list[CCAC], generators: list[torch.Generator]):
+        self.agents, self.generators = agents, generators
+        # A frozen generator is not among the nets (not trained, not saved), but is each run's.
+        self.runs = StackedRuns(agents, lambda agent: agent.nets if agent.generator is None
+                                else {**agent.nets, "generator": agent.generator})
+        first = agents[0]
+        self._targets = ([t for net in (first.reward_critic_target, first.cost_critic_target)
+                          for t in self.runs.tensors(net)],
+                         [t for net in (first.reward_critic, first.cost_critic)
+                          for t in self.runs.tensors(net)])
+
+    def update(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
+        first = self.agents[0]
+        path = first.gather_ood, first.dedupe_kappa
+        first.gather_ood = first.dedupe_kappa = False  # the calls below run the first agent's code
+        try:
+            return self._update(batch)
+        finally:
+            first.gather_ood, first.dedupe_kappa = path
+
+    def _update(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
+        first, runs = self.agents[0], self.runs
+        rows = batch.obs.shape[1]
+        each = [agent.draw(rows, g) for agent, g in zip(self.agents, self.generators)]
+        draws = Draws(*(None if parts[0] is None else torch.stack(parts)
+                        for parts in zip(*each)))
+        metrics: dict[str, torch.Tensor] = {}
+        trainer = first.generator_trainer
+        if trainer is not None:
+            loss, recon, kl, recon_sa = runs.call(
+                lambda b, d: trainer.cvae_loss(b, noise=d.cvae), batch, draws)
+            runs.step("generator_cvae", loss.sum())
+            class_loss, accuracy = runs.call(
+                lambda b, r, d: trainer.classifier_loss(b, r, pick=d.pick), batch, recon_sa,
+                draws)
+            runs.step("generator_classifier", class_loss.sum())
+            metrics.update({f"generator_{k}": v for k, v in
+                            trainer.metrics(loss, recon, kl, class_loss, accuracy).items()})
+        losses, critic_metrics = runs.call(
+            lambda b, d: first.critic_losses(b, first.policy_input(b), d), batch, draws)
+        runs.step(first.critic_optimizers, sum(losses.values()).sum())
+        actor_loss_sum, actor_metrics = runs.call(
+            lambda b, d: first.actor_losses(b, first.policy_input(b), d), batch, draws)
+        runs.step(("actor", first._multiplier_optimizers[1]), actor_loss_sum.sum())
+        with torch.no_grad():
+            torch._foreach_lerp_(*self._targets, first.config.tau)
+        metrics.update(critic_metrics)
+        metrics.update(actor_metrics)
+        return [{name: value[k] for name, value in metrics.items()}
+                for k in range(len(self.agents))]
+
+    def unstack(self) -> None:
+        self.runs.unstack()
+
+    def restack(self) -> None:
+        self.runs.restack()
+
+
 class MissingGeneratorError(ValueError):
     """The configured OOD source needs a generator file and none was given."""
 
@@ -237,6 +304,7 @@ class MissingGeneratorError(ValueError):
 class CCAC(Algorithm):
     name = "ccac"
     Config = CCACConfig
+    Stacked = StackedCCAC
     critic_class = EnsembleCritic  # (in, members, hidden, positive) -> (B, in) -> (E, B)
     budget_adaptive = True
 
