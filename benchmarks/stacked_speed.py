@@ -118,7 +118,7 @@ def main() -> None:
             for k in (int(k) for k in args.ks.split(",")):
                 ms = measure(name, k, device, args.steps, args.repeats, args.set)
                 print(f"{label:<24}{name:<10}{k:>3}{ms['apart']:>10.2f}{ms['stacked']:>12.2f}"
-                      f"{1e3 / ms['apart']:>19.0f}{1e3 / ms['stacked']:>9.0f}"
+                      f"{1e3 / ms['apart']:>19.1f}{1e3 / ms['stacked']:>9.1f}"
                       f"{ms['apart'] / ms['stacked']:>9.2f}x", flush=True)
 
 
