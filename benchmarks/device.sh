@@ -24,9 +24,12 @@ mkdir -p "$out"
 
 if [ "$dry" = 1 ]; then
     steps=1; repeats=1; collect_steps=2000; episodes=2; ks=1,2
+    stacked_steps=1; stacked_repeats=1
     algos=bc_safe,ccac,coptidice
 else
     steps=20; repeats=3; collect_steps=50000; episodes=20; ks=1,4,16,64
+    # K = 64 apart is 64 updates a step: fewer, shorter blocks keep the run under 8 minutes.
+    stacked_steps=10; stacked_repeats=2
     algos=$($py -c "from ccac.algos.registry import ALGORITHMS; print(','.join(ALGORITHMS))")
 fi
 if [ ! -f "$data" ]; then
@@ -56,11 +59,12 @@ run() {  # run FILE COMMAND...: the command's output, below the command itself, 
 run algorithms.txt $py benchmarks/algorithm_speed.py --data "$data" --device "$device" \
     --algos "$algos" --steps "$steps" --repeats "$repeats" --threads 1
 cuda_flag=()
-if [ "$device" = cpu ]; then cuda_flag=(--no-cuda); fi
+stacked_devices=()
+if [ "$device" = cpu ]; then cuda_flag=(--no-cuda); else stacked_devices=(--no-cpu); fi
 run ccac-recipe.txt $py benchmarks/update_speed.py --steps "$steps" --repeats "$repeats" \
     --threads 1 "${cuda_flag[@]}"
-run stacked.txt $py benchmarks/stacked_speed.py --ks "$ks" --steps "$steps" \
-    --repeats "$repeats" --threads 1 "${cuda_flag[@]}"
+run stacked.txt $py benchmarks/stacked_speed.py --ks "$ks" --steps "$stacked_steps" \
+    --repeats "$stacked_repeats" --threads 1 "${cuda_flag[@]}" "${stacked_devices[@]}"
 run rollout.txt $py benchmarks/rollout_speed.py --tasks BallRun --episodes "$episodes" \
     --repeats 1
 echo "wrote $out/{env,algorithms,ccac-recipe,stacked,rollout}.txt"

@@ -93,6 +93,8 @@ def main() -> None:
     parser.add_argument("--algos", default=None,
                         help="comma-separated algorithms (default: every stacked form)")
     parser.add_argument("--no-cuda", action="store_true")
+    parser.add_argument("--no-cpu", action="store_true",
+                        help="the GPU alone (K = 64 apart on a CPU takes minutes a block)")
     args = parser.parse_args()
     # A named variant computes what its algorithm does, at the same cost: not timed again.
     names = [n for n in ALGORITHMS
@@ -103,8 +105,8 @@ def main() -> None:
             parser.error(f"no stacked form: {', '.join(sorted(unknown))}; stacked forms: "
                          + ", ".join(names))
         names = args.algos.split(",")
-    devices = [(torch.device("cpu"), f"CPU, {t} thread(s)", int(t))
-               for t in args.threads.split(",")]
+    devices = [] if args.no_cpu else [(torch.device("cpu"), f"CPU, {t} thread(s)", int(t))
+                                      for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:
         devices.append((torch.device("cuda"), torch.cuda.get_device_name(0)[:23], None))
     print(f"stacked forms: {', '.join(names)}; torch {torch.__version__}; settings "
