@@ -330,12 +330,17 @@ def cmd_settings(args) -> None:
 
 
 def cmd_train_generator(args) -> None:
-    from ccac.algos.ccac.generator import DEFAULT_STEPS, train_generator
+    from ccac.algos.ccac.generator import DEFAULT_STEPS, train_generator, train_generators
 
-    train_generator(data_path=args.data, out=args.out,
-                    steps=DEFAULT_STEPS if args.steps is None else args.steps, seed=args.seed,
-                    overrides=args.set, device=args.device, progress=not args.quiet,
-                    log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+    common = dict(data_path=args.data, steps=DEFAULT_STEPS if args.steps is None else args.steps,
+                  overrides=args.set, device=args.device, progress=not args.quiet,
+                  log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+    if args.seeds is not None:
+        train_generators(outs=args.out, seeds=args.seeds, **common)
+        return
+    if len(args.out) != 1:
+        raise ValueError(f"{len(args.out)} --out files for one run; several runs take --seeds")
+    train_generator(out=args.out[0], seed=args.seed, **common)
 
 
 def cmd_rollout(args) -> None:
@@ -537,11 +542,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train-generator", help="train CCAC's generator (CVAE + OOD classifier) "
                        "on a dataset")
     p.add_argument("--data", required=True, help="training dataset (.parquet)")
-    p.add_argument("--out", required=True, help="generator file, e.g. G.pt; the logs go beside "
-                   "it (G.train_log.csv, G.train.log)")
+    p.add_argument("--out", required=True, action="append",
+                   help="generator file, e.g. G.pt; the logs go beside it (G.train_log.csv, "
+                   "G.train.log); with --seeds, once per seed, in their order")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="gradient steps (default: 200000, the reference M)")
     _loop_options(p, "mean train losses, held-out metrics", "G.checkpoint.pt beside --out")
+    p.add_argument("--seeds", type=_seeds, default=None, metavar="S,S,...",
+                   help="several generators in one process, their networks stacked; each file "
+                   "and log is what the seed alone writes")
     _device_option(p)
     _settings_option(p, "the generator (`ccac settings generator` lists them)")
     _quiet_option(p)

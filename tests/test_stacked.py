@@ -9,7 +9,8 @@ import torch
 
 from ccac.algos.bc_safe import StackedBCSafe
 from ccac.algos.bcq_lag import StackedBCQLag
-from ccac.algos.ccac.generator import Generator, GeneratorConfig, save_generator
+from ccac.algos.ccac.generator import (Generator, GeneratorConfig, log_paths, read_generator_file,
+                                      save_generator, train_generator, train_generators)
 from ccac.algos.ccac.method import StackedCCAC
 from ccac.data import dataset
 from ccac.io import load_weights
@@ -198,3 +199,50 @@ def test_stacked_runs_log_the_periodic_evaluation_of_runs_apart(tmp_path, data_f
             apart["reward_return"].tolist(), rel=1e-4)
         assert _losses(tmp_path / f"stacked{seed}") == pytest.approx(
             _losses(tmp_path / f"apart{seed}"), rel=1e-5)
+
+
+GENERATOR_SMALL = ["hidden_dim=16", "latent_dim=4", "batch_size=32"]
+
+
+def _generator_log(path) -> list[float]:
+    log = pd.read_csv(log_paths(path)[0]).drop(columns="time_s")
+    return log.to_numpy().ravel().tolist()
+
+
+def _generator_weights(path) -> dict[str, torch.Tensor]:
+    return read_generator_file(path)["weights"]
+
+
+def test_three_stacked_generators_equal_three_trained_apart(tmp_path, data_file):
+    common = dict(data_path=data_file, steps=200, overrides=GENERATOR_SMALL, device="cpu",
+                  progress=False, log_every=50)
+    for seed in SEEDS:
+        train_generator(out=tmp_path / f"apart{seed}.pt", seed=seed, **common)
+    train_generators(outs=[tmp_path / f"stacked{s}.pt" for s in SEEDS], seeds=list(SEEDS),
+                     **common)
+    for seed in SEEDS:
+        apart, stacked = tmp_path / f"apart{seed}.pt", tmp_path / f"stacked{seed}.pt"
+        # Train losses and the held-out metrics of every log row.
+        assert _generator_log(stacked) == pytest.approx(_generator_log(apart), rel=1e-5)
+        for name, value in _generator_weights(apart).items():
+            assert _relative(_generator_weights(stacked)[name], value) < 1e-5, name
+    assert _generator_log(tmp_path / "stacked0.pt") != _generator_log(tmp_path / "stacked1.pt")
+
+
+def test_stacked_generators_resume_and_a_run_resumes_alone(tmp_path, data_file):
+    common = dict(data_path=data_file, overrides=GENERATOR_SMALL, device="cpu", progress=False,
+                  log_every=10, checkpoint_every=20)
+    whole = [tmp_path / f"whole{s}.pt" for s in (0, 1)]
+    broken = [tmp_path / f"broken{s}.pt" for s in (0, 1)]
+    train_generators(outs=whole, seeds=[0, 1], steps=60, **common)
+    train_generators(outs=broken, seeds=[0, 1], steps=40, **common)
+    train_generators(outs=broken, seeds=[0, 1], steps=60, **common)
+    for w, b in zip(whole, broken):
+        assert _generator_log(w) == _generator_log(b)
+        assert all(torch.equal(v, _generator_weights(b)[n])
+                   for n, v in _generator_weights(w).items())
+    alone = tmp_path / "alone.pt"
+    train_generators(outs=[alone, tmp_path / "other.pt"], seeds=[0, 1], steps=40, **common)
+    train_generator(out=alone, seed=0, steps=60, **common)
+    for name, value in _generator_weights(whole[0]).items():
+        assert _relative(_generator_weights(alone)[name], value) < 1e-5, name

@@ -30,15 +30,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm import tqdm
 
 from ccac.algos.ccac.config import GeneratorConfig
+from ccac.algos.stacking import StackedRuns
 from ccac.config import apply_overrides
 from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
-from ccac.data.sampling import Batch, TransitionSampler
+from ccac.data.sampling import Batch, TransitionSampler, stack_batches
 from ccac.io import load_weights, save_torch
 from ccac.nets import KappaScale, clamp_straight_through, fused_adam, mlp
-from ccac.runtime import TrainingLoop, flush_denormals, resolve_device, seed_everything
+from ccac.runtime import (ResumeError, TrainingLoop, flush_denormals, resolve_device,
+                          rng_state, seed_everything)
 
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
@@ -349,6 +352,31 @@ class GeneratorTrainer:
             opt.load_state_dict(state[name])
 
 
+class TrainerRuns:
+    """What ``StackedRuns`` reads of one generator run: its networks and optimisers."""
+
+    grads_zeroed_not_dropped: frozenset[str] = frozenset()
+
+    def __init__(self, trainer: GeneratorTrainer):
+        self.nets = {"generator": trainer.generator}
+        self.optimizers = trainer.optimizers
+
+
+def stacked_generator_step(runs: StackedRuns, trainer: GeneratorTrainer, batch: Batch,
+                           noise: torch.Tensor, pick: torch.Tensor, prefix: str = ""
+                           ) -> dict[str, torch.Tensor]:
+    """``GeneratorTrainer.update`` for K stacked runs (``trainer`` the first run's, whose code
+    runs for all; ``noise`` and ``pick`` each run's draws, with a leading run axis; the
+    optimisers named ``prefix`` + cvae / classifier): the metrics, each with the run axis."""
+    loss, recon, kl, recon_sa = runs.call(lambda b, n: trainer.cvae_loss(b, noise=n), batch,
+                                          noise)
+    runs.step(prefix + "cvae", loss.sum())
+    class_loss, accuracy = runs.call(lambda b, r, p: trainer.classifier_loss(b, r, pick=p),
+                                     batch, recon_sa, pick)
+    runs.step(prefix + "classifier", class_loss.sum())
+    return trainer.metrics(loss, recon, kl, class_loss, accuracy)
+
+
 # ---------------------------------------------------------------------------------------------
 # Held-out evaluation
 
@@ -420,6 +448,72 @@ def checkpoint_path(out: str | Path) -> Path:
     return out.with_name(f"{out.stem if out.suffix else out.name}.checkpoint.pt")
 
 
+class _Run:
+    """One generator run's objects, built as ``train_generator`` builds them."""
+
+    def __init__(self, data: Dataset, data_path, out, steps: int, seed: int,
+                 config: GeneratorConfig, torch_device, log_every: int,
+                 checkpoint_every: int | None, progress: bool, global_rng: bool = True):
+        self.out, self.seed = Path(out), seed
+        csv_path, text_path = log_paths(out)
+        run = {"data_resolved": str(Path(data_path).resolve()), "seed": seed,
+               "config": asdict(config)}
+        self.loop = TrainingLoop(desc="generator", steps=steps, log_every=log_every,
+                                 checkpoint_every=checkpoint_every,
+                                 checkpoint_path=checkpoint_path(out), csv_path=csv_path,
+                                 text_path=text_path, run=run, progress=progress)
+        seed_everything(seed)
+        train_data, held_data = split_episodes(data, config.holdout_fraction, seed)
+        # Bounds of the whole dataset: the policy stage trains on all of it, held-out included.
+        self.generator = Generator.for_dataset(data, config).to(torch_device)
+        self.trainer = GeneratorTrainer(self.generator, config)
+        self.sampler = TransitionSampler(train_data, torch_device, seed)
+        self.rng = torch.Generator(device=torch_device)
+        self.rng.manual_seed(seed + 1)  # a stream apart from the sampler's
+        self.holdout = (None if held_data is None
+                        else HoldoutSet(held_data, config, torch_device, seed + 2))
+        saved = self.loop.restore(global_rng)
+        if saved is not None:
+            self.generator.load_state_dict(saved["weights"])
+            self.trainer.load_state_dict(saved["optimizers"])
+            self.sampler.set_state(saved["sampler"])
+            self.rng.set_state(saved["rng"])
+        log = self.loop.log
+        if not self.loop.resumed:
+            log(f"generator on {data_path} (task {data.task}, seed {seed}, device "
+                f"{torch_device}, {steps} steps)")
+            log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
+                f"{len(train_data)} transitions; held out "
+                + (f"{held_data.n_episodes} episodes ({len(self.holdout)} transitions "
+                   "evaluated)" if held_data is not None else "nothing")
+                + f"; config {json.dumps(asdict(config))}")
+            kappa_max = float(np.max(data.kappa, initial=0.0))
+            if config.kappa_input == "raw" and kappa_max > RAW_KAPPA_WARNING:
+                log(f"note: the data's kappa reaches {kappa_max:g} and the networks see it raw "
+                    "(the reference): batches with the largest budgets can put the encoder's "
+                    "log-std near its clamp, so the logged training KL may spike far above the "
+                    "held-out KL; kappa_input=normalised maps kappa into [0, 1] "
+                    "(docs/findings/generator-kl.md)")
+        else:
+            log(f"resumed from {self.loop.checkpoint_path} at step {self.loop.start_step}")
+
+    def stage_state(self) -> dict:
+        return {"weights": self.generator.state_dict(), "optimizers": self.trainer.state_dict(),
+                "sampler": self.sampler.get_state(), "rng": self.rng.get_state()}
+
+    def evaluate(self) -> dict:
+        return {} if self.holdout is None else self.holdout.evaluate(self.generator)
+
+    def finish(self, data_path, steps: int) -> Generator:
+        self.loop.finish()
+        rows = self.loop.rows
+        save_generator(self.generator, self.out, data_path=data_path, seed=self.seed,
+                       steps=steps, final=rows[-1] if rows else {})
+        self.loop.log(f"wrote {self.out}")
+        self.loop.write_text_log()
+        return self.generator
+
+
 def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT_STEPS,
                     seed: int = 0, overrides: list[str] | tuple[str, ...] = (),
                     device: str = "auto", progress: bool = True, log_every: int = 1000,
@@ -432,65 +526,71 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
     trained generator (still trainable, on the training device).
     """
     config = apply_overrides(GeneratorConfig(), list(overrides))
-    out = Path(out)
-    csv_path, text_path = log_paths(out)
-    run = {"data_resolved": str(Path(data_path).resolve()), "seed": seed,
-           "config": asdict(config)}
-    loop = TrainingLoop(desc="generator", steps=steps, log_every=log_every,
-                        checkpoint_every=checkpoint_every, checkpoint_path=checkpoint_path(out),
-                        csv_path=csv_path, text_path=text_path, run=run, progress=progress)
     data = dataset_io.load(data_path)
     torch_device, device_line = resolve_device(device)
-
     flush_denormals()
-    seed_everything(seed)
-    train_data, held_data = split_episodes(data, config.holdout_fraction, seed)
-    # Bounds of the whole dataset: the policy stage trains on all of it, held-out part included.
-    generator = Generator.for_dataset(data, config).to(torch_device)
-    trainer = GeneratorTrainer(generator, config)
-    sampler = TransitionSampler(train_data, torch_device, seed)
-    rng = torch.Generator(device=torch_device)
-    rng.manual_seed(seed + 1)  # a stream apart from the sampler's
-    holdout = None if held_data is None else HoldoutSet(held_data, config, torch_device, seed + 2)
+    run = _Run(data, data_path, out, steps, seed, config, torch_device, log_every,
+               checkpoint_every, progress)
+    run.loop.log(device_line)
+    run.loop.write_text_log()
+    run.loop.run_steps(lambda: run.trainer.update(run.sampler.sample(config.batch_size),
+                                                  run.rng),
+                       run.stage_state,
+                       log_metrics=None if run.holdout is None else run.evaluate)
+    return run.finish(data_path, steps)
 
-    saved = loop.restore()
-    if saved is not None:
-        generator.load_state_dict(saved["weights"])
-        trainer.load_state_dict(saved["optimizers"])
-        sampler.set_state(saved["sampler"])
-        rng.set_state(saved["rng"])
-    log = loop.log
 
-    if not loop.resumed:
-        log(f"generator on {data_path} (task {data.task}, seed {seed}, device {torch_device}, "
-            f"{steps} steps)")
-        log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
-            f"{len(train_data)} transitions; held out "
-            + (f"{held_data.n_episodes} episodes ({len(holdout)} transitions evaluated)"
-               if held_data is not None else "nothing")
-            + f"; config {json.dumps(asdict(config))}")
-        kappa_max = float(np.max(data.kappa, initial=0.0))
-        if config.kappa_input == "raw" and kappa_max > RAW_KAPPA_WARNING:
-            log(f"note: the data's kappa reaches {kappa_max:g} and the networks see it raw (the "
-                "reference): batches with the largest budgets can put the encoder's log-std "
-                "near its clamp, so the logged training KL may spike far above the held-out KL; "
-                "kappa_input=normalised maps kappa into [0, 1] (docs/findings/generator-kl.md)")
-    else:
-        log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
-    log(device_line)
-    loop.write_text_log()
-
-    loop.run_steps(lambda: trainer.update(sampler.sample(config.batch_size), rng),
-                   lambda: {"weights": generator.state_dict(), "optimizers": trainer.state_dict(),
-                            "sampler": sampler.get_state(), "rng": rng.get_state()},
-                   log_metrics=None if holdout is None else lambda: holdout.evaluate(generator))
-    rows = loop.rows
-
-    save_generator(generator, out, data_path=data_path, seed=seed, steps=steps,
-                   final=rows[-1] if rows else {})
-    log(f"wrote {out}")
-    loop.write_text_log()
-    return generator
+def train_generators(data_path: str | Path, outs: list[str | Path], seeds: list[int],
+                     steps: int = DEFAULT_STEPS, overrides: list[str] | tuple[str, ...] = (),
+                     device: str = "auto", progress: bool = True, log_every: int = 1000,
+                     checkpoint_every: int | None = None) -> list[Generator]:
+    """``train_generator`` for K seeds in one process, seed ``seeds[k]`` into ``outs[k]``:
+    their networks stacked (``ccac.algos.stacking``), one optimiser step for all, each run
+    with its own held-out split, sampler and noise stream, and each file and log exactly what
+    the seed alone writes (to rounding; a run's checkpoint resumes it in either)."""
+    if len(outs) != len(seeds) or not seeds:
+        raise ValueError(f"one generator file per seed: {len(seeds)} seeds, {len(outs)} files")
+    if len(set(map(str, outs))) != len(outs):
+        raise ValueError("each run needs its own generator file")
+    config = apply_overrides(GeneratorConfig(), list(overrides))
+    data = dataset_io.load(data_path)
+    torch_device, device_line = resolve_device(device)
+    flush_denormals()
+    runs = [_Run(data, data_path, out, steps, seed, config, torch_device, log_every,
+                 checkpoint_every, progress, global_rng=False) for out, seed in zip(outs, seeds)]
+    # The global generators' state each run would hold alone (no step draws from them).
+    rngs = [run.loop.saved_rng or rng_state() for run in runs]
+    starts = {run.loop.start_step for run in runs}
+    if len(starts) > 1:
+        raise ResumeError("the runs' checkpoints are at different steps; resume them one at a "
+                          "time or delete the checkpoints")
+    stacked = StackedRuns([TrainerRuns(run.trainer) for run in runs])
+    first = runs[0].trainer
+    for run in runs:
+        run.loop.log(device_line)
+        run.loop.write_text_log()
+        run.loop.start()
+    bar = tqdm(total=steps, initial=runs[0].loop.start_step, disable=not progress,
+               desc=f"generator x{len(runs)}", dynamic_ncols=True)
+    for step in range(runs[0].loop.start_step + 1, steps + 1):
+        batch = stack_batches([run.sampler.sample(config.batch_size) for run in runs])
+        rows = batch.obs.shape[1]
+        noise = torch.stack([run.generator.cvae.draw_noise(rows, run.rng, torch_device)
+                             for run in runs])
+        pick = torch.stack([run.trainer.draw_pick(rows, run.rng, torch_device) for run in runs])
+        metrics = stacked_generator_step(stacked, first, batch, noise, pick)
+        logging = step % log_every == 0 or step == steps
+        if logging or runs[0].loop.checkpoint_due(step):
+            stacked.unstack()
+        for k, run in enumerate(runs):
+            run.loop.record(step, {name: value[k] for name, value in metrics.items()},
+                            run.evaluate if logging and run.holdout is not None else None)
+            if run.loop.checkpoint_due(step):
+                run.loop.save(step, run.stage_state(), rng=rngs[k])
+        bar.update(1)
+    bar.close()
+    stacked.unstack()
+    return [run.finish(data_path, steps) for run in runs]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -55,7 +55,12 @@ from ccac.algos.base import Algorithm
 from ccac.algos.stacking import StackedRuns
 from ccac.algos.ccac.config import GENERATED_SOURCES, CCACConfig
 from ccac.algos.ccac.diagnostics import evaluation_metrics
-from ccac.algos.ccac.generator import GeneratorTrainer, check_matches, load_generator
+from ccac.algos.ccac.generator import (
+    GeneratorTrainer,
+    check_matches,
+    load_generator,
+    stacked_generator_step,
+)
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.nets import (
@@ -266,17 +271,10 @@ class StackedCCAC:
         draws = Draws(*(None if parts[0] is None else torch.stack(parts)
                         for parts in zip(*each)))
         metrics: dict[str, torch.Tensor] = {}
-        trainer = first.generator_trainer
-        if trainer is not None:
-            loss, recon, kl, recon_sa = runs.call(
-                lambda b, d: trainer.cvae_loss(b, noise=d.cvae), batch, draws)
-            runs.step("generator_cvae", loss.sum())
-            class_loss, accuracy = runs.call(
-                lambda b, r, d: trainer.classifier_loss(b, r, pick=d.pick), batch, recon_sa,
-                draws)
-            runs.step("generator_classifier", class_loss.sum())
-            metrics.update({f"generator_{k}": v for k, v in
-                            trainer.metrics(loss, recon, kl, class_loss, accuracy).items()})
+        if first.generator_trainer is not None:
+            generator_metrics = stacked_generator_step(runs, first.generator_trainer, batch,
+                                                       draws.cvae, draws.pick, "generator_")
+            metrics.update({f"generator_{k}": v for k, v in generator_metrics.items()})
         losses, critic_metrics = runs.call(
             lambda b, d: first.critic_losses(b, first.policy_input(b), d), batch, draws)
         runs.step(first.critic_optimizers, sum(losses.values()).sum())
