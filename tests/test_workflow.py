@@ -462,9 +462,17 @@ def test_runs_per_job_groups_the_seeds_of_stacked_methods_into_one_job(tmp_path)
     assert len(stacked_ccac) == 1, stacked_ccac
     assert ("--generator results/generators/BallRun/full-p1.0/seed0.pt --generator "
             "results/generators/BallRun/full-p1.0/seed1.pt ") in stacked_ccac[0]
+    # So do the generators: one job per seed group, task and dataset.
+    generators = [line for line in output.splitlines() if "ccac train-generator" in line
+                  and "BallRun/full-p1.0/" in line]
+    assert len(generators) == 2, generators
+    assert ("--out results/generators/BallRun/full-p1.0/seed0.pt --out "
+            "results/generators/BallRun/full-p1.0/seed1.pt ") in " ".join(generators)
+    assert any("--seeds 2 " in line for line in generators)
     # Methods without a stacked form keep one job per seed; every run is still rolled out.
     counts = job_counts(output)
     assert counts["train_seeds_0_1"] == counts["train_seeds_2"]
+    assert "train_generator" not in counts
     tuned = [line for line in output.splitlines() if "ccac train --algo ccac_tuned" in line]
     assert len(tuned) == 3 and not any("--seeds" in line for line in tuned)
     cpq = [line for line in output.splitlines() if "ccac train --algo cpq" in line]

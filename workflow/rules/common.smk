@@ -121,6 +121,21 @@ def stacked_methods():
 STACKED_METHODS = "|".join(re.escape(m) for m in stacked_methods())
 
 
+def _with_seed(wildcards, seed):
+    return SimpleNamespace(**dict(wildcards.items()), seed=str(seed))
+
+
+def seed_group_priority(seeds, priority):
+    """A stacked job's priority: its first run's (the runs of a group are alike)."""
+    return lambda wildcards: priority(_with_seed(wildcards, seeds[0]))
+
+
+def seed_group_runtime(seeds, runtime):
+    """A stacked job's minutes: its K runs', as on a CPU (a GPU does them in less)."""
+    return lambda wildcards, attempt: sum(runtime(_with_seed(wildcards, seed), attempt)
+                                          for seed in seeds)
+
+
 def stacked_outputs(seeds, name):
     """File ``name`` of each seed's run folder, the task, method and data left as wildcards."""
     return [f"results/runs/{{task}}/{{method}}/{{filter}}-p{{fraction}}/seed{seed}/{name}"

@@ -212,8 +212,8 @@ properties:
           Seeds of one method trained together in one job (`ccac train --seeds`: their networks
           stacked into one batched update) for algorithms with a stacked form (bc_safe,
           bcq_lag and ccac, not its named variants; the others train one seed per job). The
-          grid's seeds, in order, split into groups of this size; every run still has its own
-          folder, logs, checkpoint and generator.
+          grid's seeds, in order, split into groups of this size (CCAC's generators too);
+          every run still has its own folder, logs, checkpoint and generator.
         type: integer
         minimum: 1
         default: 1
