@@ -6,11 +6,12 @@
 # machine without CUDA it measures the CPU instead, and says so in env.txt.
 #
 #   bash benchmarks/device.sh           # the full run
-#   bash benchmarks/device.sh --dry     # a few seconds on tiny work: checks the script itself
+#   bash benchmarks/device.sh --dry     # about a minute on tiny work: checks the script itself
 #
 # Outputs go to $OUT (default results/device/): env.txt, algorithms.txt, ccac-recipe.txt,
-# stacked.txt, rollout.txt, each with the command that wrote it. The dataset is $DATA (default BallRun's
-# results/data/BallRun/full.parquet); where it is missing a small one is collected first.
+# stacked.txt, stacked-compiled.txt, rollout.txt, each with the command that wrote it. The
+# dataset is $DATA (default BallRun's results/data/BallRun/full.parquet); where it is missing a
+# small one is collected first.
 # stacked.txt has the CCAC recipe step (generator fine-tuned) at K = 1, 4, 16, 64 too.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -65,6 +66,16 @@ run ccac-recipe.txt $py benchmarks/update_speed.py --steps "$steps" --repeats "$
     --threads 1 "${cuda_flag[@]}"
 run stacked.txt $py benchmarks/stacked_speed.py --ks "$ks" --steps "$stacked_steps" \
     --repeats "$stacked_repeats" --threads 1 "${cuda_flag[@]}" "${stacked_devices[@]}"
+# torch.compile of the stacked CCAC recipe step, with CUDA graphs (reduce-overhead) on a GPU;
+# compiling takes minutes, so it has a time limit of its own and a dry run compiles BC-safe.
+if [ "$dry" = 1 ]; then
+    compile_args=(--algos bc_safe --ks 1 --compile default --set hidden_dim=16)
+else
+    compile_args=(--algos ccac --ks 16 --compile default,reduce-overhead)
+fi
+run stacked-compiled.txt timeout 300 $py benchmarks/stacked_speed.py "${compile_args[@]}" \
+    --steps "$stacked_steps" --repeats "$stacked_repeats" --threads 1 "${cuda_flag[@]}" \
+    "${stacked_devices[@]}" || echo "(stopped: exit $?)" >> "$out/stacked-compiled.txt"
 run rollout.txt $py benchmarks/rollout_speed.py --tasks BallRun --episodes "$episodes" \
     --repeats 1
-echo "wrote $out/{env,algorithms,ccac-recipe,stacked,rollout}.txt"
+echo "wrote $out/{env,algorithms,ccac-recipe,stacked,stacked-compiled,rollout}.txt"

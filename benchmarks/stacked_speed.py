@@ -10,6 +10,7 @@ With CUDA the same on the GPU, naming the card.
 
 Usage: python benchmarks/stacked_speed.py [--ks 1,2,4,8] [--threads 1] [--steps 50]
        [--repeats 5] [--algos bc_safe,...] [--set hidden_dim=64 ...]
+       [--compile default,reduce-overhead] [--no-cpu] [--no-cuda]
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def timed(step, steps: int, sync) -> float:
 
 
 def measure(name: str, k: int, device: torch.device, steps: int, repeats: int,
-            settings: list[str]):
+            settings: list[str], compile_modes: list[str] = ()):
     cls = get_algorithm(name)
     config = apply_overrides(cls.Config(), settings)
     agents = []
@@ -72,14 +73,26 @@ def measure(name: str, k: int, device: torch.device, steps: int, repeats: int,
     def together():
         stacked.update(stacked_batch)
 
+    steppers = {"apart": apart, "stacked": together}
+    compile_s = {}
+    for mode in compile_modes:
+        # torch.compile of the stacked update (mode "reduce-overhead" adds CUDA graphs on a
+        # GPU); its first call compiles, timed apart.
+        compiled = torch.compile(stacked.update, mode=mode)
+        started = time.perf_counter()
+        compiled(stacked_batch)
+        sync()
+        compile_s[mode] = time.perf_counter() - started
+        steppers[f"compiled {mode}"] = lambda compiled=compiled: compiled(stacked_batch)
     for _ in range(5):  # warm-up: allocator, Adam state
-        apart(), together()
+        for step in steppers.values():
+            step()
     sync()
-    walls = {"apart": [], "stacked": []}
+    walls = {key: [] for key in steppers}
     for _ in range(repeats):
-        walls["apart"].append(timed(apart, steps, sync))
-        walls["stacked"].append(timed(together, steps, sync))
-    return {key: statistics.median(values) for key, values in walls.items()}
+        for key, step in steppers.items():
+            walls[key].append(timed(step, steps, sync))
+    return {key: statistics.median(values) for key, values in walls.items()}, compile_s
 
 
 def main() -> None:
@@ -93,6 +106,9 @@ def main() -> None:
     parser.add_argument("--algos", default=None,
                         help="comma-separated algorithms (default: every stacked form)")
     parser.add_argument("--no-cuda", action="store_true")
+    parser.add_argument("--compile", default="", metavar="MODE,...",
+                        help="also time torch.compile of the stacked update in these modes "
+                        "(default, reduce-overhead: CUDA graphs on a GPU)")
     parser.add_argument("--no-cpu", action="store_true",
                         help="the GPU alone (K = 64 apart on a CPU takes minutes a block)")
     args = parser.parse_args()
@@ -109,6 +125,7 @@ def main() -> None:
                                       for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:
         devices.append((torch.device("cuda"), torch.cuda.get_device_name(0)[:23], None))
+    modes = [mode for mode in args.compile.split(",") if mode]
     print(f"stacked forms: {', '.join(names)}; torch {torch.__version__}; settings "
           f"{' '.join(args.set) or 'the defaults'}")
     print(f"{'device':<24}{'algorithm':<10}{'K':>3}{'apart ms':>10}{'stacked ms':>12}"
@@ -118,10 +135,16 @@ def main() -> None:
             torch.set_num_threads(threads)
         for name in names:
             for k in (int(k) for k in args.ks.split(",")):
-                ms = measure(name, k, device, args.steps, args.repeats, args.set)
+                ms, compile_s = measure(name, k, device, args.steps, args.repeats, args.set,
+                                        modes)
                 print(f"{label:<24}{name:<10}{k:>3}{ms['apart']:>10.2f}{ms['stacked']:>12.2f}"
                       f"{1e3 / ms['apart']:>19.1f}{1e3 / ms['stacked']:>9.1f}"
                       f"{ms['apart'] / ms['stacked']:>9.2f}x", flush=True)
+                for mode, seconds in compile_s.items():
+                    compiled = ms[f"compiled {mode}"]
+                    print(f"{'':<24}{'  compiled ' + mode:<40}{compiled:>9.2f} ms, "
+                          f"{ms['stacked'] / compiled:.2f}x eager stacked (compiling "
+                          f"{seconds:.0f} s)", flush=True)
 
 
 if __name__ == "__main__":
