@@ -341,11 +341,11 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
                               + "); resume them one at a time or delete the checkpoints")
         # Each run's torch draws continue on its own generator, as they would on torch's
         # global one were it alone (its other generators' states wait in rngs).
-        generators = [torch_stream(state, torch_device) for state in rngs]
-        stacked = cls.Stacked(agents, generators)
+        streams = [torch_stream(state, torch_device) for state in rngs]
+        stacked = cls.Stacked(agents, streams)
 
         def run_rng(k: int) -> dict:
-            return with_torch_stream(rngs[k], generators[k], torch_device)
+            return with_torch_stream(rngs[k], streams[k], torch_device)
 
         def stage_state(k: int) -> dict:
             return {"algo": agents[k].state_dict(optimizers=True),
@@ -371,7 +371,7 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
                 set_rng_state(run_rng(k))
                 eval_rows.extend(evaluate(agents[k], step))
                 rngs[k] = rng_state()
-                torch_stream(rngs[k], torch_device, generators[k])
+                torch_stream(rngs[k], torch_device, streams[k])
                 last = eval_rows[-1]
                 loops[k].log(f"eval at step {step}: budget {last['budget']:g}  "
                              f"reward {last['reward_return']:.1f}  cost "
