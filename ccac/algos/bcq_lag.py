@@ -71,7 +71,8 @@ class StackedBCQLag:
     def __init__(self, agents: list[BCQLag], generators: list[torch.Generator]):
         self.agents, self.generators = agents, generators
         self.runs = StackedRuns(agents)
-        self._targets = [(self.runs.tensors(target), self.runs.tensors(online))
+        self._targets = [(self.runs.tensors(target.parameters()),
+                          self.runs.tensors(online.parameters()))
                          for target, online in agents[0]._targets]
 
     def update(self, batch: Batch) -> list[dict[str, torch.Tensor]]:

@@ -48,8 +48,8 @@ def _stack(tensors: list[torch.Tensor], requires_grad: bool) -> torch.Tensor:
 
 class StackedRuns:
     """K agents of one algorithm and configuration as stacked tensors (see the module
-    docstring). ``call`` and ``step`` are the update's pieces; ``tensors(module)`` gives the
-    stacked tensors of one of the first agent's networks (for Polyak averaging);
+    docstring). ``call`` and ``step`` are the update's pieces; ``tensors(params)`` gives the
+    stacked tensors of some of the first agent's parameters (for Polyak averaging);
     ``unstack()`` writes the weights and optimiser states back into the K agents, whose files
     are then a single run's, ``restack()`` reads them from there."""
 
@@ -103,9 +103,9 @@ class StackedRuns:
         for _, optimizer in optimizers:
             optimizer.step()
 
-    def tensors(self, module: nn.Module) -> list[torch.Tensor]:
-        """The stacked tensors of one of the first agent's networks, in its parameters' order."""
-        return [self.params[self._name_of[id(p)]] for p in module.parameters()]
+    def tensors(self, params) -> list[torch.Tensor]:
+        """The stacked tensors of some of the first agent's parameters, in their order."""
+        return [self.params[self._name_of[id(p)]] for p in params]
 
     # -- to and from the agents ----------------------------------------------------------------
     @torch.no_grad()

@@ -59,7 +59,6 @@ for _seeds in seed_groups():
         threads: 1
         resources:
             gpu=gpu_count,
-            # The K runs' work, as on a CPU; a GPU does them in less.
             runtime=seed_group_runtime(_seeds, generator_runtime),
         conda:
             "../envs/ccac.yaml"

@@ -71,8 +71,7 @@ for _seeds in seed_groups() if STACKED_METHODS else []:
         threads: 1
         resources:
             gpu=gpu_count,
-            # The K runs' work, as on a CPU; a GPU does them in less.
-            runtime=lambda wildcards, attempt, k=len(_seeds): k * train_runtime(wildcards, attempt),
+            runtime=seed_group_runtime(_seeds, train_runtime),
         conda:
             "../envs/ccac.yaml"
         shell:

@@ -502,10 +502,10 @@ class _Run:
                 "sampler": self.sampler.get_state(), "rng": self.rng.get_state()}
 
     def evaluate(self) -> dict:
-        return {} if self.holdout is None else self.holdout.evaluate(self.generator)
+        return self.holdout.evaluate(self.generator)
 
     def finish(self, data_path, steps: int) -> Generator:
-        self.loop.finish()
+        """Write G.pt, after the loop's own finish."""
         rows = self.loop.rows
         save_generator(self.generator, self.out, data_path=data_path, seed=self.seed,
                        steps=steps, final=rows[-1] if rows else {})
@@ -590,6 +590,8 @@ def train_generators(data_path: str | Path, outs: list[str | Path], seeds: list[
         bar.update(1)
     bar.close()
     stacked.unstack()
+    for run in runs:
+        run.loop.finish()
     return [run.finish(data_path, steps) for run in runs]
 
 

@@ -249,11 +249,7 @@ class StackedCCAC:
         # A frozen generator is not among the nets (not trained, not saved), but is each run's.
         self.runs = StackedRuns(agents, lambda agent: agent.nets if agent.generator is None
                                 else {**agent.nets, "generator": agent.generator})
-        first = agents[0]
-        self._targets = ([t for net in (first.reward_critic_target, first.cost_critic_target)
-                          for t in self.runs.tensors(net)],
-                         [t for net in (first.reward_critic, first.cost_critic)
-                          for t in self.runs.tensors(net)])
+        self._targets = tuple(self.runs.tensors(params) for params in agents[0]._polyak_pairs)
 
     def update(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
         first = self.agents[0]
