@@ -11,9 +11,10 @@ sides (OSRL's noise is 0.1 times the std it is given: it is given zeros), so the
 deterministic functions of weights and batch. After every update the script compares every
 parameter: the largest relative difference over all tensors,
 ||ours - OSRL|| / ||OSRL||, is printed per step and must stay under ``--tolerance``; the exit
-status says whether it did. COptiDICE (the baseline whose runs first disagreed) and BC-safe
-(whose kept transitions are compared first); the others draw noise inside their updates
-(VAE samples, proposals), which both codes would have to be fed alike first.
+status says whether it did. COptiDICE (the baseline whose runs first disagreed), BC-safe
+(whose kept transitions are compared first) and BCQ-Lag (whose VAE latents both codes draw
+from torch's generator, put back between the two updates; the arrays OSRL's script trains on
+are compared with ours first).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from ccac.data import dataset as ccac_dataset  # noqa: E402
 from ccac.data.sampling import Batch  # noqa: E402
 from ccac.tasks import get_task  # noqa: E402
 
-from compare_osrl import OSRL_SETTINGS  # noqa: E402
+from compare_osrl import OSRL_SETTINGS, osrl_data  # noqa: E402
 
 
 def copy_linear(linear: torch.nn.Linear, layer, member: int) -> None:
@@ -213,7 +214,110 @@ def check_bc_safe(args, data, task, dtype) -> bool:
     return same_rows and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
 
 
-CHECKS = {"coptidice": check_coptidice, "bc_safe": check_bc_safe}
+@torch.no_grad()
+def copy_into(theirs: torch.nn.Linear, mine: torch.nn.Linear) -> None:
+    mine.weight.copy_(theirs.weight)
+    mine.bias.copy_(theirs.bias)
+
+
+def bcq_lag_pairs(osrl, ours) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """Every parameter of OSRL's BCQ-L beside ours, in OSRL's layout: the VAE (our encoder's
+    last layer is OSRL's ``mean`` and ``log_std`` heads stacked), the perturbation actor and
+    its target, both critics and their targets (OSRL's ``q1_nets`` then ``q2_nets`` are our
+    members 0, 1 and 2, 3)."""
+    pairs = {}
+    vae, latent = ours.vae, ours.vae.latent_dim
+    encoder, decoder = linears(vae.encoder), linears(vae.decoder)
+    for name, theirs, mine in (("vae.e1", osrl.vae.e1, encoder[0]),
+                               ("vae.e2", osrl.vae.e2, encoder[1]),
+                               ("vae.d1", osrl.vae.d1, decoder[0]),
+                               ("vae.d2", osrl.vae.d2, decoder[1]),
+                               ("vae.d3", osrl.vae.d3, decoder[2])):
+        pairs[f"{name}.weight"], pairs[f"{name}.bias"] = ((theirs.weight, mine.weight),
+                                                          (theirs.bias, mine.bias))
+    for head, rows in (("mean", slice(0, latent)), ("log_std", slice(latent, 2 * latent))):
+        theirs = getattr(osrl.vae, head)
+        pairs[f"vae.{head}.weight"] = (theirs.weight, encoder[2].weight[rows])
+        pairs[f"vae.{head}.bias"] = (theirs.bias, encoder[2].bias[rows])
+    for name, theirs, mine in (("actor", osrl.actor, ours.actor),
+                               ("actor_target", osrl.actor_old, ours.actor_target)):
+        for i, (a, b) in enumerate(zip(linears(theirs.pi), linears(mine.net), strict=True)):
+            pairs[f"{name}.{i}.weight"], pairs[f"{name}.{i}.bias"] = ((a.weight, b.weight),
+                                                                      (a.bias, b.bias))
+    for name, theirs, mine in (
+            ("critic", osrl.critic, ours.reward_critic),
+            ("critic_target", osrl.critic_old, ours.reward_critic_target),
+            ("cost_critic", osrl.cost_critic, ours.cost_critic),
+            ("cost_critic_target", osrl.cost_critic_old, ours.cost_critic_target)):
+        for member, q in enumerate([*theirs.q1_nets, *theirs.q2_nets]):
+            for i, (linear, layer) in enumerate(zip(linears(q), mine.net.layers, strict=True)):
+                pairs[f"{name}{member}.{i}.weight"] = (linear.weight, layer.weight[member].T)
+                pairs[f"{name}{member}.{i}.bias"] = (linear.bias, layer.bias[member, 0])
+    return pairs
+
+
+def check_bcq_lag(args, data, task, dtype) -> bool:
+    """OSRL's BCQ-L and ours, with the same weights, batches and VAE latents: torch's global
+    generator is put back before our update, which draws its latents in the order and shapes
+    OSRL's update draws them (``BCQLag.draw_latents``: the VAE loss's noise, the reward
+    target's proposals at s', the cost target's, the actor's), so both see the same numbers.
+    The PID multiplier of each is printed beside the weights' difference."""
+    from osrl.algorithms import BCQL, BCQLTrainer
+
+    s = OSRL_SETTINGS["bcq_lag"]
+    osrl = BCQL(state_dim=data.obs_dim, action_dim=data.act_dim, max_action=1.0,
+                a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
+                vae_hidden_sizes=s["vae_hidden_sizes"], sample_action_num=s["sample_action_num"],
+                gamma=s["gamma"], tau=s["tau"], phi=s["phi"], lmbda=s["lmbda"], beta=s["beta"],
+                PID=s["PID"], num_q=s["num_q"], num_qc=s["num_qc"], cost_limit=args.budget,
+                episode_len=task.horizon)
+    trainer = BCQLTrainer(osrl, None, actor_lr=s["actor_lr"], critic_lr=s["critic_lr"],
+                          vae_lr=s["vae_lr"], reward_scale=s["reward_scale"],
+                          cost_scale=s["cost_scale"])
+    cls = get_algorithm("bcq_lag")
+    ours = cls(apply_overrides(cls.Config(), args.set), data.obs_dim, data.act_dim,
+               budget=args.budget)
+    ours.prepare_data(data)
+    print(f"Q_c threshold: OSRL {osrl.qc_thres:.6f}, ours {ours.cost_threshold:.6f}")
+    same_data = same_training_data(args.data, data, args.budget)
+    pairs = bcq_lag_pairs(osrl, ours)
+    with torch.no_grad():
+        for theirs, mine in pairs.values():
+            mine.copy_(theirs)
+    multipliers = []
+    control = osrl.controller.control
+    osrl.controller.control = lambda qc: multipliers.append(control(qc)) or multipliers[-1]
+    dones = data.dones.astype(np.float32)
+    stream = batches(data, dones, dones, dtype, s["batch_size"], args.steps, args.seed)
+
+    def step_both() -> str:
+        batch, b = next(stream)
+        rng = torch.get_rng_state()
+        trainer.train_one_step(b["obs"], b["next_obs"], b["act"], b["reward"] * s["reward_scale"],
+                               b["cost"] * s["cost_scale"], b["done"])
+        torch.set_rng_state(rng)
+        logged = ours.update(batch)
+        return (f"; lambda OSRL {float(multipliers[-1]):.6f} "
+                f"ours {float(logged['lagrangian']):.6f}")
+
+    return same_data and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
+
+
+def same_training_data(path: str, data, budget: float) -> bool:
+    """Whether the arrays OSRL's scripts train on (our export read back by DSRL's reader and
+    passed through ``pre_process_data``, ``compare_osrl.osrl_data``) are ours, array for array."""
+    theirs, _ = osrl_data(path, data.task, budget)
+    ours = {"observations": data.observations, "next_observations": data.next_observations,
+            "actions": data.actions, "rewards": data.rewards, "costs": data.costs,
+            "terminals": data.terminals, "timeouts": data.timeouts}
+    equal = {key: np.array_equal(np.asarray(theirs[key], np.float64), np.asarray(v, np.float64))
+             for key, v in ours.items()}
+    print(f"training data: {len(theirs['observations'])} rows in OSRL's, {len(data)} in ours; "
+          + ", ".join(f"{k} {'equal' if v else 'DIFFERENT'}" for k, v in equal.items()))
+    return all(equal.values())
+
+
+CHECKS = {"coptidice": check_coptidice, "bc_safe": check_bc_safe, "bcq_lag": check_bcq_lag}
 
 
 def main(argv=None) -> int:
