@@ -305,6 +305,32 @@ def evaluate(policy, task_name: str, budget: float, episodes: int, seed: int,
             "cost_norm": cost_norm.mean()}
 
 
+def verdicts(table: pd.DataFrame, cost_floor: float = 1.0, reward_floor: float = 0.05
+             ) -> pd.DataFrame:
+    """The parity rule (docs/findings/osrl-parity.md) per algorithm and metric, each setting
+    of ours apart: the two codes' means over their seeds' means differ by ``difference``; they
+    agree when it is within twice its standard error, 2 sqrt(s_ours^2 / n_ours + s_osrl^2 /
+    n_osrl) with s the standard deviation of a code's per-seed means, or within the floor (1
+    cost unit, 0.05 normalised reward)."""
+    rows = []
+    table = table.assign(settings=table["settings"].fillna("").astype(str))
+    for (algo, settings), ours_runs in table[table["code"] == "ours"].groupby(
+            ["algo", "settings"]):
+        osrl_runs = table[(table["code"] == "osrl") & (table["algo"] == algo)]
+        if osrl_runs.empty:
+            continue
+        for metric, floor in (("cost_return", cost_floor), ("reward_norm", reward_floor)):
+            ours, theirs = ours_runs[metric], osrl_runs[metric]
+            difference = abs(ours.mean() - theirs.mean())
+            two_se = 2 * np.sqrt(ours.var(ddof=1) / len(ours) + theirs.var(ddof=1) / len(theirs))
+            rows.append({"algo": algo, "settings": settings, "metric": metric,
+                         "seeds": f"{len(ours)}/{len(theirs)}",
+                         "ours": ours.mean(), "osrl": theirs.mean(), "difference": difference,
+                         "two_se": two_se,
+                         "agrees": bool(difference <= two_se or difference <= floor)})
+    return pd.DataFrame(rows)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True, help="our dataset (.parquet)")
@@ -382,6 +408,10 @@ def main(argv=None) -> int:
     table = pd.DataFrame(rows)
     print(table.groupby(["algo", "code"])[["cost_return", "reward_norm"]]
           .agg(["mean", "std"]).round(3).to_string())
+    judged = verdicts(table)
+    if len(judged):
+        print("the parity rule, over the seeds' means:")
+        print(judged.round(4).to_string(index=False))
     return 0
 
 
