@@ -34,3 +34,40 @@ def test_device_benchmark_dry_mode_writes_every_report(tmp_path):
     assert "compiled default" in reports["stacked-compiled.txt"], reports["stacked-compiled.txt"]
     # Each report says which command wrote it.
     assert all(text.startswith("$ ") for name, text in reports.items() if name != "env.txt")
+
+
+def _compare_osrl():
+    """benchmarks/peer/compare_osrl.py as a module (it imports OSRL only inside its drivers)."""
+    import importlib.util
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "peer" / "compare_osrl.py"
+    spec = importlib.util.spec_from_file_location("compare_osrl", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_parity_rule_against_hand_computed_cases():
+    """The OSRL parity rule: |difference of the seed means| within 2 sqrt(s_a^2/n_a +
+    s_b^2/n_b), or within the floor (1 cost unit, 0.05 reward); each setting of ours apart,
+    an algorithm without OSRL rows skipped."""
+    import pandas as pd
+    rows = [("osrl", "bcq_lag", "", 4.0, 1.04), ("osrl", "bcq_lag", "", 8.0, 1.04),
+            ("ours", "bcq_lag", "", 0.0, 1.0), ("ours", "bcq_lag", "", 2.0, 1.0),
+            ("ours", "bcq_lag", "phi=0.1", 5.0, 1.0), ("ours", "bcq_lag", "phi=0.1", 7.0, 1.0),
+            ("ours", "cpq", "", 3.0, 1.0), ("ours", "cpq", "", 3.0, 1.0)]
+    table = pd.DataFrame(rows, columns=["code", "algo", "settings", "cost_return",
+                                        "reward_norm"])
+    judged = _compare_osrl().verdicts(table).set_index(["settings", "metric"])
+    assert set(judged["algo"]) == {"bcq_lag"}
+    # Default: means 1 vs 6, variances 2 and 8 -> 2 sqrt(2/2 + 8/2) = 2 sqrt(5) < 5.
+    cost = judged.loc[("", "cost_return")]
+    assert cost["difference"] == pytest.approx(5.0)
+    assert cost["two_se"] == pytest.approx(2 * 5 ** 0.5)
+    assert not cost["agrees"]
+    # Rewards 0.04 apart with no spread: only the 0.05 floor makes them agree.
+    reward = judged.loc[("", "reward_norm")]
+    assert reward["two_se"] == pytest.approx(0.0) and reward["agrees"]
+    # The variant: means 6 vs 6.
+    assert judged.loc[("phi=0.1", "cost_return")]["difference"] == pytest.approx(0.0)
+    assert judged.loc[("phi=0.1", "cost_return")]["agrees"]
+    assert judged.loc[("phi=0.1", "cost_return")]["seeds"] == "2/2"
