@@ -21,6 +21,7 @@ act as its trainers' `rollout` makes them act (deterministic, one state at a tim
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 import time
@@ -222,8 +223,10 @@ def train_osrl_cdt(data: dict, env, budget: float, steps: int, seed: int, episod
 
 
 def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
-               episode_len: int, device: str = "cpu"):
-    """Build and train OSRL's model as its example script for ``algo`` does; return it."""
+               episode_len: int, device: str = "cpu", batch_seed_offset: int = 0):
+    """Build and train OSRL's model as its example script for ``algo`` does; return it.
+    ``batch_seed_offset``: numpy, whose generator draws OSRL's batches, is seeded with
+    seed + offset after OSRL's ``seed_all`` (which seeds it and torch alike)."""
     from osrl.algorithms import (BC, BCQL, BEARL, COptiDICE, COptiDICETrainer, CPQ,
                                  BCQLTrainer, BCTrainer, BEARLTrainer, CPQTrainer)
     from osrl.common import TransitionDataset
@@ -233,6 +236,8 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
 
     s = OSRL_SETTINGS[algo]
     seed_all(seed)
+    if batch_seed_offset:
+        np.random.seed(seed + batch_seed_offset)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     max_action = env.action_space.high[0]
     common = dict(state_dim=obs_dim, action_dim=act_dim, max_action=max_action,
@@ -294,6 +299,21 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
     return OSRLPolicy(model, deterministic_args=algo != "bc_safe")
 
 
+@contextlib.contextmanager
+def batch_seed_offset(offset: int):
+    """Our samplers' generators seeded with seed + ``offset`` while inside (0: unchanged)."""
+    from ccac.data import sampling
+
+    original = sampling._SeededSampler._seed
+    if offset:
+        sampling._SeededSampler._seed = lambda self, device, seed: original(self, device,
+                                                                           seed + offset)
+    try:
+        yield
+    finally:
+        sampling._SeededSampler._seed = original
+
+
 def evaluate(policy, task_name: str, budget: float, episodes: int, seed: int,
              returns) -> dict:
     table = run_episodes(policy, task_name, [budget], episodes, seed)
@@ -316,7 +336,10 @@ def verdicts(table: pd.DataFrame, cost_floor: float = 1.0, reward_floor: float =
     table = table.assign(settings=table["settings"].fillna("").astype(str))
     for (algo, settings), ours_runs in table[table["code"] == "ours"].groupby(
             ["algo", "settings"]):
-        osrl_runs = table[(table["code"] == "osrl") & (table["algo"] == algo)]
+        # OSRL's rows carry only the settings both codes share (the batch seed offset).
+        shared = " ".join(t for t in settings.split() if t.startswith("batch_seed_offset="))
+        osrl_runs = table[(table["code"] == "osrl") & (table["algo"] == algo)
+                          & (table["settings"] == shared)]
         if osrl_runs.empty:
             continue
         for metric, floor in (("cost_return", cost_floor), ("reward_norm", reward_floor)):
@@ -344,6 +367,12 @@ def main(argv=None) -> int:
     parser.add_argument("--codes", default="osrl,ours", help="which codes to run")
     parser.add_argument("--ours-set", action="append", default=[], metavar="ALGO:KEY=VALUE",
                         help="a setting of our entry, e.g. coptidice:osrl_compat=true")
+    parser.add_argument("--batch-seed-offset", type=int, default=0, metavar="N",
+                        help="seed each code's batch draws with seed + N instead of seed: "
+                             "both codes otherwise seed their batch generator and torch's "
+                             "global one (initial weights, latents) with the same seed, whose "
+                             "Mersenne Twister streams are then the same numbers (a diagnostic; "
+                             "not for CDT)")
     parser.add_argument("--out", required=True, help="CSV, one row per code, algorithm, seed")
     args = parser.parse_args(argv)
 
@@ -370,11 +399,12 @@ def main(argv=None) -> int:
     for algo in algos:
         for seed in seeds:
             for code in codes:
-                settings = ours_set.get(algo, [])
+                settings = ours_set.get(algo, []) if code == "ours" else []
                 if algo == "cdt" and code == "ours":
                     settings = [f"{k}={v}" for k, v in CDT_GRID_SIZES.items()] + settings
-                run_key = (code, algo, seed, steps[algo],
-                           " ".join(settings) if code == "ours" else "")
+                offset = args.batch_seed_offset
+                label = settings + ([f"batch_seed_offset={offset}"] if offset else [])
+                run_key = (code, algo, seed, steps[algo], " ".join(label))
                 if run_key in done:
                     print(f"kept from {out}: {code} {algo} seed {seed}", flush=True)
                     continue
@@ -387,18 +417,18 @@ def main(argv=None) -> int:
                 elif code == "osrl":
                     osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
                     policy = train_osrl(algo, osrl_dict, env, args.budget, steps[algo], seed,
-                                        episode_len=task.horizon)
+                                        episode_len=task.horizon, batch_seed_offset=offset)
                 else:
                     seed_everything(seed)
-                    with tempfile.TemporaryDirectory() as tmp:
+                    with tempfile.TemporaryDirectory() as tmp, batch_seed_offset(offset):
                         policy = train(algo, args.data, str(Path(tmp) / "run"),
                                        steps=steps[algo], seed=seed, budget=args.budget,
                                        overrides=settings, device="cpu",
                                        progress=False, log_every=max(1, steps[algo]))
                 train_s = time.perf_counter() - started
                 row = {"code": code, "algo": algo, "seed": seed, "steps": steps[algo],
-                       "budget": args.budget, "settings": " ".join(settings)
-                       if code == "ours" else "", "train_s": round(train_s, 1),
+                       "budget": args.budget, "settings": " ".join(label),
+                       "train_s": round(train_s, 1),
                        **evaluate(policy, task.name, args.budget, args.episodes,
                                   1000 + seed, returns)}
                 rows.append(row)
