@@ -5,8 +5,8 @@ Run in the venv of `benchmarks/peer/setup_osrl.sh`, from the repository root:
     .peer/osrl/bin/python benchmarks/peer/act_paths.py --data results/data/BallRun/full.parquet
 
 OSRL's BCQ-L is trained as `compare_osrl.py` trains it (seed, steps, budget 5), its weights
-are copied into our BCQ-Lag (`check_updates.bcq_lag_pairs`), and both are rolled out by
-`ccac.rollout.run_episodes` on the rollout seeds 1000 ... 1000 + ``--eval-seeds`` - 1: OSRL's
+are copied into our BCQ-Lag (`check_updates.bcq_lag_pairs`), and both are rolled out as
+`compare_osrl.py` rolls them out (`ccac.rollout.run_episodes`) on the rollout seeds 1000 ... 1000 + ``--eval-seeds`` - 1: OSRL's
 policy one state at a time, ours batched. The mean cost and reward per rollout seed of each
 say whether the two act alike.
 """
@@ -26,11 +26,10 @@ sys.path.insert(0, str(HERE.parents[1]))
 
 from ccac.algos.base import get_algorithm  # noqa: E402
 from ccac.data import dataset as ccac_dataset  # noqa: E402
-from ccac.rollout import run_episodes  # noqa: E402
 from ccac.tasks import get_task  # noqa: E402
 
 from check_updates import bcq_lag_pairs  # noqa: E402
-from compare_osrl import osrl_data, train_osrl  # noqa: E402
+from compare_osrl import evaluate, osrl_data, train_osrl  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -46,6 +45,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     data = ccac_dataset.load(args.data)
     task = get_task(data.task)
+    returns = data.episode_returns()
     base, env = osrl_data(args.data, task.name, args.budget)
     policy = train_osrl("bcq_lag", {k: np.copy(v) for k, v in base.items()}, env, args.budget,
                         args.steps, args.seed, task.horizon)
@@ -55,11 +55,9 @@ def main(argv=None) -> int:
         for theirs, mine in bcq_lag_pairs(policy.model, ours).values():
             mine.copy_(theirs)
     for name, actor in (("OSRL's act", policy), ("ours", ours)):
-        costs, rewards = [], []
-        for seed in range(1000, 1000 + args.eval_seeds):
-            table = run_episodes(actor, task.name, [args.budget], args.episodes, seed)
-            costs.append(table["cost_return"].mean())
-            rewards.append(table["reward_return"].mean())
+        rows = [evaluate(actor, task.name, args.budget, args.episodes, seed, returns)
+                for seed in range(1000, 1000 + args.eval_seeds)]
+        costs, rewards = [r["cost_return"] for r in rows], [r["reward_return"] for r in rows]
         print(f"{name}: cost per rollout seed {np.round(costs, 2).tolist()}; mean "
               f"{np.mean(costs):.3f} (sd {np.std(costs, ddof=1):.2f}), reward "
               f"{np.mean(rewards):.1f}", flush=True)

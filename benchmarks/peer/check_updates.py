@@ -33,6 +33,7 @@ sys.path.insert(0, str(HERE.parents[1]))  # the ccac package of this checkout
 from ccac.algos.base import get_algorithm  # noqa: E402
 from ccac.config import apply_overrides  # noqa: E402
 from ccac.data import dataset as ccac_dataset  # noqa: E402
+from ccac.data.dsrl import dsrl_arrays  # noqa: E402
 from ccac.data.sampling import Batch  # noqa: E402
 from ccac.tasks import get_task  # noqa: E402
 
@@ -176,11 +177,7 @@ def check_bc_safe(args, data, task, dtype) -> bool:
     from osrl.common.dataset import process_bc_dataset
 
     s = OSRL_SETTINGS["bc_safe"]
-    osrl_data = {"observations": data.observations, "next_observations": data.next_observations,
-                 "actions": data.actions, "rewards": data.rewards, "costs": data.costs,
-                 "terminals": data.terminals.astype(np.float32),
-                 "timeouts": data.timeouts.astype(np.float32)}
-    osrl_data = {k: np.copy(v) for k, v in osrl_data.items()}
+    osrl_data = {k: np.copy(v) for k, v in dsrl_arrays(data).items()}
     process_bc_dataset(osrl_data, args.budget, s["gamma"], s["bc_mode"])
     cls = get_algorithm("bc_safe")
     ours = cls(apply_overrides(cls.Config(), args.set), data.obs_dim, data.act_dim,
@@ -212,12 +209,6 @@ def check_bc_safe(args, data, task, dtype) -> bool:
         return ""
 
     return same_rows and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
-
-
-@torch.no_grad()
-def copy_into(theirs: torch.nn.Linear, mine: torch.nn.Linear) -> None:
-    mine.weight.copy_(theirs.weight)
-    mine.bias.copy_(theirs.bias)
 
 
 def bcq_lag_pairs(osrl, ours) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
@@ -307,9 +298,7 @@ def same_training_data(path: str, data, budget: float) -> bool:
     """Whether the arrays OSRL's scripts train on (our export read back by DSRL's reader and
     passed through ``pre_process_data``, ``compare_osrl.osrl_data``) are ours, array for array."""
     theirs, _ = osrl_data(path, data.task, budget)
-    ours = {"observations": data.observations, "next_observations": data.next_observations,
-            "actions": data.actions, "rewards": data.rewards, "costs": data.costs,
-            "terminals": data.terminals, "timeouts": data.timeouts}
+    ours = dsrl_arrays(data)
     equal = {key: np.array_equal(np.asarray(theirs[key], np.float64), np.asarray(v, np.float64))
              for key, v in ours.items()}
     print(f"training data: {len(theirs['observations'])} rows in OSRL's, {len(data)} in ours; "

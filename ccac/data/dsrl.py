@@ -167,15 +167,10 @@ def dsrl_name_for(data: Dataset) -> str:
     return dsrl_filename(get_task(data.task).env_id, cost_max, data.n_episodes)
 
 
-def write_dsrl(data: Dataset, out: str | os.PathLike) -> Path:
-    """Write ``data`` as a DSRL ``.hdf5`` file; return the path written.
-
-    ``out`` is the file to write, or a directory (existing, or named with a trailing slash) in
-    which the file gets DSRL's name. The write is atomic: a failure leaves no file at the path.
-    """
-    validate(data)
-    path = Path(out) / dsrl_name_for(data) if _wants_directory(out) else Path(out)
-    arrays = {
+def dsrl_arrays(data: Dataset) -> dict[str, np.ndarray]:
+    """``data``'s arrays under DSRL's keys and dtypes (float32 values, bool flags): what a DSRL
+    file holds and what OSRL's scripts are given."""
+    return {
         "observations": data.observations.astype(np.float32, copy=False),
         "next_observations": data.next_observations.astype(np.float32, copy=False),
         "actions": data.actions.astype(np.float32, copy=False),
@@ -184,6 +179,17 @@ def write_dsrl(data: Dataset, out: str | os.PathLike) -> Path:
         "terminals": data.terminals.astype(bool, copy=False),
         "timeouts": data.timeouts.astype(bool, copy=False),
     }
+
+
+def write_dsrl(data: Dataset, out: str | os.PathLike) -> Path:
+    """Write ``data`` as a DSRL ``.hdf5`` file; return the path written.
+
+    ``out`` is the file to write, or a directory (existing, or named with a trailing slash) in
+    which the file gets DSRL's name. The write is atomic: a failure leaves no file at the path.
+    """
+    validate(data)
+    path = Path(out) / dsrl_name_for(data) if _wants_directory(out) else Path(out)
+    arrays = dsrl_arrays(data)
     # Built in memory (HDF5's core driver) and written from Python: HDF5 writing to a full
     # disk itself crashes the process (ccac.io).
     with h5py.File(path.name, "w", driver="core", backing_store=False) as h5:
