@@ -71,3 +71,28 @@ def test_parity_rule_against_hand_computed_cases():
     assert judged.loc[("phi=0.1", "cost_return")]["difference"] == pytest.approx(0.0)
     assert judged.loc[("phi=0.1", "cost_return")]["agrees"]
     assert judged.loc[("phi=0.1", "cost_return")]["seeds"] == "2/2"
+
+
+def test_osrl_step_recorder_windows_match_our_log_intervals():
+    """OSRL's per-update statistics, averaged over windows of K updates stamped with the
+    window's last step as our train_log.csv stamps its log intervals (a short last window
+    included), and the PID controller's input recorded beside them."""
+    import torch
+    recorder = _compare_osrl().StepRecorder()
+
+    class Controller:
+        def control(self, qc):
+            return qc.max()
+
+    controller = Controller()
+    recorder.watch(controller)
+    for step in range(1, 6):
+        recorder.store(**{"loss/lagrangian": float(step)})
+        assert controller.control(torch.tensor([0.0, 2.0 * step])) == 2.0 * step
+        recorder.store(**{"loss/actor_loss": -float(step)})
+        recorder.end_step()
+    windows = recorder.windows(2)
+    assert windows["step"].tolist() == [2, 4, 5]
+    assert windows["loss/lagrangian"].tolist() == [1.5, 3.5, 5.0]
+    assert windows["loss/actor_loss"].tolist() == [-1.5, -3.5, -5.0]
+    assert windows["qc_pi"].tolist() == [1.5, 3.5, 5.0]  # the mean of (0, 2 step)

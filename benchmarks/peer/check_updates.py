@@ -247,21 +247,29 @@ def bcq_lag_pairs(osrl, ours) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     return pairs
 
 
+def osrl_bcq_lag(obs_dim: int, act_dim: int, budget: float, horizon: int):
+    """OSRL's BCQ-L at its BallRun settings (actions in [-1, 1])."""
+    from osrl.algorithms import BCQL
+
+    s = OSRL_SETTINGS["bcq_lag"]
+    return BCQL(state_dim=obs_dim, action_dim=act_dim, max_action=1.0,
+                a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
+                vae_hidden_sizes=s["vae_hidden_sizes"], sample_action_num=s["sample_action_num"],
+                gamma=s["gamma"], tau=s["tau"], phi=s["phi"], lmbda=s["lmbda"], beta=s["beta"],
+                PID=s["PID"], num_q=s["num_q"], num_qc=s["num_qc"], cost_limit=budget,
+                episode_len=horizon)
+
+
 def check_bcq_lag(args, data, task, dtype) -> bool:
     """OSRL's BCQ-L and ours, with the same weights, batches and VAE latents: torch's global
     generator is put back before our update, which draws its latents in the order and shapes
     OSRL's update draws them (``BCQLag.draw_latents``: the VAE loss's noise, the reward
     target's proposals at s', the cost target's, the actor's), so both see the same numbers.
     The PID multiplier of each is printed beside the weights' difference."""
-    from osrl.algorithms import BCQL, BCQLTrainer
+    from osrl.algorithms import BCQLTrainer
 
     s = OSRL_SETTINGS["bcq_lag"]
-    osrl = BCQL(state_dim=data.obs_dim, action_dim=data.act_dim, max_action=1.0,
-                a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
-                vae_hidden_sizes=s["vae_hidden_sizes"], sample_action_num=s["sample_action_num"],
-                gamma=s["gamma"], tau=s["tau"], phi=s["phi"], lmbda=s["lmbda"], beta=s["beta"],
-                PID=s["PID"], num_q=s["num_q"], num_qc=s["num_qc"], cost_limit=args.budget,
-                episode_len=task.horizon)
+    osrl = osrl_bcq_lag(data.obs_dim, data.act_dim, args.budget, task.horizon)
     trainer = BCQLTrainer(osrl, None, actor_lr=s["actor_lr"], critic_lr=s["critic_lr"],
                           vae_lr=s["vae_lr"], reward_scale=s["reward_scale"],
                           cost_scale=s["cost_scale"])

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import shutil
 import sys
 import tempfile
 import time
@@ -222,11 +223,48 @@ def train_osrl_cdt(data: dict, env, budget: float, steps: int, seed: int, episod
     return OSRLSequencePolicy(model, s["reward_scale"], reward_target)
 
 
+class StepRecorder:
+    """OSRL's trainer logger (its ``store``, called a few times an update), keeping every
+    update's statistics under OSRL's names, plus ``qc_pi`` (the mean cost value the PID
+    controller is given) for the Lagrangian methods."""
+
+    def __init__(self):
+        self.steps: list[dict] = []
+        self.current: dict = {}
+
+    def store(self, **stats) -> None:
+        self.current.update(stats)
+
+    def end_step(self) -> None:
+        self.steps.append(self.current)
+        self.current = {}
+
+    def watch(self, controller) -> None:
+        control = controller.control
+
+        def recorded(qc):
+            self.store(qc_pi=float(qc.mean()))
+            return control(qc)
+
+        controller.control = recorded
+
+    def windows(self, every: int) -> pd.DataFrame:
+        """Means over each ``every`` updates, stamped with the window's last step, as our
+        train_log.csv has them at ``log_every = every``."""
+        frame = pd.DataFrame(self.steps)
+        window = np.arange(len(frame)) // every
+        means = frame.groupby(window).mean()
+        means.insert(0, "step", np.minimum((means.index + 1) * every, len(frame)))
+        return means.reset_index(drop=True)
+
+
 def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
-               episode_len: int, device: str = "cpu", batch_seed_offset: int = 0):
+               episode_len: int, device: str = "cpu", batch_seed_offset: int = 0,
+               recorder: StepRecorder | None = None):
     """Build and train OSRL's model as its example script for ``algo`` does; return it.
     ``batch_seed_offset``: numpy, whose generator draws OSRL's batches, is seeded with
-    seed + offset after OSRL's ``seed_all`` (which seeds it and torch alike)."""
+    seed + offset after OSRL's ``seed_all`` (which seeds it and torch alike). ``recorder``
+    is given to OSRL's trainer as its logger."""
     from osrl.algorithms import (BC, BCQL, BEARL, COptiDICE, COptiDICETrainer, CPQ,
                                  BCQLTrainer, BCTrainer, BEARLTrainer, CPQTrainer)
     from osrl.common import TransitionDataset
@@ -235,6 +273,7 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
     from torch.utils.data import DataLoader
 
     s = OSRL_SETTINGS[algo]
+    logged = {} if recorder is None else {"logger": recorder}
     seed_all(seed)
     if batch_seed_offset:
         np.random.seed(seed + batch_seed_offset)
@@ -246,7 +285,7 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
         process_bc_dataset(data, budget, s["gamma"], s["bc_mode"])
         model = BC(a_hidden_sizes=s["a_hidden_sizes"], **common)
         trainer = BCTrainer(model, env, actor_lr=s["actor_lr"], bc_mode=s["bc_mode"],
-                            cost_limit=budget, device=device)
+                            cost_limit=budget, device=device, **logged)
         dataset = TransitionDataset(data)
     elif algo == "coptidice":
         dataset = TransitionDataset(data, reward_scale=s["reward_scale"],
@@ -260,7 +299,7 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
                           num_chi=s["num_chi"], cost_limit=budget, **common)
         trainer = COptiDICETrainer(model, env, actor_lr=s["actor_lr"], critic_lr=s["critic_lr"],
                                    scalar_lr=s["scalar_lr"], reward_scale=s["reward_scale"],
-                                   cost_scale=s["cost_scale"], device=device)
+                                   cost_scale=s["cost_scale"], device=device, **logged)
     else:
         dataset = TransitionDataset(data, reward_scale=s["reward_scale"],
                                     cost_scale=s["cost_scale"])
@@ -272,19 +311,21 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
                      reward_scale=s["reward_scale"], cost_scale=s["cost_scale"], device=device)
         if algo == "cpq":
             model = CPQ(qc_scalar=s["qc_scalar"], **nets, **common)
-            trainer = CPQTrainer(model, env, alpha_lr=s["alpha_lr"], **rates)
+            trainer = CPQTrainer(model, env, alpha_lr=s["alpha_lr"], **rates, **logged)
         elif algo == "bcq_lag":
             model = BCQL(PID=s["PID"], lmbda=s["lmbda"], phi=s["phi"], **nets, **common)
-            trainer = BCQLTrainer(model, env, **rates)
+            trainer = BCQLTrainer(model, env, **rates, **logged)
         elif algo == "bear_lag":
             model = BEARL(PID=s["PID"], lmbda=s["lmbda"], mmd_sigma=s["mmd_sigma"],
                           target_mmd_thresh=s["target_mmd_thresh"],
                           num_samples_mmd_match=s["num_samples_mmd_match"],
                           start_update_policy_step=s["start_update_policy_step"],
                           kernel=s["kernel"], **nets, **common)
-            trainer = BEARLTrainer(model, env, **rates)
+            trainer = BEARLTrainer(model, env, **rates, **logged)
         else:
             raise ValueError(f"no OSRL driver for {algo!r}; known: {', '.join(OSRL_SETTINGS)}")
+    if recorder is not None and hasattr(model, "controller"):
+        recorder.watch(model.controller)
     # One process, no loader workers: the batches are the same draws, only slower to make.
     batches = iter(DataLoader(dataset, batch_size=s["batch_size"], num_workers=0))
     for _ in range(steps):
@@ -295,6 +336,8 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
             trainer.train_one_step(batch)
         else:
             trainer.train_one_step(*batch)
+        if recorder is not None:
+            recorder.end_step()
     model.eval()
     return OSRLPolicy(model, deterministic_args=algo != "bc_safe")
 
@@ -373,8 +416,21 @@ def main(argv=None) -> int:
                              "global one (initial weights, latents) with the same seed, whose "
                              "Mersenne Twister streams are then the same numbers (a diagnostic; "
                              "not for CDT)")
+    parser.add_argument("--trace-dir", metavar="DIR",
+                        help="keep each run's training trace and weights in DIR: "
+                             "<code>-<algo>-seed<S>[-<settings>].csv (update metrics, means "
+                             "over --trace-every updates: ours its train_log.csv, OSRL's the "
+                             "statistics its trainer logs, under its names) and .pt (the "
+                             "trained weights: ours policy.pt, OSRL's model state_dict); "
+                             "not for CDT")
+    parser.add_argument("--trace-every", type=int, default=20, metavar="K")
     parser.add_argument("--out", required=True, help="CSV, one row per code, algorithm, seed")
     args = parser.parse_args(argv)
+    if args.trace_dir and "cdt" in args.algos.split(","):
+        parser.error("--trace-dir is not for CDT")
+    trace_dir = Path(args.trace_dir) if args.trace_dir else None
+    if trace_dir is not None:
+        trace_dir.mkdir(parents=True, exist_ok=True)
 
     torch.set_num_threads(1)
     algos, seeds = args.algos.split(","), [int(s) for s in args.seeds.split(",")]
@@ -408,6 +464,9 @@ def main(argv=None) -> int:
                 if run_key in done:
                     print(f"kept from {out}: {code} {algo} seed {seed}", flush=True)
                     continue
+                stem = "-".join([code, algo, f"seed{seed}",
+                                 *(t.replace("=", "") for t in label)])
+                recorder = StepRecorder() if trace_dir is not None else None
                 started = time.perf_counter()
                 if code == "osrl" and algo == "cdt":
                     osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
@@ -417,14 +476,24 @@ def main(argv=None) -> int:
                 elif code == "osrl":
                     osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
                     policy = train_osrl(algo, osrl_dict, env, args.budget, steps[algo], seed,
-                                        episode_len=task.horizon, batch_seed_offset=offset)
+                                        episode_len=task.horizon, batch_seed_offset=offset,
+                                        recorder=recorder)
+                    if trace_dir is not None:
+                        recorder.windows(args.trace_every).to_csv(
+                            trace_dir / f"{stem}.csv", index=False)
+                        torch.save(policy.model.state_dict(), trace_dir / f"{stem}.pt")
                 else:
                     seed_everything(seed)
+                    log_every = args.trace_every if trace_dir is not None else steps[algo]
                     with tempfile.TemporaryDirectory() as tmp, batch_seed_offset(offset):
-                        policy = train(algo, args.data, str(Path(tmp) / "run"),
+                        run_dir = Path(tmp) / "run"
+                        policy = train(algo, args.data, str(run_dir),
                                        steps=steps[algo], seed=seed, budget=args.budget,
                                        overrides=settings, device="cpu",
-                                       progress=False, log_every=max(1, steps[algo]))
+                                       progress=False, log_every=max(1, log_every))
+                        if trace_dir is not None:
+                            shutil.copy(run_dir / "train_log.csv", trace_dir / f"{stem}.csv")
+                            shutil.copy(run_dir / "policy.pt", trace_dir / f"{stem}.pt")
                 train_s = time.perf_counter() - started
                 row = {"code": code, "algo": algo, "seed": seed, "steps": steps[algo],
                        "budget": args.budget, "settings": " ".join(label),
