@@ -96,3 +96,29 @@ def test_osrl_step_recorder_windows_match_our_log_intervals():
     assert windows["loss/lagrangian"].tolist() == [1.5, 3.5, 5.0]
     assert windows["loss/actor_loss"].tolist() == [-1.5, -3.5, -5.0]
     assert windows["qc_pi"].tolist() == [1.5, 3.5, 5.0]  # the mean of (0, 2 step)
+
+
+def test_trace_summary_sign_test_and_run_summaries_by_hand():
+    """The paired sign test (two-sided, exact, ties dropped) and a run's summaries: the
+    multiplier's mean over the trace, the Q values over the last ``tail`` updates; OSRL's Q_r
+    is its cost penalty minus its actor loss."""
+    import importlib.util
+
+    import pandas as pd
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "peer" / "trace_summary.py"
+    spec = importlib.util.spec_from_file_location("trace_summary", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    # 9 of 10 one way: 2 (1 + 10) / 2^10; 8 of 8: 2 / 2^8; a tie is dropped; 5 of 10: p 1.
+    assert module.sign_test([1] * 9 + [-1]) == (9, 10, pytest.approx(22 / 1024))
+    assert module.sign_test([-2] * 8 + [0]) == (0, 8, pytest.approx(2 / 256))
+    assert module.sign_test([1, -1] * 5)[2] == 1.0
+    osrl = pd.DataFrame({"step": [20, 40, 60], "loss/lagrangian": [0.0, 0.3, 0.6],
+                         "qc_pi": [1.0, 2.0, 4.0], "loss/qc_penalty": [0.0, 0.1, 0.2],
+                         "loss/actor_loss": [-1.0, -1.9, -2.8]})
+    summary = module.summarise(module.in_our_names(osrl, "osrl"), tail=40)
+    assert summary["lagrangian_mean"] == pytest.approx(0.3)
+    assert summary["q_cost_tail"] == pytest.approx(3.0)       # steps 40 and 60
+    assert summary["q_reward_tail"] == pytest.approx(2.5)     # (2.0 + 3.0) / 2
+    assert module.run_stem("ours", "bcq_lag", 3, "phi=0.1 batch_seed_offset=7") == \
+        "ours-bcq_lag-seed3-phi0.1-batch_seed_offset7"

@@ -397,6 +397,11 @@ def verdicts(table: pd.DataFrame, cost_floor: float = 1.0, reward_floor: float =
     return pd.DataFrame(rows)
 
 
+def run_stem(code: str, algo: str, seed: int, settings: str) -> str:
+    """The name a run's trace and weights get in ``--trace-dir`` (without the suffix)."""
+    return "-".join([code, algo, f"seed{seed}", *(t.replace("=", "") for t in settings.split())])
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True, help="our dataset (.parquet)")
@@ -464,8 +469,7 @@ def main(argv=None) -> int:
                 if run_key in done:
                     print(f"kept from {out}: {code} {algo} seed {seed}", flush=True)
                     continue
-                stem = "-".join([code, algo, f"seed{seed}",
-                                 *(t.replace("=", "") for t in label)])
+                stem = run_stem(code, algo, seed, " ".join(label))
                 recorder = StepRecorder() if trace_dir is not None else None
                 started = time.perf_counter()
                 if code == "osrl" and algo == "cdt":
