@@ -37,7 +37,7 @@ from ccac.data.dsrl import dsrl_arrays  # noqa: E402
 from ccac.data.sampling import Batch  # noqa: E402
 from ccac.tasks import get_task  # noqa: E402
 
-from compare_osrl import OSRL_SETTINGS, osrl_data  # noqa: E402
+from compare_osrl import OSRL_SETTINGS, OSRLPolicy, evaluate, osrl_data  # noqa: E402
 
 
 def copy_linear(linear: torch.nn.Linear, layer, member: int) -> None:
@@ -270,6 +270,8 @@ def check_bcq_lag(args, data, task, dtype) -> bool:
 
     s = OSRL_SETTINGS["bcq_lag"]
     osrl = osrl_bcq_lag(data.obs_dim, data.act_dim, args.budget, task.horizon)
+    if args.init_from:  # a trained model: the late, multiplier-active regime from step 1
+        osrl.load_state_dict(torch.load(args.init_from))
     trainer = BCQLTrainer(osrl, None, actor_lr=s["actor_lr"], critic_lr=s["critic_lr"],
                           vae_lr=s["vae_lr"], reward_scale=s["reward_scale"],
                           cost_scale=s["cost_scale"])
@@ -299,7 +301,15 @@ def check_bcq_lag(args, data, task, dtype) -> bool:
         return (f"; lambda OSRL {float(multipliers[-1]):.6f} "
                 f"ours {float(logged['lagrangian']):.6f}")
 
-    return same_data and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
+    agree = same_data and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
+    if args.evaluate:
+        returns = data.episode_returns()
+        osrl.eval()
+        for name, policy in (("OSRL", OSRLPolicy(osrl, deterministic_args=True)), ("ours", ours)):
+            row = evaluate(policy, task.name, args.budget, 20, 1000 + args.seed, returns)
+            print(f"{name} after {args.steps} steps, rollout seed {1000 + args.seed}: cost "
+                  f"{row['cost_return']:.2f}, reward {row['reward_norm']:.3f}", flush=True)
+    return agree
 
 
 def same_training_data(path: str, data, budget: float) -> bool:
@@ -328,6 +338,14 @@ def main(argv=None) -> int:
     parser.add_argument("--verbose", action="store_true", help="print every step")
     parser.add_argument("--float64", action="store_true",
                         help="both in double precision, where rounding stops mattering")
+    parser.add_argument("--evaluate", action="store_true",
+                        help="BCQ-L: roll both models out at the end (20 episodes on the "
+                             "rollout seed 1000 + --seed, as compare_osrl.py does): with a "
+                             "loose --tolerance, two runs that share every random draw and "
+                             "part only by rounding")
+    parser.add_argument("--init-from", metavar="PT",
+                        help="BCQ-L: start both from these OSRL weights (a .pt of "
+                             "compare_osrl.py --trace-dir) instead of a fresh initialisation")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a setting of our entry (osrl_compat=false shows the departures)")
     args = parser.parse_args(argv)
