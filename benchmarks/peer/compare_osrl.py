@@ -265,6 +265,27 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
     ``batch_seed_offset``: numpy, whose generator draws OSRL's batches, is seeded with
     seed + offset after OSRL's ``seed_all`` (which seeds it and torch alike). ``recorder``
     is given to OSRL's trainer as its logger."""
+    model, trainer, batches = build_osrl(algo, data, env, budget, seed, episode_len, device,
+                                         batch_seed_offset, recorder)
+    for _ in range(steps):
+        batch = [b.to(device) for b in next(batches)]
+        if algo == "bc_safe":
+            trainer.train_one_step(batch[0], batch[2])
+        elif algo == "coptidice":
+            trainer.train_one_step(batch)
+        else:
+            trainer.train_one_step(*batch)
+        if recorder is not None:
+            recorder.end_step()
+    model.eval()
+    return OSRLPolicy(model, deterministic_args=algo != "bc_safe")
+
+
+def build_osrl(algo: str, data: dict, env, budget: float, seed: int, episode_len: int,
+               device: str = "cpu", batch_seed_offset: int = 0,
+               recorder: StepRecorder | None = None):
+    """OSRL's model, trainer and batch iterator for ``algo``, as its example script has them
+    just before its first update (seeded, built, the loader's iterator made)."""
     from osrl.algorithms import (BC, BCQL, BEARL, COptiDICE, COptiDICETrainer, CPQ,
                                  BCQLTrainer, BCTrainer, BEARLTrainer, CPQTrainer)
     from osrl.common import TransitionDataset
@@ -328,18 +349,7 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
         recorder.watch(model.controller)
     # One process, no loader workers: the batches are the same draws, only slower to make.
     batches = iter(DataLoader(dataset, batch_size=s["batch_size"], num_workers=0))
-    for _ in range(steps):
-        batch = [b.to(device) for b in next(batches)]
-        if algo == "bc_safe":
-            trainer.train_one_step(batch[0], batch[2])
-        elif algo == "coptidice":
-            trainer.train_one_step(batch)
-        else:
-            trainer.train_one_step(*batch)
-        if recorder is not None:
-            recorder.end_step()
-    model.eval()
-    return OSRLPolicy(model, deterministic_args=algo != "bc_safe")
+    return model, trainer, batches
 
 
 @contextlib.contextmanager
