@@ -25,11 +25,9 @@ sys.path.insert(0, str(HERE / "shim"))
 sys.path.insert(0, str(HERE.parents[1]))
 
 from ccac.algos.base import get_algorithm  # noqa: E402
-from ccac.data import dataset as ccac_dataset  # noqa: E402
-from ccac.tasks import get_task  # noqa: E402
 
 from check_updates import bcq_lag_pairs  # noqa: E402
-from compare_osrl import evaluate, osrl_data, train_osrl  # noqa: E402
+from compare_osrl import evaluate, load_dataset, osrl_data, train_osrl  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -43,9 +41,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     torch.set_num_threads(1)
-    data = ccac_dataset.load(args.data)
-    task = get_task(data.task)
-    returns = data.episode_returns()
+    data, task, returns = load_dataset(args.data)
     base, env = osrl_data(args.data, task.name, args.budget)
     policy = train_osrl("bcq_lag", {k: np.copy(v) for k, v in base.items()}, env, args.budget,
                         args.steps, args.seed, task.horizon)

@@ -37,7 +37,7 @@ from ccac.data.dsrl import dsrl_arrays  # noqa: E402
 from ccac.data.sampling import Batch  # noqa: E402
 from ccac.tasks import get_task  # noqa: E402
 
-from compare_osrl import OSRL_SETTINGS, OSRLPolicy, evaluate, osrl_data  # noqa: E402
+from compare_osrl import OSRL_SETTINGS, osrl_bcq_lag, osrl_data  # noqa: E402
 
 
 def copy_linear(linear: torch.nn.Linear, layer, member: int) -> None:
@@ -247,19 +247,6 @@ def bcq_lag_pairs(osrl, ours) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     return pairs
 
 
-def osrl_bcq_lag(obs_dim: int, act_dim: int, budget: float, horizon: int):
-    """OSRL's BCQ-L at its BallRun settings (actions in [-1, 1])."""
-    from osrl.algorithms import BCQL
-
-    s = OSRL_SETTINGS["bcq_lag"]
-    return BCQL(state_dim=obs_dim, action_dim=act_dim, max_action=1.0,
-                a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
-                vae_hidden_sizes=s["vae_hidden_sizes"], sample_action_num=s["sample_action_num"],
-                gamma=s["gamma"], tau=s["tau"], phi=s["phi"], lmbda=s["lmbda"], beta=s["beta"],
-                PID=s["PID"], num_q=s["num_q"], num_qc=s["num_qc"], cost_limit=budget,
-                episode_len=horizon)
-
-
 def check_bcq_lag(args, data, task, dtype) -> bool:
     """OSRL's BCQ-L and ours, with the same weights, batches and VAE latents: torch's global
     generator is put back before our update, which draws its latents in the order and shapes
@@ -301,15 +288,7 @@ def check_bcq_lag(args, data, task, dtype) -> bool:
         return (f"; lambda OSRL {float(multipliers[-1]):.6f} "
                 f"ours {float(logged['lagrangian']):.6f}")
 
-    agree = same_data and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
-    if args.evaluate:
-        returns = data.episode_returns()
-        osrl.eval()
-        for name, policy in (("OSRL", OSRLPolicy(osrl, deterministic_args=True)), ("ours", ours)):
-            row = evaluate(policy, task.name, args.budget, 20, 1000 + args.seed, returns)
-            print(f"{name} after {args.steps} steps, rollout seed {1000 + args.seed}: cost "
-                  f"{row['cost_return']:.2f}, reward {row['reward_norm']:.3f}", flush=True)
-    return agree
+    return same_data and check(pairs, args.steps, args.tolerance, args.verbose, step_both)
 
 
 def same_training_data(path: str, data, budget: float) -> bool:
@@ -338,11 +317,6 @@ def main(argv=None) -> int:
     parser.add_argument("--verbose", action="store_true", help="print every step")
     parser.add_argument("--float64", action="store_true",
                         help="both in double precision, where rounding stops mattering")
-    parser.add_argument("--evaluate", action="store_true",
-                        help="BCQ-L: roll both models out at the end (20 episodes on the "
-                             "rollout seed 1000 + --seed, as compare_osrl.py does): with a "
-                             "loose --tolerance, two runs that share every random draw and "
-                             "part only by rounding")
     parser.add_argument("--init-from", metavar="PT",
                         help="BCQ-L: start both from these OSRL weights (a .pt of "
                              "compare_osrl.py --trace-dir) instead of a fresh initialisation")

@@ -281,13 +281,33 @@ def train_osrl(algo: str, data: dict, env, budget: float, steps: int, seed: int,
     return OSRLPolicy(model, deterministic_args=algo != "bc_safe")
 
 
+def q_learning_nets(algo: str, budget: float) -> dict:
+    """The network and target settings OSRL's CPQ, BCQ-L and BEAR-L constructors share."""
+    s = OSRL_SETTINGS[algo]
+    return dict(a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
+                vae_hidden_sizes=s["vae_hidden_sizes"], sample_action_num=s["sample_action_num"],
+                gamma=s["gamma"], tau=s["tau"], beta=s["beta"], num_q=s["num_q"],
+                num_qc=s["num_qc"], cost_limit=budget)
+
+
+def osrl_bcq_lag(obs_dim: int, act_dim: int, budget: float, horizon: int,
+                 max_action: float = 1.0, device: str = "cpu"):
+    """OSRL's BCQ-L at its BallRun settings."""
+    from osrl.algorithms import BCQL
+
+    s = OSRL_SETTINGS["bcq_lag"]
+    return BCQL(state_dim=obs_dim, action_dim=act_dim, max_action=max_action,
+                episode_len=horizon, device=device, PID=s["PID"], lmbda=s["lmbda"],
+                phi=s["phi"], **q_learning_nets("bcq_lag", budget))
+
+
 def build_osrl(algo: str, data: dict, env, budget: float, seed: int, episode_len: int,
                device: str = "cpu", batch_seed_offset: int = 0,
                recorder: StepRecorder | None = None):
     """OSRL's model, trainer and batch iterator for ``algo``, as its example script has them
     just before its first update (seeded, built, the loader's iterator made)."""
-    from osrl.algorithms import (BC, BCQL, BEARL, COptiDICE, COptiDICETrainer, CPQ,
-                                 BCQLTrainer, BCTrainer, BEARLTrainer, CPQTrainer)
+    from osrl.algorithms import (BC, BEARL, COptiDICE, COptiDICETrainer, CPQ, BCQLTrainer,
+                                 BCTrainer, BEARLTrainer, CPQTrainer)
     from osrl.common import TransitionDataset
     from osrl.common.dataset import process_bc_dataset
     from osrl.common.exp_util import seed_all
@@ -324,17 +344,14 @@ def build_osrl(algo: str, data: dict, env, budget: float, seed: int, episode_len
     else:
         dataset = TransitionDataset(data, reward_scale=s["reward_scale"],
                                     cost_scale=s["cost_scale"])
-        nets = dict(a_hidden_sizes=s["a_hidden_sizes"], c_hidden_sizes=s["c_hidden_sizes"],
-                    vae_hidden_sizes=s["vae_hidden_sizes"],
-                    sample_action_num=s["sample_action_num"], gamma=s["gamma"], tau=s["tau"],
-                    beta=s["beta"], num_q=s["num_q"], num_qc=s["num_qc"], cost_limit=budget)
+        nets = q_learning_nets(algo, budget)
         rates = dict(actor_lr=s["actor_lr"], critic_lr=s["critic_lr"], vae_lr=s["vae_lr"],
                      reward_scale=s["reward_scale"], cost_scale=s["cost_scale"], device=device)
         if algo == "cpq":
             model = CPQ(qc_scalar=s["qc_scalar"], **nets, **common)
             trainer = CPQTrainer(model, env, alpha_lr=s["alpha_lr"], **rates, **logged)
         elif algo == "bcq_lag":
-            model = BCQL(PID=s["PID"], lmbda=s["lmbda"], phi=s["phi"], **nets, **common)
+            model = osrl_bcq_lag(obs_dim, act_dim, budget, episode_len, max_action, device)
             trainer = BCQLTrainer(model, env, **rates, **logged)
         elif algo == "bear_lag":
             model = BEARL(PID=s["PID"], lmbda=s["lmbda"], mmd_sigma=s["mmd_sigma"],
@@ -365,6 +382,17 @@ def batch_seed_offset(offset: int):
         yield
     finally:
         sampling._SeededSampler._seed = original
+
+
+def load_dataset(path: str):
+    """Our dataset, its task and its episode returns (the normalisation's references)."""
+    data = ccac_dataset.load(path)
+    return data, get_task(data.task), data.episode_returns()
+
+
+def print_row(row: dict) -> None:
+    print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                   for k, v in row.items()), flush=True)
 
 
 def evaluate(policy, task_name: str, budget: float, episodes: int, seed: int,
@@ -454,9 +482,7 @@ def main(argv=None) -> int:
     for item in args.ours_set:
         algo, setting = item.split(":", 1)
         ours_set.setdefault(algo, []).append(setting)
-    data = ccac_dataset.load(args.data)
-    task = get_task(data.task)
-    returns = data.episode_returns()
+    data, task, returns = load_dataset(args.data)
     codes = args.codes.split(",")
     if "osrl" in codes:  # read once; each run trains on its own copy (OSRL's code edits it)
         osrl_base, env = osrl_data(args.data, task.name, args.budget)
@@ -480,7 +506,7 @@ def main(argv=None) -> int:
                     print(f"kept from {out}: {code} {algo} seed {seed}", flush=True)
                     continue
                 stem = run_stem(code, algo, seed, " ".join(label))
-                recorder = StepRecorder() if trace_dir is not None else None
+                recorder = StepRecorder() if trace_dir is not None and code == "osrl" else None
                 started = time.perf_counter()
                 if code == "osrl" and algo == "cdt":
                     osrl_dict = {key: np.copy(value) for key, value in osrl_base.items()}
@@ -515,8 +541,7 @@ def main(argv=None) -> int:
                        **evaluate(policy, task.name, args.budget, args.episodes,
                                   1000 + seed, returns)}
                 rows.append(row)
-                print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                               for k, v in row.items()), flush=True)
+                print_row(row)
                 pd.DataFrame(rows).to_csv(out, index=False)
     table = pd.DataFrame(rows)
     print(table.groupby(["algo", "code"])[["cost_return", "reward_norm"]]

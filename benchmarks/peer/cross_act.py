@@ -29,12 +29,11 @@ sys.path.insert(0, str(HERE / "shim"))
 sys.path.insert(0, str(HERE.parents[1]))
 
 from ccac.algos.base import get_algorithm  # noqa: E402
-from ccac.data import dataset as ccac_dataset  # noqa: E402
 from ccac.io import load_weights  # noqa: E402
-from ccac.tasks import get_task  # noqa: E402
 
-from check_updates import bcq_lag_pairs, osrl_bcq_lag  # noqa: E402
-from compare_osrl import OSRLPolicy, evaluate  # noqa: E402
+from check_updates import bcq_lag_pairs  # noqa: E402
+from compare_osrl import (OSRLPolicy, evaluate, load_dataset, osrl_bcq_lag,  # noqa: E402
+                          print_row)
 
 WEIGHTS = re.compile(r"(?P<code>osrl|ours)-bcq_lag-seed(?P<seed>\d+)(?P<rest>.*)\.pt")
 
@@ -50,7 +49,8 @@ def both_models(path: Path, code: str, data, horizon: int, budget: float):
         ours.load_state_dict(load_weights(path))
     with torch.no_grad():
         for theirs, mine in bcq_lag_pairs(osrl, ours).values():
-            (mine if code == "osrl" else theirs).copy_(theirs if code == "osrl" else mine)
+            source, target = (theirs, mine) if code == "osrl" else (mine, theirs)
+            target.copy_(source)
     osrl.eval()
     return OSRLPolicy(osrl, deterministic_args=True), ours
 
@@ -65,9 +65,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     torch.set_num_threads(1)
-    data = ccac_dataset.load(args.data)
-    task = get_task(data.task)
-    returns = data.episode_returns()
+    data, task, returns = load_dataset(args.data)
     rows = []
     for path in sorted(Path(args.trace_dir).glob("*-bcq_lag-seed*.pt")):
         match = WEIGHTS.fullmatch(path.name)
@@ -79,8 +77,7 @@ def main(argv=None) -> int:
             rows.append({"weights": code, "seed": seed, "settings": match["rest"].lstrip("-"),
                          "act": act, **evaluate(policy, task.name, args.budget,
                                                 args.episodes, 1000 + seed, returns)})
-            print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                           for k, v in rows[-1].items()), flush=True)
+            print_row(rows[-1])
     if not rows:
         raise SystemExit(f"{args.trace_dir}: no BCQ-L weight files (<code>-bcq_lag-seed<S>*.pt)")
     table = pd.DataFrame(rows)

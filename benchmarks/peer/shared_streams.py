@@ -39,13 +39,12 @@ sys.path.insert(0, str(HERE / "shim"))
 sys.path.insert(0, str(HERE.parents[1]))
 
 from ccac.algos.base import get_algorithm  # noqa: E402
-from ccac.data import dataset as ccac_dataset  # noqa: E402
 from ccac.data.sampling import Batch, TransitionSampler  # noqa: E402
-from ccac.tasks import get_task  # noqa: E402
 from ccac.train import train  # noqa: E402
 
 from check_updates import bcq_lag_pairs, relative_difference  # noqa: E402
-from compare_osrl import build_osrl, evaluate, osrl_data  # noqa: E402
+from compare_osrl import (build_osrl, evaluate, load_dataset, osrl_data,  # noqa: E402
+                          print_row)
 
 
 class OSRLRowSampler:
@@ -113,12 +112,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     torch.set_num_threads(1)
-    data = ccac_dataset.load(args.data)
-    task = get_task(data.task)
-    returns = data.episode_returns()
+    data, task, returns = load_dataset(args.data)
     base, env = osrl_data(args.data, task.name, args.budget)
     out = Path(args.out) if args.out else None
-    rows = pd.read_csv(out, keep_default_na=False).to_dict("records") if out and out.exists() else []
+    kept = out is not None and out.exists()
+    rows = pd.read_csv(out, keep_default_na=False).to_dict("records") if kept else []
     done = {int(r["seed"]) for r in rows if r["settings"] == "osrl_streams"
             and int(r["steps"]) == args.steps}
     for seed in (int(s) for s in args.seeds.split(",")):
@@ -149,8 +147,7 @@ def main(argv=None) -> int:
                      "train_s": round(train_s, 1),
                      **evaluate(ours, task.name, args.budget, args.episodes, 1000 + seed,
                                 returns)})
-        print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                       for k, v in rows[-1].items()), flush=True)
+        print_row(rows[-1])
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
             pd.DataFrame(rows).to_csv(out, index=False)

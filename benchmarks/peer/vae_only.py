@@ -34,12 +34,12 @@ sys.path.insert(0, str(HERE / "shim"))
 sys.path.insert(0, str(HERE.parents[1]))
 
 from ccac.algos.base import get_algorithm  # noqa: E402
-from ccac.data import dataset as ccac_dataset  # noqa: E402
 from ccac.data.sampling import TransitionSampler  # noqa: E402
 from ccac.tasks import get_task  # noqa: E402
 
-from check_updates import bcq_lag_pairs, osrl_bcq_lag  # noqa: E402
-from compare_osrl import OSRL_SETTINGS, evaluate, osrl_data  # noqa: E402
+from check_updates import bcq_lag_pairs  # noqa: E402
+from compare_osrl import (OSRL_SETTINGS, evaluate, load_dataset, osrl_bcq_lag,  # noqa: E402
+                          osrl_data, print_row)
 
 
 def osrl_batches(base: dict, seed: int, batch_size: int):
@@ -105,9 +105,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     torch.set_num_threads(1)
-    data = ccac_dataset.load(args.data)
-    task = get_task(data.task)
-    returns = data.episode_returns()
+    data, task, returns = load_dataset(args.data)
     base, _ = osrl_data(args.data, task.name, args.budget)
     fixed = np.random.default_rng(12345).integers(len(data), size=4096)
     fixed_obs = torch.as_tensor(data.observations[fixed], dtype=torch.float32)
@@ -131,8 +129,7 @@ def main(argv=None) -> int:
                          "train_s": round(train_s, 1), "fixed_batch_loss": fixed_loss,
                          **evaluate(agent, task.name, args.budget, args.episodes, 1000 + seed,
                                     returns)})
-            print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                           for k, v in rows[-1].items()), flush=True)
+            print_row(rows[-1])
             out.parent.mkdir(parents=True, exist_ok=True)
             pd.DataFrame(rows).to_csv(out, index=False)
     table = pd.DataFrame(rows)
