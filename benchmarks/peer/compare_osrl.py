@@ -384,6 +384,11 @@ def batch_seed_offset(offset: int):
         sampling._SeededSampler._seed = original
 
 
+def kept_rows(out: Path) -> list[dict]:
+    """The rows a stopped call left in ``out`` (none if it does not exist yet)."""
+    return pd.read_csv(out, keep_default_na=False).to_dict("records") if out.exists() else []
+
+
 def load_dataset(path: str):
     """Our dataset, its task and its episode returns (the normalisation's references)."""
     data = ccac_dataset.load(path)
@@ -490,7 +495,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     # Rows already in --out (a stopped call's) are kept and not run again, so the same command
     # continues; a row counts as done only with the same steps and settings.
-    rows = pd.read_csv(out, keep_default_na=False).to_dict("records") if out.exists() else []
+    rows = kept_rows(out)
     done = {(r["code"], r["algo"], int(r["seed"]), int(r["steps"]), str(r["settings"]))
             for r in rows}
     for algo in algos:

@@ -43,8 +43,8 @@ from ccac.data.sampling import Batch, TransitionSampler  # noqa: E402
 from ccac.train import train  # noqa: E402
 
 from check_updates import bcq_lag_pairs, relative_difference  # noqa: E402
-from compare_osrl import (build_osrl, evaluate, load_dataset, osrl_data,  # noqa: E402
-                          print_row)
+from compare_osrl import (build_osrl, evaluate, kept_rows, load_dataset,  # noqa: E402
+                          osrl_data, print_row)
 
 
 class OSRLRowSampler:
@@ -115,8 +115,7 @@ def main(argv=None) -> int:
     data, task, returns = load_dataset(args.data)
     base, env = osrl_data(args.data, task.name, args.budget)
     out = Path(args.out) if args.out else None
-    kept = out is not None and out.exists()
-    rows = pd.read_csv(out, keep_default_na=False).to_dict("records") if kept else []
+    rows = kept_rows(out) if out is not None else []
     done = {int(r["seed"]) for r in rows if r["settings"] == "osrl_streams"
             and int(r["steps"]) == args.steps}
     for seed in (int(s) for s in args.seeds.split(",")):

@@ -35,22 +35,22 @@ sys.path.insert(0, str(HERE.parents[1]))
 
 from ccac.algos.base import get_algorithm  # noqa: E402
 from ccac.data.sampling import TransitionSampler  # noqa: E402
-from ccac.tasks import get_task  # noqa: E402
 
 from check_updates import bcq_lag_pairs  # noqa: E402
-from compare_osrl import (OSRL_SETTINGS, evaluate, load_dataset, osrl_bcq_lag,  # noqa: E402
-                          osrl_data, print_row)
+from compare_osrl import (OSRL_SETTINGS, evaluate, kept_rows, load_dataset,  # noqa: E402
+                          osrl_bcq_lag, osrl_data, print_row)
 
 
-def osrl_batches(base: dict, seed: int, batch_size: int):
+def osrl_batches(base: dict, seed: int):
     """(obs, act) batches as OSRL's BCQ-L script draws them after ``seed_all(seed)``."""
     from osrl.common import TransitionDataset
     from torch.utils.data import DataLoader
 
+    s = OSRL_SETTINGS["bcq_lag"]
     np.random.seed(seed)
     data = {key: np.copy(value) for key, value in base.items()}
-    loader = iter(DataLoader(TransitionDataset(data, reward_scale=0.1, cost_scale=1.0),
-                             batch_size=batch_size, num_workers=0))
+    dataset = TransitionDataset(data, reward_scale=s["reward_scale"], cost_scale=s["cost_scale"])
+    loader = iter(DataLoader(dataset, batch_size=s["batch_size"], num_workers=0))
     while True:
         obs, _, act, *_ = next(loader)
         yield obs, act
@@ -63,18 +63,18 @@ def our_batches(data, seed: int, batch_size: int):
         yield batch.obs, batch.act
 
 
-def train_vae(model: str, batches: str, seed: int, steps: int, data, base, budget: float):
+def train_vae(model: str, batches: str, seed: int, steps: int, data, base, budget: float,
+              horizon: int):
     """Our BCQ-Lag holding the trained VAE (and untrained other networks)."""
     s = OSRL_SETTINGS["bcq_lag"]
     cls = get_algorithm("bcq_lag")
-    horizon = get_task(data.task).horizon
     torch.manual_seed(seed)
     if model == "osrl":
         osrl = osrl_bcq_lag(data.obs_dim, data.act_dim, budget, horizon)
         osrl.setup_optimizers(s["actor_lr"], s["critic_lr"], s["vae_lr"])
     else:
         ours = cls(cls.Config(), data.obs_dim, data.act_dim, budget=budget)
-    stream = (osrl_batches(base, seed, s["batch_size"]) if batches == "osrl"
+    stream = (osrl_batches(base, seed) if batches == "osrl"
               else our_batches(data, seed, s["batch_size"]))
     for _ in range(steps):
         obs, act = next(stream)
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     fixed_obs = torch.as_tensor(data.observations[fixed], dtype=torch.float32)
     fixed_act = torch.as_tensor(data.actions[fixed], dtype=torch.float32)
     out = Path(args.out)
-    rows = pd.read_csv(out).to_dict("records") if out.exists() else []
+    rows = kept_rows(out)
     done = {(r["model"], r["batches"], int(r["seed"])) for r in rows}
     for seed in (int(s) for s in args.seeds.split(",")):
         for cell in args.cells.split(","):
@@ -119,7 +119,8 @@ def main(argv=None) -> int:
             if (model, batches, seed) in done:
                 continue
             started = time.perf_counter()
-            agent = train_vae(model, batches, seed, args.steps, data, base, args.budget)
+            agent = train_vae(model, batches, seed, args.steps, data, base, args.budget,
+                              task.horizon)
             train_s = time.perf_counter() - started
             with torch.no_grad():
                 torch.manual_seed(0)
