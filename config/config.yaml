@@ -1,18 +1,20 @@
 # The default grid: what `snakemake -j2 all` runs, sized to finish within three hours on a
-# 2-core laptop-class CPU (2 h 31 min from a fresh clone on a 2-core AMD EPYC; what it gave:
-# docs/reference/default-grid.md). Every key is documented in config/README.md and checked against
-# workflow/schemas/config.schema.yaml (unknown keys are an error). A grid file given with
-# --configfile replaces this one whole.
+# 2-core laptop-class CPU (how long it took and what it gave: docs/findings/default-grid-run.md;
+# why it holds what it holds: docs/reference/default-grid.md). Every key is documented in
+# config/README.md and checked against workflow/schemas/config.schema.yaml (unknown keys are an
+# error). A grid file given with --configfile replaces this one whole.
 #
-# What it holds and why: one task, BallRun, the one whose reference CCAC training curve has been
-# measured (docs/findings/recipe-convergence.md: its cost settles in a cheap phase from about 15000
-# policy steps); two training seeds, so every row of Table 1 has a spread; CCAC as its authors
-# run it and the seven OSRL baselines, each at the steps its BallRun training curve chose
-# (docs/findings/baseline-curves.md). Left out, each with a grid of its own: BallCircle
-# (CCAC's curve there has not settled by 50000 steps) and `ccac_tuned` (config/experiments/compare.yaml);
-# FISOR, VOCE and TREBI, whose affordable schedules here are 0.15-3% of their authors' and
-# whose evaluation alone (TREBI plans every step) would double the grid's time
-# (config/experiments/baseline_curves.yaml, config/paper.yaml).
+# What it holds: the paper's method and its baselines as their published code runs them. One
+# task, BallRun, the one whose reference CCAC training curve has been measured
+# (docs/findings/recipe-convergence.md: its cost settles in a cheap phase from about 15000 policy
+# steps); two training seeds, so every row of Table 1 has a spread; CCAC as its authors run it
+# and the seven OSRL baselines as OSRL's code runs them, each at the steps its BallRun training
+# curve chose (docs/findings/baseline-curves.md). Left out, each with a grid of its own:
+# the corrected forms of four OSRL baselines (config/experiments/corrected_baselines.yaml, which
+# adds them to this grid); BallCircle (CCAC's curve there has not settled by 50000 steps) and
+# `ccac_tuned` (config/experiments/compare.yaml); FISOR, VOCE and TREBI, whose affordable
+# schedules here are 0.15-3% of their authors' and whose evaluation alone (TREBI plans every
+# step) would double the grid's time (config/experiments/baseline_curves.yaml, config/paper.yaml).
 
 tasks: [BallRun]
 seeds: [0, 1]
@@ -33,12 +35,6 @@ methods:
   cpq: {algo: cpq, steps: 2500, overrides: {}}
   bcq_lag: {algo: bcq_lag, steps: 2000, overrides: {}}
   bear_lag: {algo: bear_lag, steps: 2000, overrides: {}}
-  # The same four where OSRL's code departs from its method's paper, in the corrected form:
-  # named variants beside the entries the paper ran (docs/reference/baselines-osrl.md).
-  coptidice_fixed: {algo: coptidice_fixed, steps: 12000, overrides: {}}
-  cpq_fixed: {algo: cpq_fixed, steps: 2500, overrides: {}}
-  bcq_lag_fixed: {algo: bcq_lag_fixed, steps: 2000, overrides: {}}
-  bear_lag_fixed: {algo: bear_lag_fixed, steps: 2000, overrides: {}}
   cql_saute: {algo: cql_saute, steps: 2500, overrides: {}}
   cdt:
     algo: cdt
