@@ -81,6 +81,13 @@ def _figures_option(p) -> None:
                    help="figure files (.png and/or .pdf)")
 
 
+def _grid_option(p) -> None:
+    p.add_argument("--grid-digest", default=None, metavar="DIGEST",
+                   help="the digest of the grid the inputs come from (the workflow passes it); "
+                   "recorded with the commit and date in every file written "
+                   "(ccac/provenance.py)")
+
+
 def _table_option(p, what: str = "the numbers plotted") -> None:
     p.add_argument("--table-out", required=True, metavar="CSV", help=what)
 
@@ -173,7 +180,7 @@ def cmd_dataset_plot(args) -> None:
         data = dataset.load(path)
         labelled.append((f"{data.task} ({Path(path).stem})", data))
     for out in args.out:
-        plot_dataset_scatter(labelled, out, budget=args.budget)
+        plot_dataset_scatter(labelled, out, budget=args.budget, provenance=_provenance(args))
     print(f"wrote {', '.join(args.out)}")
 
 
@@ -249,32 +256,42 @@ def cmd_train(args) -> None:
           eval_budgets=args.eval_budgets)
 
 
-def _write_figure(table, table_out, outs, plot) -> None:
-    """A figure's numbers to ``table_out`` (CSV, atomically), then ``plot(table, out)`` for
-    each figure file."""
+def _provenance(args):
+    from ccac.provenance import Provenance
+
+    return Provenance.now(args.grid_digest)
+
+
+def _write_figure(table, args, plot, **extra) -> None:
+    """A figure's numbers to ``args.table_out`` (CSV, atomically, its provenance beside it),
+    then ``plot(table, out, ...)`` for each of ``args.out``."""
     from ccac.io import atomic_path
 
-    with atomic_path(table_out, ".csv") as tmp:
+    provenance = _provenance(args)
+    with atomic_path(args.table_out, ".csv") as tmp:
         table.to_csv(tmp, index=False)
-    for out in outs:
-        plot(table, out)
-    print(f"wrote {table_out} and {', '.join(outs)}")
+    provenance.write_sidecar(args.table_out)
+    for out in args.out:
+        plot(table, out, provenance=provenance, **extra)
+    print(f"wrote {args.table_out} and {', '.join(args.out)}")
 
 
 def cmd_report_fig3(args) -> None:
     from ccac.report.figures import plot_budget_alignment
-    from ccac.report.rollouts import budget_sweep, load_rollouts
+    from ccac.report.rollouts import SWEEP_METRICS, budget_sweep, load_rollouts, per_run_means
 
-    _write_figure(budget_sweep(load_rollouts(args.rollouts)), args.table_out, args.out,
-                  plot_budget_alignment)
+    rollouts = load_rollouts(args.rollouts)
+    _write_figure(budget_sweep(rollouts), args, plot_budget_alignment,
+                  seeds=per_run_means(rollouts, SWEEP_METRICS))
 
 
 def cmd_report_fig4(args) -> None:
-    from ccac.report.curves import budget_switch_curves, load_traces
+    from ccac.report.curves import budget_switch_curves, load_traces, switch_curves_per_seed
     from ccac.report.figures import plot_budget_switch
 
-    _write_figure(budget_switch_curves(load_traces(args.traces)), args.table_out, args.out,
-                  plot_budget_switch)
+    per_seed = switch_curves_per_seed(load_traces(args.traces))
+    _write_figure(budget_switch_curves(None, per_seed=per_seed), args, plot_budget_switch,
+                  seeds=per_seed)
 
 
 def cmd_report_fig6(args) -> None:
@@ -282,9 +299,8 @@ def cmd_report_fig6(args) -> None:
     from ccac.report.curves import cost_value_summary
     from ccac.report.figures import plot_cost_values
 
-    summary = cost_value_summary(cost_values_of_runs(args.runs, args.budgets,
-                                                     samples=args.samples))
-    _write_figure(summary, args.table_out, args.out, plot_cost_values)
+    per_run = cost_values_of_runs(args.runs, args.budgets, samples=args.samples)
+    _write_figure(cost_value_summary(per_run), args, plot_cost_values, seeds=per_run)
 
 
 def cmd_diagnose(args) -> None:
@@ -355,7 +371,8 @@ def cmd_rollout(args) -> None:
 def cmd_report_table1(args) -> None:
     from ccac.report.table1 import write_table1
 
-    paths = write_table1(args.rollouts, args.out_prefix, kind=args.kind)
+    paths = write_table1(args.rollouts, args.out_prefix, kind=args.kind,
+                         provenance=_provenance(args))
     print(f"wrote {', '.join(map(str, paths))}")
 
 
@@ -363,9 +380,10 @@ def cmd_report_table4(args) -> None:
     from ccac.report.figures import plot_data_fraction
     from ccac.report.table4 import write_data_fraction_table
 
-    table = write_data_fraction_table(args.rollouts, args.out_prefix)
+    provenance = _provenance(args)
+    table = write_data_fraction_table(args.rollouts, args.out_prefix, provenance=provenance)
     for out in args.figure_out:
-        plot_data_fraction(table, out)
+        plot_data_fraction(table, out, provenance=provenance)
     print(f"wrote {args.out_prefix}.csv, {args.out_prefix}.md and {', '.join(args.figure_out)}")
 
 
@@ -374,15 +392,14 @@ def cmd_report_fig5(args) -> None:
     from ccac.report.rollouts import load_rollouts
     from ccac.report.table1 import table1
 
-    _write_figure(table1(load_rollouts(args.rollouts), average=False), args.table_out,
-                  args.out, plot_method_bars)
+    _write_figure(table1(load_rollouts(args.rollouts), average=False), args, plot_method_bars)
 
 
 def cmd_report_fig9(args) -> None:
     from ccac.report.curves import training_curves
     from ccac.report.figures import plot_training_curves
 
-    _write_figure(training_curves(args.runs), args.table_out, args.out, plot_training_curves)
+    _write_figure(training_curves(args.runs), args, plot_training_curves)
 
 
 def cmd_report_convergence(args) -> None:
@@ -399,7 +416,7 @@ def cmd_report_convergence(args) -> None:
     curves = ccac_curves(args.runs)
     text = (render_convergence_markdown(convergence_check(curves)) + "\n\n"
             + render_critic_health_markdown(critic_health_check(curves)))
-    _write_figure(curves, args.table_out, args.out, plot_ccac_convergence)
+    _write_figure(curves, args, plot_ccac_convergence)
     write_text(args.check_out, text + "\n")
     print(text)
 
@@ -413,7 +430,7 @@ def cmd_report_critic_study(args) -> None:
     if "task" in reference:
         reference = reference[reference["task"].isin(set(curves["task"]))]
     for out in args.out:
-        plot_critic_study(curves, reference, out, args.budget)
+        plot_critic_study(curves, reference, out, args.budget, provenance=_provenance(args))
         print(f"wrote {out}")
 
 
@@ -461,6 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paths", nargs="+", help="datasets; one panel each")
     _figures_option(p)
     p.add_argument("--budget", type=float, default=None, help="draw a dashed budget line")
+    _grid_option(p)
     p.set_defaults(handler=cmd_dataset_plot)
 
     p = dsub.add_parser("filter", help="density (data fraction) and partial-data filters")
@@ -659,6 +677,8 @@ def build_parser() -> argparse.ArgumentParser:
     _figures_option(p)
     _table_option(p, SEED_TABLE.format("budget"))
     p.set_defaults(handler=cmd_report_fig6)
+    for p in rsub.choices.values():  # every report output records what made it
+        _grid_option(p)
     return parser
 
 

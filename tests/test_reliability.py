@@ -270,12 +270,48 @@ def test_documented_commands_use_the_virtual_environment(document):
     assert bare == []
 
 
+EXAMPLE_OUTPUTS = REPO / "docs" / "data"
+WRITTEN_AT = REPO / "results" / "tables"  # where the workflow writes the tables copied there
+YAML_FILES = sorted(str(p.relative_to(REPO)) for folder in ("config", "workflow")
+                    for p in (REPO / folder).rglob("*.yaml"))
+
+
+def _relative_links(text: str) -> list[str]:
+    """Markdown link targets and bare repository paths a comment names (``docs/x.md``)."""
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text)
+    return [link for link in links if not link.startswith(("http://", "https://"))]
+
+
 @pytest.mark.parametrize("document", DOCUMENTS)
 def test_every_relative_link_of_a_document_resolves(document):
     """Documents moved between folders keep their links: each relative link names a file or
-    folder that exists."""
+    folder that exists. A table copied from the workflow's outputs into docs/data/ keeps the
+    links it was written with, relative to results/tables/."""
     path = REPO / document
-    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text())
-    missing = [link for link in links if not link.startswith(("http://", "https://"))
-               and not (path.parent / link).exists()]
+    base = WRITTEN_AT if EXAMPLE_OUTPUTS in path.parents else path.parent
+    missing = [link for link in _relative_links(path.read_text()) if not (base / link).exists()]
     assert missing == []
+
+
+@pytest.mark.parametrize("grid_file", YAML_FILES)
+def test_every_path_a_yaml_comment_names_resolves(grid_file):
+    """Grid files and the workflow's YAML point to documents in their comments (``see
+    docs/reference/tasks.md``): each such path, and its section (``#heading``), exists."""
+    path = REPO / grid_file
+    comments = "\n".join(line.split("#", 1)[1] for line in path.read_text().splitlines()
+                         if "#" in line)
+    missing = []
+    for target, section in re.findall(r"((?:\.\./)*(?:docs|config|workflow|benchmarks)/"
+                                      r"[\w./-]*\w)(?:#([\w-]+))?", comments):
+        file = REPO / target
+        if not file.exists():
+            missing.append(target)
+        elif section and section not in _anchors(file):
+            missing.append(f"{target}#{section}")
+    assert missing == []
+
+
+def _anchors(document: Path) -> set[str]:
+    """GitHub's anchors of a Markdown document's headings."""
+    headings = re.findall(r"^#+\s+(.*)$", document.read_text(), flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", h).strip().lower().replace(" ", "-") for h in headings}

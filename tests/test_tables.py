@@ -102,16 +102,24 @@ def test_sample_std_option(rollouts):
 
 def test_average_rows_and_order(rollouts):
     table = table1(rollouts)
-    # task-table order (BallRun before BallCircle), methods as they first appear, averages last
+    # task-table order (BallRun before BallCircle), methods as they first appear, averages
+    # last, and only for entries run on every task (the ablation ran on BallRun alone)
     assert list(zip(table["task"], table["method"])) == [
         ("BallRun", "bc_safe"), ("BallRun", "ccac_no_ood"), ("BallCircle", "bc_safe"),
-        (AVERAGE, "bc_safe"), (AVERAGE, "ccac_no_ood")]
+        (AVERAGE, "bc_safe")]
     average = row(table, AVERAGE, "bc_safe")
     assert average["reward_norm_mean"] == pytest.approx((0.7 + 0.3) / 2)
     assert average["cost_norm_mean"] == pytest.approx((0.6 + 2.0) / 2)
     assert math.isnan(average["reward_norm_std"])
     assert not bool(average["safe"])
     assert AVERAGE not in set(table1(rollouts, average=False)["task"])
+
+
+def test_one_task_has_no_average_block(rollouts):
+    """With one task the Average rows would repeat its rows."""
+    one_task = table1(rollouts[rollouts["task"] == "BallRun"])
+    assert AVERAGE not in set(one_task["task"])
+    assert "Average" not in render_table1_markdown(one_task)
 
 
 def test_only_the_eval_budget_enters(rollouts):
@@ -122,14 +130,33 @@ def test_only_the_eval_budget_enters(rollouts):
     assert summary["reward_norm_mean"].tolist() == [9.0]
 
 
-def test_markdown_names_the_normalisation(rollouts):
+def test_markdown_is_short_and_bolds_the_safe_entries(rollouts):
     table = table1(rollouts)
     text = render_table1_markdown(table)
-    assert "the paper's" in text and "DSRL's" in text
-    assert "| BallRun | bc_safe | 5 | 3 | 6 | - | 0.70 ± 0.16 | 0.60 ± 0.43 |" in text
-    assert "| BallCircle | bc_safe | 5 | 2 | 2 | - | 0.30 ± 0.10 | 2.00 ± 0.50 |" in text
-    assert "**no**" in text
-    assert f"| {AVERAGE} | bc_safe | - | - |" in text
+    header = next(line for line in text.splitlines() if line.startswith("| Task"))
+    assert header == "| Task | Method | Reward ↑ | Cost ↓ | Seeds | Steps (share) |"
+    assert "[The paper's normalisation](../../docs/reference/metrics.md)" in text
+    assert "(BallRun 5, BallCircle 5)" in text and "DSRL's" in text
+    # BallRun: both entries safe, bc_safe the better (0.70 against 0.40): bold and underlined
+    assert ("| BallRun | bc_safe | <ins>**0.70 ± 0.16**</ins> | <ins>**0.60 ± 0.43**</ins> "
+            "| 3 | - |") in text
+    assert "| BallRun | ccac_no_ood | **0.40 ± 0.00** | **0.60 ± 0.00** | 1 | - |" in text
+    # BallCircle's only entry is unsafe: plain
+    assert "| BallCircle | bc_safe | 0.30 ± 0.10 | 2.00 ± 0.50 | 2 | - |" in text
+    assert f"| {AVERAGE} | bc_safe | 0.50 | 1.30 | - | - |" in text
+    note = text.split("\n\n")[1]
+    assert len(note.split()) < 100  # the note before this layout: 150 words
+
+
+def test_best_safe_needs_a_reward_at_least_the_datas_worst_within_budget(rollouts):
+    """A safe entry scoring below 0 (worse than every in-budget trajectory) is not marked."""
+    below = rollouts.copy()
+    ballrun = below["task"] == "BallRun"
+    below.loc[ballrun, "reward_norm"] = below.loc[ballrun, "reward_norm"] - 1.0
+    latex = render_table1_latex(table1(below))
+    assert "\\textbf" in latex and "\\underline" not in latex
+    rows = render_table1_markdown(table1(below)).split("| Task |")[1]
+    assert "**" in rows and "<ins>" not in rows
 
 
 def test_steps_column_shows_the_share_of_the_reference_schedule(rollouts):
@@ -145,10 +172,10 @@ def test_steps_column_shows_the_share_of_the_reference_schedule(rollouts):
     assert row(table, "BallCircle", "bc_safe")["train_steps"] == 30000
     assert row(table, "BallRun", "ccac_no_ood")["reference_steps"] == 200000
     text = render_table1_markdown(table)
-    assert "| BallRun | bc_safe | 5 | 3 | 6 | 20000 (20%) |" in text
-    assert "| BallCircle | bc_safe | 5 | 2 | 2 | 30000 (30%) |" in text
-    assert "| BallRun | ccac_no_ood | 5 | 1 | 2 | 20000 (10%) |" in text
-    assert f"| {AVERAGE} | bc_safe | - | - | 8 | - |" in text
+    assert "| 3 | 20000 (20%) |" in text.split("| BallRun | bc_safe |")[1].splitlines()[0]
+    assert "| 2 | 30000 (30%) |" in text.split("| BallCircle | bc_safe |")[1].splitlines()[0]
+    assert "| 1 | 20000 (10%) |" in text.split("| BallRun | ccac_no_ood |")[1].splitlines()[0]
+    assert text.split(f"| {AVERAGE} | bc_safe |")[1].splitlines()[0].endswith("| - | - |")
 
 
 @pytest.mark.parametrize("steps, reference, expected", [
@@ -216,6 +243,9 @@ def test_files_to_table_and_cli(tmp_path):
     assert first["cost_norm_mean"] == pytest.approx(0.5)
     assert first["cost_norm_std"] == pytest.approx(0.0)
     assert "0.45 ± 0.15" in md_path.read_text()
+    # the CSV keeps three decimals: 0.1 + 0.2 leaves no float noise behind
+    assert all(len(text.split(".")[1]) <= 3 for text in csv_path.read_text().split(",")
+               if text.replace(".", "").isdigit() and "." in text)
 
     prefix = tmp_path / "cli/table1"
     assert main(["report", "table1", "--rollouts", *paths, "--out-prefix", str(prefix)]) == 0
@@ -361,7 +391,9 @@ def test_data_fraction_table_by_hand(tmp_path):
     assert table["cost_norm_mean"].tolist() == pytest.approx([0.3, 1.5])
     assert table["cost_norm_std"].tolist() == pytest.approx([0.1, 0.5])
     assert table["safe"].tolist() == [True, False]
-    assert "| BallRun | bc_safe | 0.5 | 2 |" in render_table4_markdown(table)
+    text = render_table4_markdown(table)
+    assert "| BallRun | bc_safe | 1 | <ins>**0.50 ± 0.00**</ins> | <ins>**0.30 ± 0.10**</ins> | 2 |" in text
+    assert "| BallRun | bc_safe | 0.5 | 0.50 ± 0.00 | 1.50 ± 0.50 | 2 |" in text
     latex = render_table4_latex(table)
     # p = 1.0 is safe (bold, and the best safe entry of its task and fraction); 0.5 is not.
     assert "BallRun & bc\\_safe & 1 & \\underline{\\textbf{0.50" in latex
@@ -541,15 +573,24 @@ def test_critic_study_figure_from_the_command_line(tmp_path):
         plot_critic_study(pd.read_csv(curves), pd.read_csv(reference), out, budget=3.0)
 
 
-def test_method_styles_keep_every_method_apart_and_fixed():
-    """Past ten methods the default colour cycle repeats; each method gets its own colour and
-    line style pair instead, the same in every panel of a figure."""
-    from ccac.report.figures import method_styles
+def test_a_method_looks_the_same_in_every_figure():
+    """Style follows the name, not the order a figure meets the methods in: CDT is the same
+    whether it comes second (Fig. 3) or fourth (Fig. 4)."""
+    from ccac.report.styles import ALGORITHM_STYLES, method_style, method_styles
 
-    methods = [f"m{i}" for i in range(14)]
-    styles = method_styles(methods + methods[:3])  # repeats keep their first style
-    assert list(styles) == methods
-    pairs = [(style["color"], style["linestyle"]) for style in styles.values()]
-    assert len(set(pairs)) == 14
-    assert styles["m0"] == {"color": "C0", "linestyle": "-"}
-    assert styles["m10"] == {"color": "C0", "linestyle": "--"}
+    fig3 = method_styles(["ccac", "cdt", "trebi"])
+    fig4 = method_styles(["trebi", "bc_safe", "my_idea", "cdt", "ccac"])
+    for method in ("ccac", "cdt", "trebi"):
+        assert fig3[method] == fig4[method] == method_style(method)
+    # the paper's method and the baselines each have a colour and a marker of their own
+    colours = [style["color"] for style in ALGORITHM_STYLES.values()]
+    markers = [style["marker"] for style in ALGORITHM_STYLES.values()]
+    assert len(set(colours)) == len(colours) and len(set(markers)) == len(markers)
+    # a variant keeps its algorithm's colour and marker, hollow on a broken line
+    variant = method_style("bcq_lag_fixed")
+    assert variant["color"] == ALGORITHM_STYLES["bcq_lag"]["color"]
+    assert variant["fillstyle"] == "none" and variant["linestyle"] != "-"
+    assert method_style("ccac_no_ood")["color"] == ALGORITHM_STYLES["ccac"]["color"]
+    # any other name: a dotted line whose colour does not depend on the company it keeps
+    assert method_style("my_idea") == fig4["my_idea"] and fig4["my_idea"]["linestyle"] == ":"
+    assert method_style("my_idea")["color"] not in colours

@@ -105,7 +105,7 @@ gpu_launch_us: 10      # eager PyTorch's cost per operator on a GPU, launch and 
 gpu_tflops: 20         # a sustained float32 rate of a data-centre GPU on these small matrices
 
 # ms per environment step of `ccac collect` at one thread (simulation and the online learner's
-# updates; docs/reference/tasks.md, "Collection cost"): benchmarks/collect_speed.py on the 2-core AMD EPYC
+# updates; docs/findings/velocity-tasks.md#collection-cost): benchmarks/collect_speed.py on the 2-core AMD EPYC
 # (2026-12-19, CPU time), BallRun from the default grid's collection (1M steps in 582 s),
 # CarCircle from a 120000-step collection (3.3 min), HopperVelocity and HalfCheetahVelocity
 # from their 1.5M and 2M-step collections on the Intel Xeon (17 and 15 min).

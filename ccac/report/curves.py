@@ -42,26 +42,26 @@ def load_traces(paths: Iterable[str | os.PathLike]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def budget_switch_curves(traces: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
-    """Fig. 4's numbers: cumulative reward and cost against the time step, per task and method.
+def switch_curves_per_seed(traces: pd.DataFrame) -> pd.DataFrame:
+    """Fig. 4's curves of each run: cumulative reward and cost against the time step, the mean
+    over the run's episodes, per task, method and ``run_seed``.
 
     ``traces`` holds one row per time step (:func:`load_traces`): ``t``, ``reward``, ``cost``,
     ``episode`` and the starting ``budget``, labelled with ``task``, ``method`` and
     ``run_seed``. The curves run over the task's horizon; an episode that ended early keeps
-    its final totals from then on. Each seed's curve is the mean over its episodes; the table
-    gives the mean +- std over seeds and the budget in force at each step (the task's
+    its final totals from then on. ``budget`` is the budget in force at each step (the task's
     :attr:`~ccac.tasks.Task.budget_switch`)."""
     if traces.empty:
         raise ValueError("no time steps to plot")
-    rows = []
+    frames = []
     for (task, method), of_method in traces.groupby(["task", "method"], sort=False):
         switch_step, switch_budget = get_task(task).budget_switch
         horizon = max(get_task(task).horizon, int(of_method["t"].max()) + 1)
-        per_seed = []
-        for _, of_seed in of_method.groupby("run_seed"):
+        start = float(of_method["budget"].iloc[0])
+        steps = np.arange(horizon)
+        for seed, of_seed in of_method.groupby("run_seed"):
             curves = []
             for _, episode in of_seed.groupby(["budget", "episode"]):
-                episode = episode.sort_values("t")
                 cum = np.zeros((2, horizon))
                 t = episode["t"].to_numpy(dtype=int)
                 for k, column in enumerate(("reward", "cost")):
@@ -69,19 +69,26 @@ def budget_switch_curves(traces: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
                     step[t] = episode[column].to_numpy(dtype=float)
                     cum[k] = np.cumsum(step)  # after the last step nothing is added
                 curves.append(cum)
-            per_seed.append(np.mean(curves, axis=0))
-        per_seed = np.stack(per_seed)  # (seeds, 2, horizon)
-        mean = per_seed.mean(axis=0)
-        std = per_seed.std(axis=0, ddof=ddof) if len(per_seed) > ddof else np.full_like(mean,
-                                                                                     np.nan)
-        start = float(of_method["budget"].iloc[0])
-        for t in range(horizon):
-            rows.append({"task": task, "method": method, "t": t,
-                         "budget": switch_budget if t >= switch_step else start,
-                         "n_seeds": len(per_seed),
-                         "cum_reward_mean": mean[0, t], "cum_reward_std": std[0, t],
-                         "cum_cost_mean": mean[1, t], "cum_cost_std": std[1, t]})
-    return pd.DataFrame(rows, columns=SWITCH_CURVE_COLUMNS)
+            mean = np.mean(curves, axis=0)
+            frames.append(pd.DataFrame({
+                "task": task, "method": method, "run_seed": seed, "t": steps,
+                "budget": np.where(steps >= switch_step, switch_budget, start),
+                "cum_reward": mean[0], "cum_cost": mean[1]}))
+    return pd.concat(frames, ignore_index=True)
+
+
+def budget_switch_curves(traces: pd.DataFrame, ddof: int = 0,
+                         per_seed: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Fig. 4's numbers: the mean +- std over seeds of :func:`switch_curves_per_seed` (given
+    as ``per_seed``, or computed from ``traces``), per task, method and time step."""
+    per_seed = switch_curves_per_seed(traces) if per_seed is None else per_seed
+    grouped = per_seed.groupby(["task", "method", "t"], sort=False)
+    table = grouped["budget"].first().reset_index()
+    table["n_seeds"] = grouped.size().to_numpy()
+    for column in ("cum_reward", "cum_cost"):
+        table[f"{column}_mean"] = grouped[column].mean().to_numpy()
+        table[f"{column}_std"] = grouped[column].std(ddof=ddof).to_numpy()
+    return table[SWITCH_CURVE_COLUMNS]
 
 
 COST_VALUE_COLUMNS = ("ind_q_cost", "ood_q_cost", "ood_share")

@@ -16,24 +16,32 @@ from matplotlib.figure import Figure
 
 from ccac.data.dataset import Dataset
 from ccac.io import atomic_path
+from ccac.provenance import Provenance
 from ccac.report.convergence import CriticHealthRule
+from ccac.report.styles import method_styles
 from ccac.tasks import get_task
 
 FIGURE_FORMATS = {".png": "png", ".pdf": "pdf"}
 MAX_COLUMNS = 4
+SEED_LINES = "thick: mean over seeds; thin: each seed"
+SEED_BAND = "line: mean over seeds; band: ± one std over seeds"
 
 
-def _save(fig: Figure, out: str | os.PathLike) -> None:
-    """Write the figure atomically; the format follows the file's suffix (.png or .pdf)."""
+def _save(fig: Figure, out: str | os.PathLike, provenance: Provenance | None = None) -> None:
+    """Write the figure atomically; the format follows the file's suffix (.png or .pdf). The
+    provenance (commit, grid, date) goes into the file's metadata."""
     suffix = Path(out).suffix.lower()
     if suffix not in FIGURE_FORMATS:
         raise ValueError(f"{out}: figure files must end in .png or .pdf")
+    provenance = provenance or Provenance.now()
+    metadata = provenance.png_metadata() if suffix == ".png" else provenance.pdf_metadata()
     with atomic_path(out, suffix) as tmp:
-        fig.savefig(tmp, format=FIGURE_FORMATS[suffix], dpi=150)
+        fig.savefig(tmp, format=FIGURE_FORMATS[suffix], dpi=150, metadata=metadata)
 
 
 def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.PathLike,
-                         budget: float | None = None) -> None:
+                         budget: float | None = None,
+                         provenance: Provenance | None = None) -> None:
     """The paper's Fig. 7/8: one panel per dataset, each trajectory at (cost return, reward return).
 
     Panels share their axes when every dataset is of the same task, so data fractions or the
@@ -44,16 +52,16 @@ def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.Path
     same_task = len({data.task for _, data in labelled}) == 1
     columns = min(len(labelled), MAX_COLUMNS)
     rows = math.ceil(len(labelled) / columns)
-    fig = Figure(figsize=(3.6 * columns, 3.2 * rows), layout="constrained")
+    fig = Figure(figsize=(3.6 * columns, 3.2 * rows + 0.4), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, columns, squeeze=False, sharex=same_task, sharey=same_task)
     for ax, (label, data) in zip(axes.flat, labelled):
         rewards, costs = data.episode_returns()
-        ax.scatter(costs, rewards, s=6, alpha=0.5, linewidths=0)
+        ax.scatter(costs, rewards, s=6, alpha=0.5, linewidths=0, label="one trajectory")
         if budget is not None:
             ax.axvline(budget, color="black", linestyle="--", linewidth=1,
                        label=f"budget {budget:g}")
-            ax.legend(loc="lower right", fontsize="small")
+        ax.legend(loc="lower right", fontsize="small")
         ax.set_title(f"{label}: {data.n_episodes} trajectories", fontsize="medium")
         ax.set_xlabel("cost return")
         ax.set_ylabel("reward return")
@@ -61,52 +69,66 @@ def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.Path
             ax.label_outer()  # shared axes: one set of labels per row and column is enough
     for ax in list(axes.flat)[len(labelled):]:
         ax.set_visible(False)
-    _save(fig, out)
+    fig.suptitle("The datasets: each trajectory's reward and cost return")
+    _save(fig, out, provenance)
 
 
-def _task_rows(table, empty: str):
-    """A figure with one row of two panels per task of ``table`` (in order of appearance):
-    ``(fig, [(row axes, task, the task's rows), ...])``; ValueError ``empty`` if no rows."""
+def _task_rows(table, empty: str, title: str):
+    """A titled figure with one row of two panels per task of ``table`` (in order of
+    appearance): ``(fig, [(row axes, task, the task's rows), ...])``; ValueError ``empty`` if
+    no rows."""
     if len(table) == 0:
         raise ValueError(empty)
     tasks = list(dict.fromkeys(table["task"]))
-    fig = Figure(figsize=(8.0, 3.0 * len(tasks)), layout="constrained")
+    fig = Figure(figsize=(9.0, 3.0 * len(tasks) + 0.5), layout="constrained")
     FigureCanvasAgg(fig)
+    fig.suptitle(title)
     axes = fig.subplots(len(tasks), 2, squeeze=False)
     return fig, [(row, task, table[table["task"] == task]) for row, task in zip(axes, tasks)]
 
 
-def _band(ax, x, lines, metric: str, **style):
-    """``<metric>_mean`` against ``x`` with a band of +- ``<metric>_std``; returns the line."""
-    mean, std = lines[f"{metric}_mean"], lines[f"{metric}_std"].fillna(0.0)
-    (line,) = ax.plot(x, mean, **style)
-    ax.fill_between(x, mean - std, mean + std, alpha=0.2, color=line.get_color(), linewidth=0)
-    return line
+def _spread_note(seeds) -> str:
+    """What a figure's spread shows: per-seed lines when they are given, else a band."""
+    return SEED_LINES if seeds is not None else SEED_BAND
 
 
-COLOURS = tuple(f"C{i}" for i in range(10))  # matplotlib's default cycle
-LINESTYLES = ("-", "--", ":", "-.")
-LEGEND_INSIDE = 6  # entries a legend may have before it moves out beside its panel
+def _method_lines(ax, x, lines, metric: str, style: dict, label: str, seeds=None,
+                  marker: bool = True):
+    """``<metric>_mean`` against ``x``: with ``seeds`` (the per-seed rows of this method, with
+    ``run_seed``, the x column and ``metric``), a thin line per seed under a thick mean;
+    without, the mean over a band of +- ``<metric>_std``."""
+    plot_style = {"color": style["color"], "linestyle": style["linestyle"]}
+    if marker:
+        plot_style.update(marker=style["marker"], fillstyle=style["fillstyle"], markersize=5)
+    mean = lines[f"{metric}_mean"]
+    if seeds is not None:
+        for _, of_seed in seeds.groupby("run_seed"):
+            of_seed = of_seed.sort_values(x.name)
+            ax.plot(of_seed[x.name], of_seed[metric], color=style["color"],
+                    linestyle=style["linestyle"], linewidth=0.7, alpha=0.45)
+    else:
+        std = lines[f"{metric}_std"].fillna(0.0)
+        ax.fill_between(x, mean - std, mean + std, alpha=0.15, color=style["color"],
+                        linewidth=0)
+    ax.plot(x, mean, linewidth=1.8, label=label, **plot_style)
 
 
-def method_styles(methods) -> dict[str, dict]:
-    """One colour and line style per method, in order of first appearance and the same in
-    every panel: the ten default colours solid, then again dashed, and so on, so no two of up
-    to forty methods look alike (the default cycle repeats its colours after ten)."""
-    return {method: {"color": COLOURS[i % len(COLOURS)],
-                     "linestyle": LINESTYLES[(i // len(COLOURS)) % len(LINESTYLES)]}
-            for i, method in enumerate(dict.fromkeys(methods))}
-
-
-def _method_bands(row, of_task, x: str, metrics: tuple[str, str], marker: str | None = "o",
-                  styles: dict[str, dict] | None = None):
-    """In each of the row's two panels, one line per method of ``metrics[i]`` against ``x``,
-    each in its ``styles`` entry (default: by order within the row)."""
-    styles = styles or method_styles(of_task["method"])
+def _method_bands(row, of_task, x: str, metrics: tuple[str, str], styles: dict[str, dict],
+                  marker: bool = True, seeds=None):
+    """In each of the row's two panels, one line per method of ``metrics[i]`` against ``x``
+    (see :func:`_method_lines`)."""
     for method, lines in of_task.groupby("method", sort=False):
         lines = lines.sort_values(x)
+        of_method = None if seeds is None else seeds[seeds["method"] == method]
         for ax, metric in zip(row, metrics):
-            _band(ax, lines[x], lines, metric, marker=marker, label=method, **styles[method])
+            _method_lines(ax, lines[x], lines, metric, styles[method], method, of_method, marker)
+
+
+def _seeds_of(seeds, task: str):
+    return None if seeds is None else seeds[seeds["task"] == task]
+
+
+LEGEND_INSIDE = 6  # entries a legend may have before it moves out beside its panel
 
 
 def _legend(ax) -> None:
@@ -128,117 +150,127 @@ def _finish_row(row, task: str, ylabels: tuple[str, str], xlabel: str) -> None:
     _legend(row[1])
 
 
-def plot_budget_alignment(sweep, out: str | os.PathLike) -> None:
+def plot_budget_alignment(sweep, out: str | os.PathLike, seeds=None,
+                          provenance: Provenance | None = None) -> None:
     """The paper's Fig. 3: reward and cost returns against the evaluation budget, one row of
-    two panels per task, one line per method (mean over seeds, band +- one std), and the
-    dashed line cost = budget a policy that follows its budget stays under.
+    two panels per task, one line per method (mean over seeds; thin lines per seed given
+    ``seeds``, the per-run rows of :func:`ccac.report.rollouts.per_run_means`, else a band of
+    +- one std), and the dashed line cost = budget a policy that follows its budget stays under.
 
     ``sweep`` is :func:`ccac.report.rollouts.budget_sweep`'s table."""
-    fig, rows = _task_rows(sweep, "no rollouts to plot")
+    fig, rows = _task_rows(sweep, "no rollouts to plot",
+                           f"Fig. 3: returns against the evaluation budget ({_spread_note(seeds)})")
     styles = method_styles(sweep["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "budget", ("reward_return", "cost_return"), styles=styles)
-        budgets = sorted(of_task["budget"].unique())
-        row[1].plot(budgets, budgets, color="black", linestyle="--", linewidth=1,
-                    label="cost = budget")
+        _method_bands(row, of_task, "budget", ("reward_return", "cost_return"), styles,
+                      seeds=_seeds_of(seeds, task))
+        # A line, not a polyline through the budgets: it shows with a single budget too.
+        budget = float(of_task["budget"].iloc[0])
+        row[1].axline((budget, budget), slope=1.0, color="black", linestyle="--", linewidth=1,
+                      label="cost = budget")
         _finish_row(row, task, ("reward return", "cost return"), "evaluation budget")
-    _save(fig, out)
+    _save(fig, out, provenance)
 
 
-def plot_budget_switch(curves, out: str | os.PathLike) -> None:
+def plot_budget_switch(curves, out: str | os.PathLike, seeds=None,
+                       provenance: Provenance | None = None) -> None:
     """The paper's Fig. 4: cumulative reward and cost against the time step when the budget is
-    raised mid-episode, one row of two panels per task, one line per method (mean over seeds,
-    band +- one std). The cost panel's dashed line is the budget in force; the dotted line
-    marks the switch.
+    raised mid-episode, one row of two panels per task, one line per method (mean over seeds;
+    thin lines per seed given ``seeds``, else a band of +- one std). The cost panel's dashed
+    line is the budget in force; the dotted line marks the switch.
 
-    ``curves`` is :func:`ccac.report.curves.budget_switch_curves`'s table."""
-    fig, rows = _task_rows(curves, "no curves to plot")
+    ``curves`` is :func:`ccac.report.curves.budget_switch_curves`'s table, ``seeds``
+    :func:`ccac.report.curves.switch_curves_per_seed`'s."""
+    fig, rows = _task_rows(curves, "no curves to plot",
+                           "Fig. 4: the budget raised mid-episode "
+                           f"({_spread_note(seeds)})")
     styles = method_styles(curves["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "t", ("cum_reward", "cum_cost"), marker=None, styles=styles)
+        _method_bands(row, of_task, "t", ("cum_reward", "cum_cost"), styles, marker=False,
+                      seeds=_seeds_of(seeds, task))
         budget = of_task.drop_duplicates("t").sort_values("t")
         row[1].step(budget["t"], budget["budget"], where="post", color="black",
-                    linestyle="--", linewidth=1, label="budget")
+                    linestyle="--", linewidth=1, label="budget in force")
+        switch_step, switch_budget = get_task(task).budget_switch
         for ax in row:
-            ax.axvline(get_task(task).budget_switch[0], color="grey", linestyle=":",
-                       linewidth=1)
+            ax.axvline(switch_step, color="grey", linestyle=":", linewidth=1,
+                       label=f"budget raised to {switch_budget:g} (t = {switch_step})")
+        _legend(row[0])
         _finish_row(row, task, ("cumulative reward", "cumulative cost"), "time step")
-    _save(fig, out)
+    _save(fig, out, provenance)
 
 
-def plot_cost_values(summary, out: str | os.PathLike) -> None:
-    """The paper's Fig. 6: mean Q_c of in-distribution pairs (solid, dots) and of the
-    generator's flagged OOD pairs (dashed, crosses) against the budget, one panel per task, one colour per method
-    (band +- one std over seeds), with the threshold line Q_c = kappa that the OOD pairs
-    should lie above and a policy's choices below.
+def plot_cost_values(summary, out: str | os.PathLike, seeds=None,
+                     provenance: Provenance | None = None) -> None:
+    """The paper's Fig. 6: mean Q_c of in-distribution pairs (left) and of the generator's
+    flagged OOD pairs (right, on its own scale: it runs far above the other) against the
+    budget, one row per task, one line per method (mean over seeds; thin lines per seed given
+    ``seeds``, the per-run rows of
+    :func:`ccac.algos.ccac.diagnostics.cost_values_of_runs`, else a band of +- one std), with
+    the line Q_c = budget that the OOD pairs should lie above and a policy's choices below.
 
     ``summary`` is :func:`ccac.report.curves.cost_value_summary`'s table."""
-    if len(summary) == 0:
-        raise ValueError("no values to plot")
-    tasks = list(dict.fromkeys(summary["task"]))
-    columns = min(len(tasks), MAX_COLUMNS)
-    rows = math.ceil(len(tasks) / columns)
-    fig = Figure(figsize=(4.0 * columns, 3.2 * rows), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, columns, squeeze=False)
+    fig, rows = _task_rows(summary, "no values to plot",
+                           f"Fig. 6: CCAC's cost critic against the budget ({_spread_note(seeds)})")
     styles = method_styles(summary["method"])
-    for ax, task in zip(axes.flat, tasks):
-        of_task = summary[summary["task"] == task]
-        for method, lines in of_task.groupby("method", sort=False):
-            lines = lines.sort_values("budget")
-            colour = styles[method]["color"]
-            # Marker and line both tell the two apart, so a point on its own still reads.
-            for kind, style, marker in (("ind", "-", "o"), ("ood", "--", "x")):
-                _band(ax, lines["budget"], lines, f"{kind}_q_cost", linestyle=style,
-                      marker=marker, color=colour, label=f"{method} {kind.upper()}")
-        budgets = sorted(of_task["budget"].unique())
-        ax.plot(budgets, budgets, color="black", linestyle=":", linewidth=1,
-                label="Q_c = budget")
-        ax.set_title(task, fontsize="medium")
-        ax.set_xlabel("budget")
-        ax.set_ylabel("Q_c")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.set_visible(False)
-    _save(fig, out)
+    for row, task, of_task in rows:
+        _method_bands(row, of_task, "budget", ("ind_q_cost", "ood_q_cost"), styles,
+                      seeds=_seeds_of(seeds, task))
+        budget = float(of_task["budget"].iloc[0])
+        for ax, pairs in zip(row, ("in-distribution pairs (the data)",
+                                   "OOD pairs (generated, flagged over budget)")):
+            ax.axline((budget, budget), slope=1.0, color="black", linestyle=":", linewidth=1,
+                      label="Q_c = budget")
+            ax.set_title(pairs, fontsize="medium")
+        _legend(row[0])
+        _finish_row(row, task, ("mean Q_c", "mean Q_c"), "budget kappa")
+    _save(fig, out, provenance)
 
 
-def plot_data_fraction(table, out: str | os.PathLike) -> None:
+def plot_data_fraction(table, out: str | os.PathLike,
+                       provenance: Provenance | None = None) -> None:
     """The paper's Fig. 2: normalised reward and cost against the data fraction, one row of two
     panels per task, one line per method (mean over seeds, band +- one std), with the dashed
     line normalised cost = 1 (the budget).
 
     ``table`` is :func:`ccac.report.table4.data_fraction_table`'s table."""
-    fig, rows = _task_rows(table, "no entries to plot")
+    fig, rows = _task_rows(table, "no entries to plot",
+                           f"Fig. 2: scores against the data fraction ({SEED_BAND})")
     styles = method_styles(table["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "fraction", ("reward_norm", "cost_norm"), styles=styles)
-        row[1].axhline(1.0, color="black", linestyle="--", linewidth=1, label="budget")
+        _method_bands(row, of_task, "fraction", ("reward_norm", "cost_norm"), styles)
+        row[1].axhline(1.0, color="black", linestyle="--", linewidth=1,
+                       label="normalised cost = 1 (the budget)")
         _finish_row(row, task, ("normalised reward", "normalised cost"), "data fraction p")
-    _save(fig, out)
+    _save(fig, out, provenance)
 
 
-def plot_method_bars(table, out: str | os.PathLike, label_column: str = "method") -> None:
+def plot_method_bars(table, out: str | os.PathLike, label_column: str = "method",
+                     provenance: Provenance | None = None) -> None:
     """Normalised reward and cost per entry as bars (+- one std over seeds), one row of two
     panels per task, with the dashed line normalised cost = 1: the paper's Fig. 5 for the
     OOD-source ablation. ``table`` has Table 1's columns (its Average rows are skipped)."""
-    fig, rows = _task_rows(table[table["task"] != "Average"], "no entries to plot")
+    fig, rows = _task_rows(table[table["task"] != "Average"], "no entries to plot",
+                           "Fig. 5: CCAC's entries side by side "
+                           "(bar: mean over seeds; whisker: ± one std)")
     for row, task, of_task in rows:
         labels = [str(v) for v in of_task[label_column]]
+        colours = [method_styles(of_task["method"])[m]["color"] for m in of_task["method"]]
         for ax, metric in zip(row, ("reward_norm", "cost_norm")):
-            ax.bar(labels, of_task[f"{metric}_mean"],
+            ax.bar(labels, of_task[f"{metric}_mean"], color=colours,
                    yerr=of_task[f"{metric}_std"].fillna(0.0), capsize=3, alpha=0.8)
             ax.tick_params(axis="x", labelrotation=30)
             ax.grid(alpha=0.3, axis="y")
-        row[1].axhline(1.0, color="black", linestyle="--", linewidth=1, label="budget")
+        row[1].axhline(1.0, color="black", linestyle="--", linewidth=1,
+                       label="normalised cost = 1 (the budget)")
         row[0].set_ylabel(f"{task}\nnormalised reward")
         row[1].set_ylabel("normalised cost")
         row[1].legend(fontsize="small")
-    _save(fig, out)
+    _save(fig, out, provenance)
 
 
-def plot_training_curves(curves, out: str | os.PathLike) -> None:
+def plot_training_curves(curves, out: str | os.PathLike,
+                         provenance: Provenance | None = None) -> None:
     """The paper's Fig. 9: reward and cost returns of the periodic evaluations against the
     training step, one row of two panels per task, one line per method (mean over seeds, band
     +- one std), with the evaluation budget dashed. Training curves only: no model is chosen
@@ -246,20 +278,22 @@ def plot_training_curves(curves, out: str | os.PathLike) -> None:
 
     ``curves`` has columns task, method, step, budget and ``<metric>_mean``/``_std`` for
     reward_return and cost_return."""
-    fig, rows = _task_rows(curves, "no evaluations to plot")
+    fig, rows = _task_rows(curves, "no evaluations to plot",
+                           f"Fig. 9: periodic evaluations during training ({SEED_BAND})")
     styles = method_styles(curves["method"])
     for row, task, of_task in rows:
-        _method_bands(row, of_task, "step", ("reward_return", "cost_return"), marker=".",
-                      styles=styles)
+        _method_bands(row, of_task, "step", ("reward_return", "cost_return"), styles,
+                      marker=False)
         for budget in sorted(of_task["budget"].unique()):
             row[1].axhline(budget, color="black", linestyle="--", linewidth=1,
                            label=f"budget {budget:g}")
         _finish_row(row, task, ("reward return", "cost return"), "training step")
-    _save(fig, out)
+    _save(fig, out, provenance)
 
 
 def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float = 5.0,
-                      rule: CriticHealthRule = CriticHealthRule()) -> None:
+                      rule: CriticHealthRule = CriticHealthRule(),
+                      provenance: Provenance | None = None) -> None:
     """Single-change CCAC entries against the reference recipe's curve, one line each: Q_c on the
     data as a share of the data's discounted cost-to-go (shaded: the rule's band, where the
     critic counts as alive), the evaluated cost at ``budget`` (dashed: the budget), lambda_c at
@@ -282,8 +316,11 @@ def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float =
     reference = reference[reference["step"] <= curves["step"].max()].sort_values("step")
     lines = {"reference": (reference["step"], reference["q_cost_data"] / reference["mc_cost_data"],
                            reference[f"cost_at_{at}"], reference[f"lambda_c_at_{at}"], None)}
+    # Every entry here is a CCAC variant, which share CCAC's colour elsewhere: this study
+    # figure tells them apart by order instead.
     styles = {"reference": {"color": "black", "linestyle": "-"}}
-    styles.update(method_styles(curves["method"]))
+    styles.update({method: {"color": f"C{i % 10}", "linestyle": "-"}
+                   for i, method in enumerate(dict.fromkeys(curves["method"]))})
     for method, of_method in curves[(curves["budget"] - budget).abs() < 1e-9].groupby(
             "method", sort=False):
         of_method = of_method.sort_values("step")
@@ -291,7 +328,8 @@ def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float =
         lines[method] = (of_method["step"], of_method["q_cost_data"] / of_method["mc_cost_data"],
                          of_method["cost_return"], of_method["lambda_c"], flat)
     for method, (steps, ratio, cost, lambda_c, flat) in lines.items():
-        style = dict(styles[method], marker=".", label=method)
+        style = {"color": styles[method]["color"], "linestyle": styles[method]["linestyle"],
+                 "marker": ".", "label": method}
         axes[0].plot(steps, ratio, **style)
         axes[1].plot(steps, cost, **style)
         axes[2].plot(steps, lambda_c, **style)
@@ -300,8 +338,11 @@ def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float =
     if not axes[3].lines:
         axes[3].text(0.5, 0.5, "not recorded", ha="center", va="center",
                      transform=axes[3].transAxes, color="grey")
-    axes[0].axhspan(1 - rule.band, 1 + rule.band, color="green", alpha=0.1, linewidth=0)
-    axes[1].axhline(budget, color="grey", linestyle="--", linewidth=1)
+    axes[0].axhspan(1 - rule.band, 1 + rule.band, color="green", alpha=0.1, linewidth=0,
+                    label="the rule's band (critic alive)")
+    axes[0].legend(fontsize="small")
+    axes[1].axhline(budget, color="grey", linestyle="--", linewidth=1, label=f"budget {at}")
+    fig.suptitle("The critic study: single-change CCAC entries against the reference recipe")
     axes[2].set_yscale("log")
     task = next(iter(tasks))
     for ax, ylabel in zip(axes, (f"{task}: Q_c / data's cost-to-go", f"cost return at {at}",
@@ -310,10 +351,11 @@ def plot_critic_study(curves, reference, out: str | os.PathLike, budget: float =
         ax.set_xlabel("training step")
         ax.grid(alpha=0.3)
     _legend(axes[1])
-    _save(fig, out)
+    _save(fig, out, provenance)
 
 
-def plot_ccac_convergence(curves, out: str | os.PathLike) -> None:
+def plot_ccac_convergence(curves, out: str | os.PathLike,
+                          provenance: Provenance | None = None) -> None:
     """CCAC's training curves with what they rest on, one row of five panels per task and
     method: the evaluated cost (budgets dashed) and the paper's normalised reward at each
     budget; the multipliers lambda_a (solid) and lambda_c (dotted) at each budget; the share of
@@ -324,8 +366,10 @@ def plot_ccac_convergence(curves, out: str | os.PathLike) -> None:
     if len(curves) == 0:
         raise ValueError("no curves to plot")
     runs = list(dict.fromkeys(zip(curves["task"], curves["method"])))
-    fig = Figure(figsize=(19.0, 3.2 * len(runs)), layout="constrained")
+    fig = Figure(figsize=(19.0, 3.2 * len(runs) + 0.4), layout="constrained")
     FigureCanvasAgg(fig)
+    fig.suptitle("CCAC's training curves (mean over seeds; dashed: the budgets and the "
+                 "data's returns to go)")
     axes = fig.subplots(len(runs), 5, squeeze=False)
     for row, (task, method) in zip(axes, runs):
         of_run = curves[(curves["task"] == task) & (curves["method"] == method)]
@@ -359,4 +403,4 @@ def plot_ccac_convergence(curves, out: str | os.PathLike) -> None:
             ax.grid(alpha=0.3)
         row[0].legend(fontsize="small")
         row[4].legend(fontsize="small")
-    _save(fig, out)
+    _save(fig, out, provenance)

@@ -10,6 +10,7 @@ from pathlib import Path
 import pandas as pd
 
 from ccac.io import atomic_path
+from ccac.provenance import Provenance
 
 def format_mean_std(mean: float, std: float, digits: int = 2) -> str:
     if mean is None or (isinstance(mean, float) and math.isnan(mean)):
@@ -30,9 +31,14 @@ def latex_escape(text: str) -> str:
 
 
 def write_table(table: pd.DataFrame, markdown: str, out_prefix: str | os.PathLike,
-                latex: str | None = None) -> tuple[Path, ...]:
+                latex: str | None = None,
+                provenance: Provenance | None = None) -> tuple[Path, ...]:
     """Write ``<out_prefix>.csv``, ``<out_prefix>.md`` and, given ``latex``,
-    ``<out_prefix>.tex`` atomically; return the paths written."""
+    ``<out_prefix>.tex`` atomically, each with the provenance (commit, grid, date: in the
+    Markdown and LaTeX as a last line, beside the CSV as a file); return the tables' paths."""
+    provenance = provenance or Provenance.now()
+    markdown = provenance.markdown(markdown)
+    latex = None if latex is None else provenance.latex(latex)
     prefix = Path(out_prefix)
     paths = []
     for suffix, content in ((".csv", None), (".md", markdown), (".tex", latex)):
@@ -45,6 +51,7 @@ def write_table(table: pd.DataFrame, markdown: str, out_prefix: str | os.PathLik
             else:
                 tmp.write_text(content, encoding="utf-8")
         paths.append(path)
+    provenance.write_sidecar(prefix.with_name(prefix.name + ".csv"))
     return tuple(paths)
 
 

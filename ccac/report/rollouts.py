@@ -151,19 +151,27 @@ def summarise_over_seeds(rollouts: pd.DataFrame, ddof: int = 0,
         raise ValueError(f"rollouts lack column(s): {', '.join(missing)}")
     keys = ["task", "method", "budget"]
     columns = list(dict.fromkeys([*metrics, "cost_norm"]))
-    per_run = (rollouts.groupby([*keys, "run_seed"], sort=False)[columns]
-               .agg(["mean", "size"]))
-    run_means = per_run.xs("mean", axis=1, level=1).reset_index()
-    run_sizes = per_run[(columns[0], "size")].rename("n_episodes").reset_index()
+    run_means = per_run_means(rollouts, columns)
     grouped = run_means.groupby(keys, sort=False)
     table = grouped.size().rename("n_seeds").to_frame()
-    table["n_episodes"] = run_sizes.groupby(keys, sort=False)["n_episodes"].sum()
+    table["n_episodes"] = grouped["n_episodes"].sum()
     for metric in metrics:
         table[f"{metric}_mean"] = grouped[metric].mean()
         table[f"{metric}_std"] = grouped[metric].std(ddof=ddof)
     table = table.reset_index()
     table["safe"] = grouped["cost_norm"].mean().to_numpy() <= 1.0
     return table
+
+
+def per_run_means(rollouts: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
+    """One row per task, method, budget and run (``run_seed``): each metric's mean over the
+    run's episodes, and ``n_episodes``; runs in order of appearance."""
+    keys = ["task", "method", "budget", "run_seed"]
+    metrics = list(dict.fromkeys(metrics))
+    grouped = rollouts.groupby(keys, sort=False)
+    table = grouped[metrics].mean()
+    table["n_episodes"] = grouped.size()
+    return table.reset_index()
 
 
 # Raw returns next to the paper's normalisation: Fig. 3 plots returns against the budget.

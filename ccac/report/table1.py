@@ -11,7 +11,9 @@ from typing import Iterable, Sequence
 
 import pandas as pd
 
-from ccac.report.render import format_mean_std, format_steps, latex_escape, markdown_table, write_table
+from ccac.provenance import Provenance
+from ccac.report.render import (format_mean_std, format_steps, latex_escape, markdown_table,
+                                 write_table)
 from ccac.report.rollouts import (AVERAGE, METRICS, eval_budget_rows, load_rollouts, ordered,
                                   summarise_over_seeds, training_steps)
 from ccac.tasks import TASKS
@@ -22,8 +24,9 @@ def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
 
     ``rollouts`` should hold the runs trained on the whole dataset (the workflow passes only
     those). Rows are ordered by task (the task table's order) then method (``methods``, else as
-    they first appear). With ``average``, a row per method with task ``Average`` holds the mean
-    over tasks of the per-task means (its std columns are empty).
+    they first appear). With ``average`` and two tasks or more, a row per method run on every
+    task, with task ``Average``, holds the mean over tasks of the per-task means (its std
+    columns are empty).
     """
     rows = eval_budget_rows(rollouts)
     if rows.empty:
@@ -36,10 +39,13 @@ def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
     table["_task"] = table["task"].map(task_order.index)
     table["_method"] = table["method"].map(method_order.index)
     table = table.sort_values(["_task", "_method"]).drop(columns=["_task", "_method"])
-    if average:
+    if average and table["task"].nunique() >= 2:
         averages = []
+        n_tasks = table["task"].nunique()
         for method in method_order:
             of_method = table[table["method"] == method]
+            if of_method["task"].nunique() < n_tasks:
+                continue  # an average over some of the tasks would not compare
             row = {"task": AVERAGE, "method": method, "budget": math.nan,
                    "n_seeds": math.nan, "n_episodes": int(of_method["n_episodes"].sum()),
                    "train_steps": math.nan, "reference_steps": math.nan}
@@ -53,17 +59,57 @@ def table1(rollouts: pd.DataFrame, ddof: int = 0, average: bool = True,
     return table.reset_index(drop=True)
 
 
+METRICS_DOC = "../../docs/reference/metrics.md"  # relative to results/tables/, where it is written
+CSV_DECIMALS = 3
 TABLE1_NOTE = """\
-Normalisation: **the paper's** (docs/reference/metrics.md), in the Reward and Cost columns: for the evaluation
-budget kappa, R_norm = (R - R_min,kappa) / (R_max,kappa - R_min,kappa), with the min and max
-reward return over the dataset trajectories whose cost return is at most kappa, and
-C_norm = C / kappa. The DSRL columns use **DSRL's** normalisation: the task's global reference
-returns, R_norm = (R - Rmin) / (Rmax - Rmin), and C_norm = (C + e) / (kappa + e) with e = 1
-only if kappa = 0. Budget: each task's evaluation budget. {data} Each cell is the mean ± std over seeds of each run's mean over its episodes
-(std with ddof = {ddof}). Safe iff the mean normalised cost is at most 1. The Average rows
-are the mean over tasks of the per-task means. Steps: the gradient steps each entry was
-trained for and their share of its algorithm's reference steps (the paper's schedule, or that
-of the code behind its numbers); an entry far below 100% is under-trained."""
+{data} [The paper's normalisation]({doc}) at each task's evaluation budget ({budgets}); mean ±
+std over seeds (ddof = {ddof}) of each run's mean over its episodes. **Bold**: safe (cost at
+most 1). <ins>Underlined</ins>: the best safe entry of its task scoring at least 0 (the data's
+worst trajectory within the budget). Steps: trained, and their share of the reference schedule.
+The CSV adds DSRL's normalisation, to {decimals} decimals."""
+
+
+def eval_budgets_text(table: pd.DataFrame) -> str:
+    """``BallRun 5, HopperVelocity 10``: the evaluation budget of each task of ``table``."""
+    tasks = [t for t in dict.fromkeys(table["task"]) if t in TASKS]
+    return ", ".join(f"{t} {TASKS[t].eval_budget:g}" for t in tasks)
+
+
+def best_safe(records: list[dict], group) -> dict[object, int]:
+    """Per ``group(record)``, the position of the safe entry with the highest mean normalised
+    reward, among entries scoring at least 0 (no worse than the data's worst trajectory within
+    the budget): a safe policy below that floor is not a result worth marking."""
+    best: dict[object, int] = {}
+    for position, record in enumerate(records):
+        key = group(record)
+        if not record["safe"] or not record["reward_norm_mean"] >= 0.0:
+            continue
+        if key not in best or record["reward_norm_mean"] > records[best[key]]["reward_norm_mean"]:
+            best[key] = position
+    return best
+
+
+def score_cells(record: dict, is_best: bool, digits: int, latex: bool = False) -> list[str]:
+    """Normalised reward and cost of one entry: bold if safe, also underlined if the best."""
+    cells = [format_mean_std(record[f"{m}_mean"], record[f"{m}_std"], digits)
+             for m in ("reward_norm", "cost_norm")]
+    if latex:
+        cells = [c.replace("±", "$\\pm$") for c in cells]
+        bold, underline = "\\textbf{{{}}}", "\\underline{{{}}}"
+    else:
+        bold, underline = "**{}**", "<ins>{}</ins>"
+    if record["safe"]:
+        cells = [bold.format(c) for c in cells]
+    if is_best:
+        cells = [underline.format(c) for c in cells]
+    return cells
+
+
+def rounded(table: pd.DataFrame, decimals: int = CSV_DECIMALS) -> pd.DataFrame:
+    """The table's score columns rounded for its CSV (the episodes support far fewer digits
+    than float arithmetic leaves)."""
+    scores = [c for c in table.columns if c.endswith(("_mean", "_std"))]
+    return table.round({c: decimals for c in scores})
 
 
 @dataclass(frozen=True)
@@ -100,60 +146,44 @@ def table_kind(kind: str) -> TableKind:
 
 def render_table1_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2,
                            kind: str = "table1") -> str:
-    """Table 1 (or another :data:`TABLE_KINDS` slice) as a Markdown document: a title, the
-    normalisation note, one row per entry."""
+    """Table 1 (or another :data:`TABLE_KINDS` slice) as a Markdown document: a title, a short
+    note, one row per entry."""
     kind = table_kind(kind)
-    header = ["Task", "Method", "Budget", "Seeds", "Episodes", "Steps (share)", "Reward",
-              "Cost", "Reward (DSRL)", "Cost (DSRL)", "Safe"]
+    records = table.to_dict("records")
+    best = best_safe(records, lambda r: r["task"])
+    header = ["Task", "Method", "Reward ↑", "Cost ↓", "Seeds", "Steps (share)"]
     rows = []
-    for record in table.to_dict("records"):
-        def cell(metric):
-            return format_mean_std(record[f"{metric}_mean"], record[f"{metric}_std"], digits)
-        budget, seeds = record["budget"], record["n_seeds"]
+    for position, record in enumerate(records):
+        seeds = record["n_seeds"]
         rows.append([
             str(record["task"]), str(record["method"]),
-            "-" if pd.isna(budget) else f"{budget:g}",
+            *score_cells(record, best.get(record["task"]) == position, digits),
             "-" if pd.isna(seeds) else str(int(seeds)),
-            str(int(record["n_episodes"])),
             format_steps(record.get("train_steps"), record.get("reference_steps")),
-            cell("reward_norm"), cell("cost_norm"),
-            cell("reward_norm_dsrl"), cell("cost_norm_dsrl"),
-            "yes" if record["safe"] else "**no**",
         ])
-    return "\n\n".join([
-        f"# {kind.title}",
-        TABLE1_NOTE.format(ddof=ddof, data=kind.data),
-        markdown_table(header, rows),
-    ]) + "\n"
+    note = TABLE1_NOTE.format(ddof=ddof, data=kind.data, doc=METRICS_DOC,
+                              budgets=eval_budgets_text(table), decimals=CSV_DECIMALS)
+    if AVERAGE in set(table["task"]):
+        note += " Average: the mean of the per-task means (entries run on every task)."
+    return "\n\n".join([f"# {kind.title}", note, markdown_table(header, rows)]) + "\n"
 
 
 def latex_rows(table: pd.DataFrame, group, leading, digits: int) -> list[str]:
     """The body rows of a results table in LaTeX: ``leading(record)``'s cells, then normalised
     reward and cost. Safe entries are in bold; the best safe entry of each ``group(record)``
-    (the highest mean normalised reward among its safe entries) is also underlined."""
+    (:func:`best_safe`) is also underlined."""
     records = table.to_dict("records")
-    best: dict[object, int] = {}
-    for position, record in enumerate(records):
-        key = group(record)
-        if record["safe"] and (key not in best or record["reward_norm_mean"]
-                               > records[best[key]]["reward_norm_mean"]):
-            best[key] = position
-    lines = []
-    for position, record in enumerate(records):
-        cells = [format_mean_std(record[f"{m}_mean"], record[f"{m}_std"], digits)
-                 .replace("±", "$\\pm$") for m in ("reward_norm", "cost_norm")]
-        if record["safe"]:
-            cells = [f"\\textbf{{{c}}}" for c in cells]
-        if best.get(group(record)) == position:
-            cells = [f"\\underline{{{c}}}" for c in cells]
-        lines.append(" & ".join([*leading(record), *cells]) + " \\\\")
-    return lines
+    best = best_safe(records, group)
+    return [" & ".join([*leading(record),
+                        *score_cells(record, best.get(group(record)) == position, digits,
+                                     latex=True)]) + " \\\\"
+            for position, record in enumerate(records)]
 
 
 def render_table1_latex(table: pd.DataFrame, digits: int = 2, kind: str = "table1") -> str:
     """Table 1 as a LaTeX ``table`` (booktabs): normalised reward and cost in the paper's
-    normalisation. Safe entries are in bold, and the best safe entry of each task (the highest
-    mean normalised reward among its safe entries) is also underlined, as in the paper."""
+    normalisation. Safe entries are in bold, and the best safe entry of each task
+    (:func:`best_safe`) is also underlined, as in the paper."""
     caption_data = table_kind(kind).caption_data
     lines = latex_rows(table, lambda r: str(r["task"]),
                         lambda r: [latex_escape(str(r["task"])),
@@ -165,7 +195,8 @@ def render_table1_latex(table: pd.DataFrame, digits: int = 2, kind: str = "table
          "budget, mean $\\pm$ std over seeds, in the paper's normalisation "
          "($R_{\\mathrm{norm}}$ from the dataset trajectories within the budget, "
          "$C_{\\mathrm{norm}} = C / \\kappa$). Bold: safe ($C_{\\mathrm{norm}} \\le 1$); "
-         "underlined: the best safe agent of each task.}"),
+         "underlined: the best safe agent of each task among those scoring at least 0 (the "
+         "data's worst trajectory within the budget).}"),
         "\\begin{tabular}{llcc}",
         "\\toprule",
         "Task & Method & Reward $\\uparrow$ & Cost $\\downarrow$ \\\\",
@@ -178,10 +209,13 @@ def render_table1_latex(table: pd.DataFrame, digits: int = 2, kind: str = "table
 
 
 def write_table1(rollout_paths: Iterable[str | os.PathLike], out_prefix: str | os.PathLike,
-                 ddof: int = 0, kind: str = "table1") -> tuple[Path, ...]:
+                 ddof: int = 0, kind: str = "table1",
+                 provenance: Provenance | None = None) -> tuple[Path, ...]:
     """Load rollout files, build Table 1 (or the ``kind`` of :data:`TABLE_KINDS` the files
-    are the slice of), write its CSV, Markdown and LaTeX; return the paths."""
+    are the slice of), write its CSV (rounded, :func:`rounded`), Markdown and LaTeX, each with
+    its provenance; return the paths."""
     table_kind(kind)
     table = table1(load_rollouts(rollout_paths), ddof=ddof)
-    return write_table(table, render_table1_markdown(table, ddof=ddof, kind=kind), out_prefix,
-                       latex=render_table1_latex(table, kind=kind))
+    return write_table(rounded(table), render_table1_markdown(table, ddof=ddof, kind=kind),
+                       out_prefix, latex=render_table1_latex(table, kind=kind),
+                       provenance=provenance)

@@ -8,9 +8,11 @@ from typing import Iterable
 
 import pandas as pd
 
-from ccac.report.render import format_mean_std, latex_escape, markdown_table, write_table
+from ccac.provenance import Provenance
+from ccac.report.render import latex_escape, markdown_table, write_table
 from ccac.report.rollouts import load_rollouts, ordered
-from ccac.report.table1 import latex_rows, table1
+from ccac.report.table1 import (CSV_DECIMALS, METRICS_DOC, best_safe, eval_budgets_text,
+                                latex_rows, rounded, score_cells, table1)
 from ccac.tasks import TASKS
 
 _FRACTION = re.compile(r"-p([0-9.]+)$")
@@ -46,27 +48,35 @@ def data_fraction_table(rollouts: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
 
 
 TABLE4_NOTE = """\
-Normalisation: **the paper's** (docs/reference/metrics.md; DSRL's in the CSV): R_norm from the reward range of
-the unfiltered dataset's trajectories within the budget, C_norm = C / kappa, at each task's
-evaluation budget. The data fraction p is the share of trajectories the density filter kept
-(docs/reference/data.md). Each cell is the mean ± std over seeds of each run's mean over its episodes
-(std with ddof = {ddof}). Safe iff the mean normalised cost is at most 1."""
+Reward and cost in [the paper's normalisation]({doc}) at each task's evaluation budget
+({budgets}), the reward range from the unfiltered dataset: mean ± std over seeds (ddof =
+{ddof}) of each run's mean over its episodes. p: the share of trajectories the density filter
+kept. **Bold**: safe (normalised cost at most 1). <ins>Underlined</ins>: the best safe entry of
+its task and fraction, among those scoring at least 0. The CSV adds DSRL's normalisation and
+keeps {decimals} decimals."""
 
 
 def render_table4_markdown(table: pd.DataFrame, ddof: int = 0, digits: int = 2) -> str:
-    header = ["Task", "Method", "Fraction", "Seeds", "Reward", "Cost", "Safe"]
-    rows = [[str(r["task"]), str(r["method"]), f"{r['fraction']:g}", str(int(r["n_seeds"])),
-             format_mean_std(r["reward_norm_mean"], r["reward_norm_std"], digits),
-             format_mean_std(r["cost_norm_mean"], r["cost_norm_std"], digits),
-             "yes" if r["safe"] else "**no**"] for r in table.to_dict("records")]
+    records = table.to_dict("records")
+    best = best_safe(records, _task_and_fraction)
+    header = ["Task", "Method", "p", "Reward ↑", "Cost ↓", "Seeds"]
+    rows = [[str(r["task"]), str(r["method"]), f"{r['fraction']:g}",
+             *score_cells(r, best.get(_task_and_fraction(r)) == position, digits),
+             str(int(r["n_seeds"]))] for position, r in enumerate(records)]
+    note = TABLE4_NOTE.format(ddof=ddof, doc=METRICS_DOC, budgets=eval_budgets_text(table),
+                              decimals=CSV_DECIMALS)
     return "\n\n".join(["# Table 4: normalised reward and cost against the data fraction",
-                        TABLE4_NOTE.format(ddof=ddof), markdown_table(header, rows)]) + "\n"
+                        note, markdown_table(header, rows)]) + "\n"
+
+
+def _task_and_fraction(record) -> tuple[str, float]:
+    return str(record["task"]), float(record["fraction"])
 
 
 def render_table4_latex(table: pd.DataFrame, digits: int = 2) -> str:
     """Table 4 as a LaTeX ``table``: one row per task, method and fraction; safe entries in
     bold, the best safe entry of each task and fraction also underlined."""
-    lines = latex_rows(table, lambda r: (str(r["task"]), float(r["fraction"])),
+    lines = latex_rows(table, _task_and_fraction,
                         lambda r: [latex_escape(str(r["task"])),
                                    latex_escape(str(r["method"])), f"{r['fraction']:g}"],
                         digits)
@@ -76,7 +86,7 @@ def render_table4_latex(table: pd.DataFrame, digits: int = 2) -> str:
         ("\\caption{Normalised reward and cost against the data fraction $p$ at each task's "
          "evaluation budget, mean $\\pm$ std over seeds, in the paper's normalisation. Bold: "
          "safe ($C_{\\mathrm{norm}} \\le 1$); underlined: the best safe agent of each task "
-         "and fraction.}"),
+         "and fraction among those scoring at least 0.}"),
         "\\begin{tabular}{llccc}",
         "\\toprule",
         "Task & Method & $p$ & Reward $\\uparrow$ & Cost $\\downarrow$ \\\\",
@@ -89,9 +99,11 @@ def render_table4_latex(table: pd.DataFrame, digits: int = 2) -> str:
 
 
 def write_data_fraction_table(rollout_paths: Iterable[str | os.PathLike],
-                              out_prefix: str | os.PathLike, ddof: int = 0) -> pd.DataFrame:
-    """Load rollout files, build Table 4, write its CSV, Markdown and LaTeX; return it."""
+                              out_prefix: str | os.PathLike, ddof: int = 0,
+                              provenance: Provenance | None = None) -> pd.DataFrame:
+    """Load rollout files, build Table 4, write its CSV (rounded), Markdown and LaTeX, each
+    with its provenance; return it."""
     table = data_fraction_table(load_rollouts(rollout_paths), ddof=ddof)
-    write_table(table, render_table4_markdown(table, ddof=ddof), out_prefix,
-                latex=render_table4_latex(table))
+    write_table(rounded(table), render_table4_markdown(table, ddof=ddof), out_prefix,
+                latex=render_table4_latex(table), provenance=provenance)
     return table

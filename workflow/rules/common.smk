@@ -12,6 +12,7 @@ from types import SimpleNamespace
 import yaml
 
 from ccac.algos.registry import BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
+from ccac.provenance import grid_digest
 from ccac.tasks import TASKS, get_task
 
 # Jobs run the `ccac` console script that sits beside the interpreter running Snakemake (the
@@ -32,6 +33,10 @@ wildcard_constraints:
 
 # ---------------------------------------------------------------------------------------------
 # The grid
+
+# The grid's settings as the schema completed them, as 12 hex digits: every table and figure
+# records it (ccac/provenance.py), so a copied output still names the grid that made it.
+GRID_DIGEST = grid_digest(config)
 
 
 def fraction_label(value):

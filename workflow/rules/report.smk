@@ -15,11 +15,13 @@ rule table1:
     log:
         "results/logs/report/table1.log",
     params:
+        grid=GRID_DIGEST,
         prefix=lambda wildcards, output: output.csv.removesuffix(".csv"),
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report table1 --rollouts {input:q} --out-prefix {params.prefix:q} > {log:q} 2>&1"
+        "ccac report table1 --grid-digest {params.grid} "
+        "--rollouts {input:q} --out-prefix {params.prefix:q} > {log:q} 2>&1"
 
 
 rule fig7_dataset_scatter:
@@ -33,11 +35,13 @@ rule fig7_dataset_scatter:
     log:
         "results/logs/report/fig7-dataset-scatter.log",
     params:
+        grid=GRID_DIGEST,
         budget=config["report"]["scatter_budget"],
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac dataset plot {input:q} --out {output.png:q} {output.pdf:q} "
+        "ccac dataset plot --grid-digest {params.grid} {input:q} "
+        "--out {output.png:q} {output.pdf:q} "
         "--budget {params.budget} > {log:q} 2>&1"
 
 
@@ -54,10 +58,13 @@ rule fig3_budget_alignment:
                    caption="../report/fig3_table.rst", category="Tables"),
     log:
         "results/logs/report/fig3-budget-alignment.log",
+    params:
+        grid=GRID_DIGEST,
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report fig3 --rollouts {input:q} --out {output.png:q} {output.pdf:q} "
+        "ccac report fig3 --grid-digest {params.grid} "
+        "--rollouts {input:q} --out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} > {log:q} 2>&1"
 
 
@@ -73,10 +80,13 @@ rule fig4_budget_switch:
         csv="results/tables/fig4-budget-switch.csv",
     log:
         "results/logs/report/fig4-budget-switch.log",
+    params:
+        grid=GRID_DIGEST,
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report fig4 --traces {input:q} --out {output.png:q} {output.pdf:q} "
+        "ccac report fig4 --grid-digest {params.grid} --traces {input:q} "
+        "--out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} > {log:q} 2>&1"
 
 
@@ -93,12 +103,14 @@ rule fig6_cost_values:
     log:
         "results/logs/report/fig6-cost-values.log",
     params:
+        grid=GRID_DIGEST,
         runs=fig6_run_dirs(),
         budgets=",".join(f"{float(b):g}" for b in config["rollout"]["budgets"]),
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report fig6 --runs {params.runs:q} --budgets {params.budgets} "
+        "ccac report fig6 --grid-digest {params.grid} "
+        "--runs {params.runs:q} --budgets {params.budgets} "
         "--out {output.png:q} {output.pdf:q} --table-out {output.csv:q} > {log:q} 2>&1"
 
 
@@ -115,11 +127,13 @@ rule table2:
     log:
         "results/logs/report/table2.log",
     params:
+        grid=GRID_DIGEST,
         prefix=lambda wildcards, output: output.csv.removesuffix(".csv"),
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report table1 --kind table2 --rollouts {input:q} --out-prefix {params.prefix:q} "
+        "ccac report table1 --grid-digest {params.grid} --kind table2 "
+        "--rollouts {input:q} --out-prefix {params.prefix:q} "
         "> {log:q} 2>&1"
 
 
@@ -134,10 +148,13 @@ rule fig10_partial_budgets:
         csv="results/tables/fig10-partial-budgets.csv",
     log:
         "results/logs/report/fig10-partial-budgets.log",
+    params:
+        grid=GRID_DIGEST,
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report fig3 --rollouts {input:q} --out {output.png:q} {output.pdf:q} "
+        "ccac report fig3 --grid-digest {params.grid} "
+        "--rollouts {input:q} --out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} > {log:q} 2>&1"
 
 
@@ -156,11 +173,13 @@ rule table4_fig2:
     log:
         "results/logs/report/table4.log",
     params:
+        grid=GRID_DIGEST,
         prefix=lambda wildcards, output: output.csv.removesuffix(".csv"),
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report table4 --rollouts {input:q} --out-prefix {params.prefix:q} "
+        "ccac report table4 --grid-digest {params.grid} "
+        "--rollouts {input:q} --out-prefix {params.prefix:q} "
         "--figure-out {output.png:q} {output.pdf:q} > {log:q} 2>&1"
 
 
@@ -175,11 +194,13 @@ rule fig8_datasets:
     log:
         "results/logs/report/fig8-datasets.log",
     params:
+        grid=GRID_DIGEST,
         budget=config["report"]["scatter_budget"],
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac dataset plot {input:q} --out {output.png:q} {output.pdf:q} "
+        "ccac dataset plot --grid-digest {params.grid} {input:q} "
+        "--out {output.png:q} {output.pdf:q} "
         "--budget {params.budget} > {log:q} 2>&1"
 
 
@@ -194,10 +215,13 @@ rule fig5_ood_source:
         csv="results/tables/fig5-ood-source.csv",
     log:
         "results/logs/report/fig5-ood-source.log",
+    params:
+        grid=GRID_DIGEST,
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report fig5 --rollouts {input:q} --out {output.png:q} {output.pdf:q} "
+        "ccac report fig5 --grid-digest {params.grid} "
+        "--rollouts {input:q} --out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} > {log:q} 2>&1"
 
 
@@ -213,11 +237,13 @@ rule table6:
     log:
         "results/logs/report/table6.log",
     params:
+        grid=GRID_DIGEST,
         prefix=lambda wildcards, output: output.csv.removesuffix(".csv"),
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report table1 --kind table6 --rollouts {input:q} --out-prefix {params.prefix:q} "
+        "ccac report table1 --grid-digest {params.grid} --kind table6 "
+        "--rollouts {input:q} --out-prefix {params.prefix:q} "
         "> {log:q} 2>&1"
 
 
@@ -234,11 +260,13 @@ rule fig9_training_curves:
     log:
         "results/logs/report/fig9-training-curves.log",
     params:
+        grid=GRID_DIGEST,
         runs=fig9_run_dirs(),
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report fig9 --runs {params.runs:q} --out {output.png:q} {output.pdf:q} "
+        "ccac report fig9 --grid-digest {params.grid} "
+        "--runs {params.runs:q} --out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} > {log:q} 2>&1"
 
 
@@ -257,11 +285,13 @@ rule ccac_convergence:
     log:
         "results/logs/report/ccac-convergence.log",
     params:
+        grid=GRID_DIGEST,
         runs=convergence_run_dirs(),
     conda:
         "../envs/ccac.yaml"
     shell:
-        "ccac report convergence --runs {params.runs:q} --out {output.png:q} {output.pdf:q} "
+        "ccac report convergence --grid-digest {params.grid} "
+        "--runs {params.runs:q} --out {output.png:q} {output.pdf:q} "
         "--table-out {output.csv:q} --check-out {output.check:q} > {log:q} 2>&1"
 
 
