@@ -134,7 +134,16 @@ def markdown(table: list[dict]) -> str:
     def hours(value):
         return "-" if value is None else (f"{value:,.0f}" if value >= 10 else f"{value:.1f}")
 
-    lines = ["| method | algorithm | runs | steps per run | memory requested | training CPU-h "
+    kinds = {"(generators)": 0, "(collection)": 0}
+    for row in table:
+        if row["method"] in kinds:
+            kinds[row["method"]] += row["jobs"]
+    runs = sum(row["jobs"] for row in table if row["method"] not in kinds)
+    lines = [f"{runs:,} training runs, {kinds['(generators)']:,} generators and "
+             f"{kinds['(collection)']:,} collections (the `all` row's "
+             f"{sum(row['jobs'] for row in table):,} jobs), and a rollout of each training run:",
+             "",
+             "| method | algorithm | runs | steps per run | memory requested | training CPU-h "
              "| training GPU-h (est.) | rollouts CPU-h |",
              "|---|---|---|---|---|---|---|---|"]
     for row in table:

@@ -303,6 +303,9 @@ def test_dry_run_lists_the_papers_full_grid(tmp_path):
     # CCAC: one per dataset (the variants share the whole dataset's; ccac_no_ood needs none)
     assert counts["train_generator"] == tasks * seeds * 2 * fractions
     assert counts["dataset_raw"] == tasks
+    # config/README.md's cost table counts the same jobs
+    assert (f"{counts['train']:,} training runs, {counts['train_generator']:,} generators"
+            in (REPO / "config" / "README.md").read_text())
     # Every experiment of the paper is a target of this grid.
     for rule in ("table1", "table2", "table4_fig2", "table6", "fig3_budget_alignment",
                  "fig4_budget_switch", "fig5_ood_source", "fig6_cost_values",
@@ -754,12 +757,16 @@ def test_a_failed_job_leaves_no_output_and_the_rest_keeps_going(tmp_path):
 
 
 def test_the_papers_cost_table_is_what_grid_cost_prints():
-    """config/README.md's table of what the paper grid asks is benchmarks/grid_cost.py's output
-    for the committed grid and costs, so neither drifts from the other."""
+    """config/README.md's account of what the paper grid asks (its counts, table and totals) is
+    benchmarks/grid_cost.py's output for the committed grid and costs, word for word, so
+    neither drifts from the other."""
     result = subprocess.run([sys.executable, str(REPO / "benchmarks" / "grid_cost.py"),
                              str(REPO / "config" / "paper.yaml")],
                             capture_output=True, text=True, cwd=REPO)
     assert result.returncode == 0, result.stderr
     readme = (REPO / "config" / "README.md").read_text()
-    table = [line for line in result.stdout.splitlines() if line.startswith("|")]
-    assert len(table) > 10 and all(line in readme for line in table)
+    block = re.search(r"<!-- grid_cost config/paper.yaml -->\n(.*?)\n<!-- end grid_cost -->",
+                      readme, flags=re.S)
+    assert block is not None, "config/README.md lost its grid_cost block"
+    assert block.group(1) == result.stdout.rstrip("\n")
+    assert len([line for line in block.group(1).splitlines() if line.startswith("|")]) > 10
