@@ -66,6 +66,12 @@ include: "workflow/rules/rollout.smk"
 include: "workflow/rules/report.smk"
 
 
+# The grid's own rule files (`extra_rules`, docs/reference/extending.md): a table or a figure
+# over chosen entries, added without touching the workflow.
+for extra_rules in config["extra_rules"]:
+    include: os.path.join(workflow.basedir, extra_rules)
+
+
 rule all:
     input:
         grid_dataset_infos(),

@@ -392,7 +392,8 @@ def cmd_report_fig5(args) -> None:
     from ccac.report.rollouts import load_rollouts
     from ccac.report.table1 import table1
 
-    _write_figure(table1(load_rollouts(args.rollouts), average=False), args, plot_method_bars)
+    _write_figure(table1(load_rollouts(args.rollouts), average=False), args, plot_method_bars,
+                  title=args.title)
 
 
 def cmd_report_fig9(args) -> None:
@@ -622,6 +623,8 @@ def build_parser() -> argparse.ArgumentParser:
     _rollouts_option(p, "rollout files of the entries to compare; labelled as for table1")
     _figures_option(p)
     _table_option(p)
+    p.add_argument("--title", default="Fig. 5: CCAC's entries side by side",
+                   help="the figure's title (an ablation of your own names itself)")
     p.set_defaults(handler=cmd_report_fig5)
 
     for name, help_text, handler in (

@@ -35,8 +35,8 @@ from ccac.io import load_checkpoint, save_torch, write_csv, write_text
 # ---------------------------------------------------------------------------------------------
 # The device
 
-INSTALL_HINT = ("install a CUDA build of torch into the project's environment (README, "
-                "'On a GPU machine')")
+INSTALL_HINT = ("install a CUDA build of torch into the project's environment "
+                "(docs/reference/running.md, 'On a GPU machine')")
 
 
 def visible_gpu() -> str | None:

@@ -3,7 +3,7 @@
 `docs/data/default-grid/` holds the tables and figures of `snakemake -j2 all` on the default
 grid. Each records the digest of the grid that made it (ccac/provenance.py); once
 `config/config.yaml` changes, these files describe another grid and this test fails until
-they are made again (docs/reference/example-outputs.md says how).
+they are made again (docs/findings/default-grid-run.md, "Making them again", says how).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def test_each_example_output_was_made_by_the_default_grid(output):
     assert made.grid == now, (
         f"{output.relative_to(REPO)} was made by grid {made.grid}, but config/config.yaml is now "
         f"grid {now}: run the default grid again and copy its outputs "
-        "(docs/reference/example-outputs.md)")
+        "(docs/findings/default-grid-run.md, \"Making them again\")")
 
 
 def test_the_readme_says_when_they_were_made():

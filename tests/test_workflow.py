@@ -19,6 +19,7 @@ import pytest
 import yaml
 
 from ccac.data import dataset
+from ccac.provenance import read_provenance, source_commit
 from ccac.tasks import TASKS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -637,15 +638,27 @@ def test_dsrl_file_is_imported_instead_of_collected(tmp_path):
 # (d) the real smoke run
 
 
-@pytest.mark.slow
-def test_smoke_run_produces_the_table_and_figure(tmp_path):
-    repo_results = sorted((REPO / "results").rglob("*")) if (REPO / "results").exists() else []
-    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-j2",
-                       "all", "--configfile", str(SMOKE_CONFIG), cwd=tmp_path, timeout=1800)
-    output = result.stdout + result.stderr
+def _outcome(result, workdir: Path) -> str:
+    """What a failed run printed, with the end of every job's log."""
     logs = "\n".join(f"--- {p}\n{p.read_text()[-2000:]}"
-                     for p in sorted((tmp_path / "results/logs").rglob("*.log")))
-    assert result.returncode == 0, output[-5000:] + logs
+                     for p in sorted((workdir / "results/logs").rglob("*.log")))
+    return (result.stdout + result.stderr)[-5000:] + logs
+
+
+@pytest.fixture(scope="module")
+def smoke_grid(tmp_path_factory):
+    """The smoke grid run once, its folder shared by the tests that read its results."""
+    workdir = tmp_path_factory.mktemp("smoke")
+    repo_results = sorted((REPO / "results").rglob("*")) if (REPO / "results").exists() else []
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(workdir), "-j2",
+                       "all", "--configfile", str(SMOKE_CONFIG), cwd=workdir, timeout=1800)
+    assert result.returncode == 0, _outcome(result, workdir)
+    return workdir, repo_results
+
+
+@pytest.mark.slow
+def test_smoke_run_produces_the_table_and_figure(smoke_grid):
+    tmp_path, repo_results = smoke_grid
     results = tmp_path / "results"
     for path in ["tables/table1.csv", "tables/table1.md", "tables/table1.tex",
                  "figures/fig7-dataset-scatter.png",
@@ -726,9 +739,50 @@ def test_smoke_run_produces_the_table_and_figure(tmp_path):
     assert "Budget alignment" in html
     assert list((results / "logs").rglob("*.log"))
     assert not list(results.rglob("*.tmp*"))
+    # every table and figure records what made it: this checkout and one grid
+    made = {read_provenance(results / path) for path in (
+        "tables/table1.md", "tables/table1.csv", "tables/table1.tex",
+        "figures/fig3-budget-alignment.png", "figures/fig4-budget-switch.pdf",
+        "figures/fig6-cost-values.png", "figures/fig7-dataset-scatter.png",
+        "tables/table4.md", "figures/fig9-training-curves.png")}
+    assert {(m.commit, m.grid) for m in made} == {(source_commit(), made.pop().grid)}
     # nothing landed in the repository's own results/
     after = sorted((REPO / "results").rglob("*")) if (REPO / "results").exists() else []
     assert after == repo_results
+
+
+@pytest.mark.slow
+def test_the_worked_example_of_extending_md_runs(smoke_grid, tmp_path):
+    """docs/reference/extending.md's ablation (one grid entry) and its figure (a rule file of
+    the grid's own), added to the smoke grid as the page adds them to the default grid, with
+    the entry's steps cut to the smoke grid's: only the new entry's jobs and the figure run."""
+    workdir, _ = smoke_grid
+    example = (REPO / "docs" / "examples" / "ablation.yaml").read_text()
+    assert "steps: 15000" in example
+    addon = tmp_path / "ablation.yaml"
+    addon.write_text(example.replace("steps: 15000", "steps: 50"))
+    target = "results/figures/ablation-lambda-c.png"
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(workdir), "-j2",
+                       target, "--configfile", str(SMOKE_CONFIG), str(addon), cwd=workdir,
+                       timeout=900)
+    assert result.returncode == 0, _outcome(result, workdir)
+    output = result.stdout + result.stderr
+    counts = job_counts(output)
+    assert counts == {"train": 1, "rollout": 1, "ablation_lambda_c": 1, "total": 3}, output
+    bars = pd.read_csv(workdir / "results/tables/ablation-lambda-c.csv")
+    assert list(bars["method"]) == ["ccac", "ccac_scalar_lambda"]
+    run = json.loads((workdir / "results/runs/BallRun/ccac_scalar_lambda/full-p1.0/seed0/"
+                      "config.json").read_text())
+    assert run["config"]["lambda_c"] == "scalar"
+    assert read_provenance(workdir / target).grid != read_provenance(
+        workdir / "results/tables/table1.md").grid  # another grid: the smoke grid plus one
+    # An entry the rule names but the grid lacks is an error naming the rule's file.
+    bare = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(workdir), "-n", target,
+                     "--configfile", str(SMOKE_CONFIG), "--config",
+                     "extra_rules=[docs/examples/ablation.smk]", cwd=workdir)
+    assert bare.returncode != 0
+    assert "docs/examples/ablation.smk: the grid has no entry ccac_scalar_lambda" in (
+        bare.stdout + bare.stderr)
 
 
 @pytest.mark.slow

@@ -245,14 +245,16 @@ def plot_data_fraction(table, out: str | os.PathLike,
     _save(fig, out, provenance)
 
 
+FIG5_TITLE = "Fig. 5: CCAC's entries side by side"
+
+
 def plot_method_bars(table, out: str | os.PathLike, label_column: str = "method",
-                     provenance: Provenance | None = None) -> None:
+                     provenance: Provenance | None = None, title: str = FIG5_TITLE) -> None:
     """Normalised reward and cost per entry as bars (+- one std over seeds), one row of two
     panels per task, with the dashed line normalised cost = 1: the paper's Fig. 5 for the
     OOD-source ablation. ``table`` has Table 1's columns (its Average rows are skipped)."""
     fig, rows = _task_rows(table[table["task"] != "Average"], "no entries to plot",
-                           "Fig. 5: CCAC's entries side by side "
-                           "(bar: mean over seeds; whisker: ± one std)")
+                           f"{title} (bar: mean over seeds; whisker: ± one std)")
     for row, task, of_task in rows:
         labels = [str(v) for v in of_task[label_column]]
         colours = [method_styles(of_task["method"])[m]["color"] for m in of_task["method"]]

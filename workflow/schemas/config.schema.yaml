@@ -280,6 +280,14 @@ properties:
         minimum: 0
         default: 1000
 
+  extra_rules:
+    description: >
+      Snakemake files of the grid's own (a table or figure over chosen entries), included after
+      the workflow's rules, so their rules can use its helpers (full_rollouts, GRID_DIGEST);
+      paths relative to the repository, or absolute. docs/reference/extending.md.
+    type: array
+    items: {type: string}
+    default: []
   report:
     type: object
     additionalProperties: false
