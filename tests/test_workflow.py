@@ -709,7 +709,7 @@ def test_smoke_run_produces_the_table_and_figure(smoke_grid):
     assert set(rows.loc[rows["task"] == "BallRun", "budget"]) == {5.0}
     hopper = pd.read_parquet(results / "rollouts/HopperVelocity/bc_safe/full-p1.0/seed0.parquet")
     assert set(hopper["budget"]) == {5.0, 10.0} and "cost_velocity_violation" in hopper
-    assert "the paper's" in (results / "tables/table1.md").read_text()
+    assert "the paper's normalisation" in (results / "tables/table1.md").read_text().lower()
     # The ablation entry ran as a method of its own, trained without a generator.
     assert (results / "runs/BallRun/ccac_no_ood/full-p1.0/seed0/policy.pt").is_file()
     config = json.loads((results / "runs/BallRun/ccac_no_ood/full-p1.0/seed0/config.json")
@@ -770,7 +770,9 @@ def test_the_worked_example_of_extending_md_runs(smoke_grid, tmp_path):
     counts = job_counts(output)
     assert counts == {"train": 1, "rollout": 1, "ablation_lambda_c": 1, "total": 3}, output
     bars = pd.read_csv(workdir / "results/tables/ablation-lambda-c.csv")
-    assert list(bars["method"]) == ["ccac", "ccac_scalar_lambda"]
+    # the entry runs on BallRun alone; the reference on each of the smoke grid's tasks
+    assert list(zip(bars["task"], bars["method"])) == [
+        ("BallRun", "ccac"), ("BallRun", "ccac_scalar_lambda"), ("HopperVelocity", "ccac")]
     run = json.loads((workdir / "results/runs/BallRun/ccac_scalar_lambda/full-p1.0/seed0/"
                       "config.json").read_text())
     assert run["config"]["lambda_c"] == "scalar"

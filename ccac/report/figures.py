@@ -257,10 +257,14 @@ def plot_method_bars(table, out: str | os.PathLike, label_column: str = "method"
                            f"{title} (bar: mean over seeds; whisker: ± one std)")
     for row, task, of_task in rows:
         labels = [str(v) for v in of_task[label_column]]
-        colours = [method_styles(of_task["method"])[m]["color"] for m in of_task["method"]]
+        styles = method_styles(of_task["method"])
+        colours = [styles[m]["color"] for m in of_task["method"]]
+        # A variant shares its algorithm's colour; hatching tells its bar apart.
+        hatches = ["//" if styles[m]["fillstyle"] == "none" else "" for m in of_task["method"]]
         for ax, metric in zip(row, ("reward_norm", "cost_norm")):
-            ax.bar(labels, of_task[f"{metric}_mean"], color=colours,
-                   yerr=of_task[f"{metric}_std"].fillna(0.0), capsize=3, alpha=0.8)
+            ax.bar(labels, of_task[f"{metric}_mean"], color=colours, hatch=hatches,
+                   edgecolor="white", yerr=of_task[f"{metric}_std"].fillna(0.0), capsize=3,
+                   alpha=0.8)
             ax.tick_params(axis="x", labelrotation=30)
             ax.grid(alpha=0.3, axis="y")
         row[1].axhline(1.0, color="black", linestyle="--", linewidth=1,
