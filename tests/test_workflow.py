@@ -179,7 +179,8 @@ def test_dry_run_of_the_default_grid(tmp_path):
             assert f"results/rollouts/{task}/bc_safe/full-p1.0/seed{seed}.parquet" in output
             assert (f"--data results/data/{task}/full.parquet "
                     f"--out results/runs/{task}/bc_safe/full-p1.0/seed{seed}") in output
-    assert "ccac report table1 --rollouts" in output
+    # the tables and figures record the grid that made them (ccac/provenance.py)
+    assert re.search(r"ccac report table1 --grid-digest [0-9a-f]{12} --rollouts", output)
     # CCAC as its authors run it.
     assert_reference_ccac(output, config)
     # Long jobs checkpoint: the generator and training jobs resume after a kill.
@@ -342,8 +343,13 @@ def assert_reference_ccac(output: str, config: dict) -> None:
     assert not config["generator"].get("overrides")
 
 
+# Add-ons: files that add entries to the grid given before them, not grids of their own.
+ADDONS = ["config/experiments/corrected_baselines.yaml", "docs/examples/ablation.yaml"]
+
+
 @pytest.mark.parametrize("grid", ["smoke.yaml", *sorted(
-    f"experiments/{p.name}" for p in (REPO / "config" / "experiments").glob("*.yaml"))])
+    f"experiments/{p.name}" for p in (REPO / "config" / "experiments").glob("*.yaml")
+    if f"config/experiments/{p.name}" not in ADDONS)])
 def test_a_grid_file_is_the_whole_grid(tmp_path, grid):
     """`--configfile GRID` runs GRID's runs and nothing of the default grid (Snakemake alone
     would merge the two key by key); the default and paper grids are checked above."""
@@ -353,6 +359,23 @@ def test_a_grid_file_is_the_whole_grid(tmp_path, grid):
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
     assert_lists_exactly_its_runs(output, yaml.safe_load(path.read_text()))
+
+
+@pytest.mark.parametrize("addon", ADDONS)
+def test_an_addon_adds_its_entries_to_the_default_grid(tmp_path, addon):
+    """`--configfile config/config.yaml ADDON`: the default grid's runs, reused as they are,
+    and the add-on's entries beside them."""
+    default = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    extra = yaml.safe_load((REPO / addon).read_text())
+    assert "tasks" not in extra  # an add-on, not a grid
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n", "-p",
+                       "all", "--configfile", str(DEFAULT_CONFIG), str(REPO / addon),
+                       cwd=tmp_path)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    merged = {**default, **{k: v for k, v in extra.items() if k != "methods"},
+              "methods": {**default["methods"], **extra["methods"]}}
+    assert_lists_exactly_its_runs(output, merged)
 
 
 def test_two_grid_files_merge_and_the_default_is_not_read(tmp_path):
@@ -582,7 +605,8 @@ def test_dsrl_density_mode_reaches_the_filter_and_needs_presets(tmp_path):
 
 
 @pytest.mark.parametrize("grid", sorted(str(p.relative_to(REPO / "config"))
-                                         for p in (REPO / "config").rglob("*.yaml")))
+                                         for p in (REPO / "config").rglob("*.yaml")
+                                         if str(p.relative_to(REPO)) not in ADDONS))
 def test_every_shipped_config_passes_the_schema(grid):
     import jsonschema
 
