@@ -18,8 +18,8 @@ from ccac.provenance import grid_digest, read_provenance
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "docs" / "data" / "default-grid"
-OUTPUTS = sorted(p for p in EXAMPLE.iterdir() if p.suffix in (".png", ".md", ".csv", ".tex")
-                 and p.name != "per-seed.csv") if EXAMPLE.is_dir() else []
+OUTPUTS = sorted(p for p in EXAMPLE.iterdir()
+                 if p.suffix in (".png", ".md", ".csv", ".tex")) if EXAMPLE.is_dir() else []
 
 
 def workflow_digest(*grid_files: Path) -> str:
