@@ -69,7 +69,7 @@ def plot_dataset_scatter(labelled: list[tuple[str, Dataset]], out: str | os.Path
             ax.label_outer()  # shared axes: one set of labels per row and column is enough
     for ax in list(axes.flat)[len(labelled):]:
         ax.set_visible(False)
-    fig.suptitle("The datasets: each trajectory's reward and cost return")
+    fig.suptitle("Each trajectory's returns", fontsize="medium")
     _save(fig, out, provenance)
 
 
