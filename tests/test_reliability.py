@@ -289,7 +289,9 @@ def test_every_relative_link_of_a_document_resolves(document):
     links it was written with, relative to results/tables/."""
     path = REPO / document
     base = WRITTEN_AT if EXAMPLE_OUTPUTS in path.parents else path.parent
-    missing = [link for link in _relative_links(path.read_text()) if not (base / link).exists()]
+    # normpath: results/tables/ need not exist for its ../../docs/... to name a document
+    missing = [link for link in _relative_links(path.read_text())
+               if not Path(os.path.normpath(base / link)).exists()]
     assert missing == []
 
 
