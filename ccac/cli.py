@@ -286,11 +286,11 @@ def cmd_report_fig3(args) -> None:
 
 
 def cmd_report_fig4(args) -> None:
-    from ccac.report.curves import budget_switch_curves, load_traces, switch_curves_per_seed
+    from ccac.report.curves import load_traces, summarise_switch_curves, switch_curves_per_seed
     from ccac.report.figures import plot_budget_switch
 
     per_seed = switch_curves_per_seed(load_traces(args.traces))
-    _write_figure(budget_switch_curves(None, per_seed=per_seed), args, plot_budget_switch,
+    _write_figure(summarise_switch_curves(per_seed), args, plot_budget_switch,
                   seeds=per_seed)
 
 

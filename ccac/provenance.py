@@ -27,6 +27,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Mapping
 
+from ccac.io import write_text
+
 PNG_KEY = "ccac-provenance"
 PDF_PREFIX = "ccac-provenance "
 SIDECAR_SUFFIX = ".provenance.json"
@@ -87,8 +89,6 @@ class Provenance:
         return text.rstrip("\n") + "\n% " + self.line() + "\n"
 
     def write_sidecar(self, path: str | Path) -> Path:
-        from ccac.io import write_text
-
         sidecar = sidecar_path(path)
         write_text(sidecar, self.to_json() + "\n")
         return sidecar

@@ -77,11 +77,15 @@ def switch_curves_per_seed(traces: pd.DataFrame) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def budget_switch_curves(traces: pd.DataFrame, ddof: int = 0,
-                         per_seed: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Fig. 4's numbers: the mean +- std over seeds of :func:`switch_curves_per_seed` (given
-    as ``per_seed``, or computed from ``traces``), per task, method and time step."""
-    per_seed = switch_curves_per_seed(traces) if per_seed is None else per_seed
+def budget_switch_curves(traces: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+    """Fig. 4's numbers from the per-step ``traces``: :func:`summarise_switch_curves` of
+    :func:`switch_curves_per_seed`."""
+    return summarise_switch_curves(switch_curves_per_seed(traces), ddof=ddof)
+
+
+def summarise_switch_curves(per_seed: pd.DataFrame, ddof: int = 0) -> pd.DataFrame:
+    """The mean +- std over seeds of :func:`switch_curves_per_seed`'s curves, per task, method
+    and time step."""
     grouped = per_seed.groupby(["task", "method", "t"], sort=False)
     table = grouped["budget"].first().reset_index()
     table["n_seeds"] = grouped.size().to_numpy()
