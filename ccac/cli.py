@@ -352,11 +352,14 @@ def cmd_train_generator(args) -> None:
                   overrides=args.set, device=args.device, progress=not args.quiet,
                   log_every=args.log_every, checkpoint_every=args.checkpoint_every)
     if args.seeds is not None:
+        if args.snapshot_every is not None:
+            raise ValueError("--snapshot-every is for one run; drop --seeds")
         train_generators(outs=args.out, seeds=args.seeds, **common)
         return
     if len(args.out) != 1:
         raise ValueError(f"{len(args.out)} --out files for one run; several runs take --seeds")
-    train_generator(out=args.out[0], seed=args.seed, **common)
+    train_generator(out=args.out[0], seed=args.seed, snapshot_every=args.snapshot_every,
+                    **common)
 
 
 def cmd_rollout(args) -> None:
@@ -418,6 +421,22 @@ def cmd_report_convergence(args) -> None:
     text = (render_convergence_markdown(convergence_check(curves)) + "\n\n"
             + render_critic_health_markdown(critic_health_check(curves)))
     _write_figure(curves, args, plot_ccac_convergence)
+    write_text(args.check_out, text + "\n")
+    print(text)
+
+
+def cmd_report_generator_warmup(args) -> None:
+    from ccac.data import dataset
+    from ccac.io import write_text
+    from ccac.report.figures import plot_generator_warmup
+    from ccac.report.warmup import SettleRule, render_settle_markdown, settle_table, warmup_curve
+
+    data = dataset.load(args.data)
+    curve = warmup_curve(args.generators, data, args.budgets)
+    rule = SettleRule(after=args.after)
+    text = render_settle_markdown(settle_table(curve, rule), int(curve["step"].max()), rule)
+    marks = {step: f"{step} steps" for step in args.mark}
+    _write_figure(curve, args, plot_generator_warmup, task=data.task, marks=marks)
     write_text(args.check_out, text + "\n")
     print(text)
 
@@ -570,6 +589,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_seeds, default=None, metavar="S,S,...",
                    help="several generators in one process, their networks stacked; each file "
                    "and log is what the seed alone writes")
+    p.add_argument("--snapshot-every", type=_positive_int, default=None, metavar="K",
+                   help="also write the generator every K steps as G.step<N>.pt beside --out "
+                   "(a warm-up curve: `ccac report generator-warmup`)")
     _device_option(p)
     _settings_option(p, "the generator (`ccac settings generator` lists them)")
     _quiet_option(p)
@@ -641,6 +663,25 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--check-out", required=True, metavar="MD",
                            help="the convergence rule's verdict per window (Markdown)")
         p.set_defaults(handler=handler)
+
+    p = rsub.add_parser("generator-warmup", help="the generator's warm-up curve from the "
+                        "snapshots of one pre-training run (`ccac train-generator "
+                        "--snapshot-every`), and where each measure settles "
+                        "(docs/findings/generator-warmup.md)")
+    p.add_argument("--data", required=True, help="the dataset the generator was trained on")
+    p.add_argument("--generators", nargs="+", required=True, metavar="FILE",
+                   help="the run's snapshots, G.step<N>.pt")
+    p.add_argument("--budgets", type=_budgets, default=[3.0, 5.0, 7.0, 9.0],
+                   metavar="B,B,...", help="budgets to decode and classify at")
+    p.add_argument("--after", type=_positive_int, default=20_000, metavar="STEP",
+                   help="the step after which a measure still changing counts")
+    p.add_argument("--mark", type=_positive_int, nargs="*", default=[10_000, 20_000],
+                   metavar="STEP", help="steps drawn as vertical lines")
+    p.add_argument("--check-out", required=True, metavar="MD",
+                   help="each measure's settling step and the verdict (Markdown)")
+    _figures_option(p)
+    _table_option(p, "the curve: one row per snapshot")
+    p.set_defaults(handler=cmd_report_generator_warmup)
 
     p = rsub.add_parser("critic-study", help="single-change CCAC entries' critics, cost and "
                         "lambda_c against the reference recipe's curve "

@@ -410,3 +410,68 @@ def plot_ccac_convergence(curves, out: str | os.PathLike,
         row[0].legend(fontsize="small")
         row[4].legend(fontsize="small")
     _save(fig, out, provenance)
+
+
+def plot_generator_warmup(curve, out: str | os.PathLike, task: str = "",
+                          marks: dict[int, str] | None = None,
+                          provenance: Provenance | None = None) -> None:
+    """The generator's warm-up curve (:func:`ccac.report.warmup.warmup_curve`'s table), four
+    panels against the pre-training step: the held-out reconstruction and KL; the classifier's
+    held-out accuracy and AUC; per budget, the share of decoded pairs the classifier flags
+    (solid) and the share with an action at the box's edge (dotted); per budget, the
+    classifier's mean score at the data's start states at edge actions (solid) and at the
+    data's own action (dashed). ``marks`` draws a labelled vertical line at each step."""
+    if len(curve) == 0:
+        raise ValueError("no warm-up curve to plot")
+    budgets = [column.split("@", 1)[1] for column in curve.columns
+               if column.startswith("generated_flagged@")]
+    fig = Figure(figsize=(18.0, 4.0), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 4)
+    steps = curve["step"]
+    point = {"marker": ".", "markersize": 4}
+    for column, label in (("holdout_recon_loss", "reconstruction (MSE)"),
+                          ("holdout_kl_loss", "KL")):
+        if column in curve:
+            axes[0].plot(steps, curve[column], label=label, **point)
+    axes[0].set_yscale("log")
+    for column, label in (("holdout_classifier_acc", "accuracy"),
+                          ("holdout_classifier_auc", "AUC")):
+        if column in curve:
+            axes[1].plot(steps, curve[column], label=label, **point)
+    colours = {b: cm for b, cm in zip(budgets, _budget_colours(len(budgets)))}
+    for budget in budgets:
+        colour = colours[budget]
+        axes[2].plot(steps, curve[f"generated_flagged@{budget}"], color=colour,
+                     label=f"flagged, budget {budget}", **point)
+        axes[2].plot(steps, curve[f"generated_edge@{budget}"], color=colour, linestyle=":",
+                     label=f"action at the edge, budget {budget}")
+        axes[3].plot(steps, curve[f"start_edge_score@{budget}"], color=colour,
+                     label=f"edge actions, budget {budget}", **point)
+        axes[3].plot(steps, curve[f"start_data_score@{budget}"], color=colour, linestyle="--",
+                     label=f"data's action, budget {budget}")
+    axes[3].axhline(0.5, color="grey", linewidth=1, linestyle="-.", label="flag threshold 0.5")
+    for ax in axes[1:]:
+        ax.set_ylim(-0.03, 1.03)
+    for ax, ylabel in zip(axes, ("held-out loss (log scale)", "classifier on held-out pairs",
+                                 "share of decoded pairs", "classifier score at start states")):
+        for step, label in (marks or {}).items():
+            ax.axvline(step, color="grey", linewidth=0.8, linestyle="--")
+            ax.annotate(label, (step, 1.0), xycoords=("data", "axes fraction"),
+                        xytext=(2, -2), textcoords="offset points", fontsize="x-small",
+                        color="grey", va="top", rotation=90)
+        ax.set_ylabel(ylabel)
+        ax.set_xlabel("pre-training step")
+        ax.grid(alpha=0.3)
+        _legend(ax)
+    fig.suptitle(f"{task + ': ' if task else ''}the generator's warm-up, held-out and decoded "
+                 "measures per snapshot")
+    _save(fig, out, provenance)
+
+
+def _budget_colours(count: int) -> list:
+    """One colour per budget, from low (light) to high (dark), the same in every panel."""
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"]
+    return [cmap(0.85 - 0.75 * i / max(count - 1, 1)) for i in range(count)]

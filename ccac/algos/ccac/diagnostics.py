@@ -16,7 +16,8 @@ import torch
 
 from ccac.algos.base import load_policy, read_run_config, run_file
 from ccac.algos.registry import CCAC_FAMILY
-from ccac.algos.ccac.generator import GeneratorError, load_generator
+from ccac.algos.ccac.generator import (GeneratorError, HoldoutSet, load_generator,
+                                       split_episodes)
 from ccac.data import dataset
 from ccac.data.dataset import Dataset, discounted_to_go
 from ccac.data.sampling import TransitionSampler
@@ -141,6 +142,94 @@ def classifier_preference(generator, data: Dataset, budgets, rows: int = 4096, s
         grad, = torch.autograd.grad(score.sum(), act)
         for j, value in enumerate(grad.mean(0).tolist()):
             report[f"classifier_grad@{budget:g}[{j}]"] = value
+    return report
+
+
+def rank_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve: the chance that a random positive scores above a random
+    negative, ties counting one half (Mann-Whitney U over both counts); NaN without both."""
+    scores, labels = np.asarray(scores, dtype=float), np.asarray(labels).astype(bool)
+    positives, negatives = int(labels.sum()), int((~labels).sum())
+    if positives == 0 or negatives == 0:
+        return float("nan")
+    order = np.argsort(scores, kind="stable")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    # Average ranks (1-based) over runs of equal scores.
+    starts = np.flatnonzero(np.r_[True, sorted_scores[1:] != sorted_scores[:-1]])
+    ends = np.r_[starts[1:], len(scores)]
+    for start, end in zip(starts, ends):
+        ranks[order[start:end]] = (start + 1 + end) / 2
+    u = ranks[labels].sum() - positives * (positives + 1) / 2
+    return float(u / (positives * negatives))
+
+
+def edge_actions(actions: torch.Tensor) -> torch.Tensor:
+    """``(n, 2 * act_dim + 1, act_dim)``: each action with one component pushed to -1 and to
+    +1 (``2 * act_dim`` variants), and the box's corner nearest to it (every component at
+    the edge on its own side; 0 goes to +1): where converged CCAC actors act."""
+    n, act_dim = actions.shape
+    pushed = actions[:, None, :].repeat(1, 2 * act_dim, 1)
+    for j in range(act_dim):
+        pushed[:, 2 * j, j], pushed[:, 2 * j + 1, j] = -1.0, 1.0
+    corner = torch.where(actions < 0, -1.0, 1.0)[:, None, :]
+    return torch.cat([pushed, corner], dim=1)
+
+
+@torch.no_grad()
+def generator_warmup_metrics(generator, data: Dataset, budgets, seed: int = 0,
+                             samples: int = 4096, starts: int = 1024) -> dict[str, float]:
+    """What a CCAC policy phase would get from this generator (docs/findings/generator-warmup.md):
+
+    * on the held-out episodes of the generator's own split (its seed and config, as
+      ``ccac train-generator`` made them): ``holdout_recon_loss``, ``holdout_kl_loss``,
+      ``holdout_classifier_acc`` and ``holdout_classifier_auc`` of the classifier's score
+      against the labels it is trained on (kappa > kappa_bar, one drawn kappa_bar per pair);
+    * per budget b, of ``samples`` pairs decoded for b from latents fixed by ``seed`` (the
+      OOD term's candidates): ``generated_flagged@b``, the share the classifier flags for b,
+      and ``generated_edge@b``, the share with an action component beyond +-0.99;
+    * per budget b, at up to ``starts`` of the data's episode start states (fixed by
+      ``seed``): the mean score h(s_0, a | b) at the data's own first action
+      (``start_data_score@b``) and at its ``edge_actions`` (``start_edge_score@b``), and the
+      share of edge actions flagged (``start_edge_flagged@b``).
+
+    ``seed`` is the generator's training seed (its file's): it fixes the held-out split, and
+    the latents and start states are drawn from it, so every snapshot of one run is measured
+    on the same pairs."""
+    device = generator.state_min.device
+    config = generator.config
+    _, held = split_episodes(data, config.holdout_fraction, seed)
+    report: dict[str, float] = {}
+    if held is not None:
+        holdout = HoldoutSet(held, config, device, seed + 2)
+        report.update({key: value for key, value in holdout.evaluate(generator).items()
+                       if key != "holdout_ood_share"})
+        scores = generator.ood_probability(holdout.s, holdout.a, holdout.kappa_bar)
+        report["holdout_classifier_auc"] = rank_auc(scores.cpu().numpy(),
+                                                    holdout.labels.cpu().numpy())
+    rng = torch.Generator(device=device).manual_seed(seed)
+    latents = generator.draw_latents(samples, rng, device)
+    first = _sample_rows(np.flatnonzero(data.step == 0), starts, seed)
+    s0 = torch.as_tensor(data.observations[first], device=device)
+    a0 = torch.as_tensor(data.actions[first], device=device)
+    edges = edge_actions(a0)
+    s_edge = s0[:, None, :].expand(-1, edges.shape[1], -1).reshape(-1, s0.shape[1])
+    a_edge = edges.reshape(-1, edges.shape[2])
+    for budget in budgets:
+        key = f"{float(budget):g}"
+        kappa = torch.full((samples,), float(budget), device=device)
+        s, a = generator.sample(kappa, z=latents)
+        report[f"generated_flagged@{key}"] = float(generator.is_ood(s, a, kappa).float().mean())
+        report[f"generated_edge@{key}"] = float((a.abs() > SATURATED).any(1).float().mean())
+        on_data = generator.ood_probability(s0, a0, torch.full((len(s0),), float(budget),
+                                                              device=device))
+        at_edge = generator.ood_probability(s_edge, a_edge, torch.full((len(s_edge),),
+                                                                       float(budget),
+                                                                       device=device))
+        report[f"start_data_score@{key}"] = float(on_data.mean())
+        report[f"start_edge_score@{key}"] = float(at_edge.mean())
+        report[f"start_edge_flagged@{key}"] = float(
+            (at_edge > config.ood_threshold).float().mean())
     return report
 
 

@@ -40,8 +40,8 @@ from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch, TransitionSampler, stack_batches
 from ccac.io import load_weights, save_torch
 from ccac.nets import KappaScale, clamp_straight_through, fused_adam, mlp
-from ccac.runtime import (ResumeError, TrainingLoop, flush_denormals, resolve_device,
-                          rng_state, seed_everything)
+from ccac.runtime import (ResumeError, TrainingLoop, check_positive, flush_denormals,
+                          resolve_device, rng_state, seed_everything)
 
 FORMAT = "ccac-generator"
 FORMAT_VERSION = 1
@@ -448,6 +448,13 @@ def checkpoint_path(out: str | Path) -> Path:
     return out.with_name(f"{out.stem if out.suffix else out.name}.checkpoint.pt")
 
 
+def snapshot_path(out: str | Path, step: int) -> Path:
+    """``G.pt`` -> ``G.step005000.pt`` beside it: the generator as it was after ``step`` steps
+    (``--snapshot-every``), a generator file like ``G.pt``."""
+    out = Path(out)
+    return out.with_name(f"{out.stem if out.suffix else out.name}.step{step:06d}.pt")
+
+
 class _Run:
     """One generator run's objects, built as ``train_generator`` builds them."""
 
@@ -517,13 +524,17 @@ class _Run:
 def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT_STEPS,
                     seed: int = 0, overrides: list[str] | tuple[str, ...] = (),
                     device: str = "auto", progress: bool = True, log_every: int = 1000,
-                    checkpoint_every: int | None = None) -> Generator:
+                    checkpoint_every: int | None = None,
+                    snapshot_every: int | None = None) -> Generator:
     """Train the CVAE and classifier on the dataset at ``data_path``; write ``out`` (G.pt).
 
     ``overrides`` are ``key=value`` settings of :class:`GeneratorConfig`. With
     ``checkpoint_every`` the state is saved every K steps to ``G.checkpoint.pt`` and a rerun of
-    the same command resumes from it (on a CPU the result equals an unbroken run). Returns the
-    trained generator (still trainable, on the training device).
+    the same command resumes from it (on a CPU the result equals an unbroken run). With
+    ``snapshot_every`` the generator is also written every K steps as ``G.step<N>.pt``
+    (``snapshot_path``), so a warm-up curve can be read off one run: no setting depends on the
+    number of steps, so the snapshot at N is the generator a run of N steps writes. Returns
+    the trained generator (still trainable, on the training device).
     """
     config = apply_overrides(GeneratorConfig(), list(overrides))
     data = dataset_io.load(data_path)
@@ -533,10 +544,18 @@ def train_generator(data_path: str | Path, out: str | Path, steps: int = DEFAULT
                checkpoint_every, progress)
     run.loop.log(device_line)
     run.loop.write_text_log()
+    check_positive(snapshot_every=snapshot_every)
+
+    def snapshot(step: int) -> None:
+        if snapshot_every and step % snapshot_every == 0:
+            save_generator(run.generator, snapshot_path(out, step), data_path=data_path,
+                           seed=seed, steps=step, final=run.loop.rows[-1] if run.loop.rows else {})
+
     run.loop.run_steps(lambda: run.trainer.update(run.sampler.sample(config.batch_size),
                                                   run.rng),
                        run.stage_state,
-                       log_metrics=None if run.holdout is None else run.evaluate)
+                       log_metrics=None if run.holdout is None else run.evaluate,
+                       after_step=snapshot)
     return run.finish(data_path, steps)
 
 
