@@ -27,7 +27,7 @@ from tqdm import tqdm
 from ccac import metrics
 from ccac.algos.base import load_policy, read_run_config, run_file
 from ccac.data import dataset
-from ccac.runtime import resolve_device
+from ccac.runtime import forked_global_rng, resolve_device
 from ccac.envs import EnvPool
 from ccac.io import atomic_path
 from ccac.tasks import Task, get_task
@@ -130,10 +130,9 @@ def run_episodes(policy, task: Task | str, budgets, episodes: int, seed: int,
                                                disable=not progress), 1):
                 budget = float(budget)
                 # Policies that sample at act time (BCQ-Lag's proposals) draw from torch's
-                # global generator: seed it per budget, in a fork so the caller's stream is
-                # left as it was.
-                with torch.random.fork_rng(devices=[]):
-                    torch.manual_seed(seed)
+                # global generators: seed them per budget, in a fork so the caller's streams
+                # (a training run's, between its periodic evaluations) go on as they were.
+                with forked_global_rng(seed):
                     rewards, costs, lengths, term_counts = _run_budget(policy, pool, budget,
                                                                        switch, step_rows)
                 for i in range(episodes):

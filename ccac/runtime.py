@@ -24,6 +24,7 @@ import random
 import shutil
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,19 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)  # also seeds every CUDA device
+
+
+@contextmanager
+def forked_global_rng(seed: int | None = None):
+    """Inside: torch's global generators, the CPU's and every CUDA device's, seeded with
+    ``seed`` (None: as they were); on exit each is back where it was. ``fork_rng(devices=[])``
+    forks the CPU's alone, so a ``manual_seed`` inside it (which seeds every device) would
+    leave each CUDA stream reset."""
+    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=devices):
+        if seed is not None:
+            torch.manual_seed(seed)
+        yield
 
 
 def flush_denormals() -> None:

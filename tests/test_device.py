@@ -95,3 +95,34 @@ def test_every_torch_stage_logs_its_device(tmp_path, make_dataset, no_cuda, monk
     assert "device: cpu (as requested)" in rollout.stderr
     # Quiet, as under the workflow, it still says how far it has got.
     assert "rollout BallRun: budget 5 done (1/1)" in rollout.stdout
+
+
+def test_a_seeded_fork_restores_the_cpu_stream_and_forks_every_cuda_device(monkeypatch):
+    from contextlib import contextmanager
+
+    from ccac.runtime import forked_global_rng
+
+    torch.manual_seed(7)
+    expected = torch.rand(3)
+    torch.manual_seed(7)
+    with forked_global_rng(seed=1):
+        inside = torch.rand(3)
+    assert torch.equal(torch.rand(3), expected)  # the caller's stream went on untouched
+    with forked_global_rng(seed=1):
+        assert torch.equal(torch.rand(3), inside)  # the same seed, the same draws
+    # On a machine with two GPUs both CUDA streams are forked, not just the CPU's (whose fork
+    # alone would leave every device reseeded by manual_seed).
+    forked = []
+
+    @contextmanager
+    def recording_fork(devices):
+        forked.append(list(devices))
+        yield
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.random, "fork_rng", recording_fork)
+    monkeypatch.setattr(torch, "manual_seed", lambda seed: None)
+    with forked_global_rng(seed=1):
+        pass
+    assert forked == [[0, 1]]

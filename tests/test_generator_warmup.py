@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -20,7 +21,8 @@ from ccac.algos.ccac.generator import (
     train_generator,
 )
 from ccac.data import dataset
-from ccac.report.warmup import SettleRule, settle_step, settle_table, warmup_curve
+from ccac.report.warmup import (SettleRule, render_settle_markdown, settle_step, settle_table,
+                                warmup_curve)
 
 SMALL_SETTINGS = ["latent_dim=8", "hidden_dim=32", "batch_size=64"]
 
@@ -140,6 +142,13 @@ def test_settle_table_uses_relative_and_absolute_tolerances():
     assert table.loc["generated_flagged@5", "at_after"] == 0.5
     assert table["changing_after"].all()
     assert not settle_table(curve, SettleRule(after=30))["changing_after"].any()
+    verdicts = {after: render_settle_markdown(settle_table(curve, SettleRule(after=after)), 40,
+                                              SettleRule(after=after))
+                for after in (20, 30, 40)}
+    assert ("Verdict: still changing after step 20 (holdout_recon_loss, generated_flagged@5)."
+            in verdicts[20])
+    assert "Verdict: settled by step 30 (every measure)." in verdicts[30]
+    assert "Verdict: none yet: the curve ends at step 40" in verdicts[40]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,7 +193,9 @@ def test_report_writes_the_curve_its_verdict_and_figure(tmp_path, data_file, cap
     assert curve["step"].tolist() == [2, 4]
     assert {"holdout_recon_loss", "holdout_classifier_auc", "generated_flagged@3",
             "start_edge_score@5"} <= set(curve.columns)
-    assert "still changing after 2" in md.read_text() and png.stat().st_size > 0
+    assert re.search(r"Verdict: (still changing after step 2 \(|settled by step 2 )",
+                     md.read_text())
+    assert png.stat().st_size > 0
     # Snapshots of two runs are not one curve.
     other = tmp_path / "other" / "G.pt"
     train_generator(data_path=data_file, out=other, steps=2, seed=1, overrides=SMALL_SETTINGS,

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from ccac.data.dataset import Dataset
 from ccac.io import atomic_path
@@ -439,20 +440,27 @@ def plot_generator_warmup(curve, out: str | os.PathLike, task: str = "",
                           ("holdout_classifier_auc", "AUC")):
         if column in curve:
             axes[1].plot(steps, curve[column], label=label, **point)
-    colours = {b: cm for b, cm in zip(budgets, _budget_colours(len(budgets)))}
-    for budget in budgets:
-        colour = colours[budget]
+    colours = dict(zip(budgets, _budget_colours(len(budgets))))
+    for budget, colour in colours.items():
         axes[2].plot(steps, curve[f"generated_flagged@{budget}"], color=colour,
-                     label=f"flagged, budget {budget}", **point)
-        axes[2].plot(steps, curve[f"generated_edge@{budget}"], color=colour, linestyle=":",
-                     label=f"action at the edge, budget {budget}")
-        axes[3].plot(steps, curve[f"start_edge_score@{budget}"], color=colour,
-                     label=f"edge actions, budget {budget}", **point)
-        axes[3].plot(steps, curve[f"start_data_score@{budget}"], color=colour, linestyle="--",
-                     label=f"data's action, budget {budget}")
-    axes[3].axhline(0.5, color="grey", linewidth=1, linestyle="-.", label="flag threshold 0.5")
+                     label=f"budget {budget}", **point)
+        axes[2].plot(steps, curve[f"generated_edge@{budget}"], color=colour, linestyle=":")
+        axes[3].plot(steps, curve[f"start_edge_score@{budget}"], color=colour, **point)
+        axes[3].plot(steps, curve[f"start_data_score@{budget}"], color=colour, linestyle="--")
+    axes[3].axhline(0.5, color="grey", linewidth=1, linestyle="-.")
+    # Colour is the budget (one legend for both panels); line style is the measure.
+    fig.legend(*axes[2].get_legend_handles_labels(), loc="outside right center",
+               fontsize="small", title="decoded / scored for")
+    for ax, styles in ((axes[2], (("-", "flagged as over budget"),
+                                  (":", "action at the box's edge"))),
+                       (axes[3], (("-", "at edge actions"), ("--", "at the data's action"),
+                                  ("-.", "flag threshold 0.5")))):
+        ax.legend([Line2D([], [], color="black" if style != "-." else "grey", linestyle=style)
+                   for style, _ in styles], [label for _, label in styles], fontsize="small")
     for ax in axes[1:]:
         ax.set_ylim(-0.03, 1.03)
+    for ax in axes[:2]:
+        ax.legend(fontsize="small")
     for ax, ylabel in zip(axes, ("held-out loss (log scale)", "classifier on held-out pairs",
                                  "share of decoded pairs", "classifier score at start states")):
         for step, label in (marks or {}).items():
@@ -463,7 +471,6 @@ def plot_generator_warmup(curve, out: str | os.PathLike, task: str = "",
         ax.set_ylabel(ylabel)
         ax.set_xlabel("pre-training step")
         ax.grid(alpha=0.3)
-        _legend(ax)
     fig.suptitle(f"{task + ': ' if task else ''}the generator's warm-up, held-out and decoded "
                  "measures per snapshot")
     _save(fig, out, provenance)

@@ -102,10 +102,14 @@ def render_settle_markdown(table: pd.DataFrame, last_step: int,
              f"{r.last:.4g}", f"{r.tolerance:.3g}", str(r.settles_at),
              "yes" if r.changing_after else "no"] for r in table.itertuples()]
     changing = table[table["changing_after"]]["measure"].tolist()
-    verdict = (f"still changing after step {rule.after}: {', '.join(changing)}" if changing
-               else f"every measure settled by step {rule.after}")
+    if last_step <= rule.after:
+        verdict = f"none yet: the curve ends at step {last_step}, not after step {rule.after}"
+    elif changing:
+        verdict = f"still changing after step {rule.after} ({', '.join(changing)})"
+    else:
+        verdict = f"settled by step {rule.after} (every measure)"
     text = (f"A measure has settled from the first step after which every evaluation is within "
             f"its tolerance of the value at step {last_step}: {rule.relative:.0%} of it for "
             f"the held-out reconstruction and KL, {rule.absolute:g} for the measures in "
-            f"[0, 1]. Verdict: the generator is {verdict}.")
+            f"[0, 1]. Verdict: {verdict}.")
     return "\n".join([text, "", markdown_table(header, rows)])

@@ -22,6 +22,7 @@ from ccac.data import dataset
 from ccac.data.dataset import Dataset, discounted_to_go
 from ccac.data.sampling import TransitionSampler
 from ccac.io import load_weights
+from ccac.runtime import forked_global_rng
 
 FLAT_SOFTPLUS = -10.0  # softplus'(x) = sigmoid(x) < 5e-5 below this: no gradient to speak of
 SATURATED = 0.99  # |a| above this: tanh's gradient is below 2%
@@ -435,7 +436,7 @@ def multiplier_gradients(algo, data: Dataset, generator=None, rows: int = 512, s
 
     rng_state, generator_before = algo.rng.get_state(), algo.generator
     try:
-        with torch.random.fork_rng(devices=[]):
+        with forked_global_rng():
             if generator is not None:
                 algo.generator = generator
             pairs = None
