@@ -23,10 +23,11 @@ fine-tuned one step per policy step for N steps):
     recipe     one policy-phase step: the policy update plus the generator's fine-tuning step
                (CCAC with its default generator_mode=finetune)
 
-with the hours of M = N = 200000 steps at that speed, next to the authors' code as measured on
-this machine at 2 threads (~36 ms per pre-training step, ~128 ms per policy-phase step: ~9 h),
-and the floor set by the matmuls alone: the step's FLOPs at the GEMM rate of this CPU
-(--gemm, a 512 x 512 x 512 matmul, the shape of the generator's hidden layers).
+with the hours of M = N = 200000 steps at that speed, and the floor set by the matmuls alone:
+the step's FLOPs at the GEMM rate of the device (a 512 x 512 x 512 matmul, the shape of the
+generator's hidden layers). A comparison with the authors' code holds only when both are timed
+in the same run on the same idle machine (docs/findings/recipe-speed.md did that), so none is
+printed here.
 
 For each, with 1 and 2 CPU threads: wall ms per step (median of --repeats blocks of --steps
 steps), CPU ms per step (process time, all threads together; with 1 thread on a busy
@@ -34,8 +35,12 @@ machine it is the steadier figure), the matmul FLOPs of one step (forward and ba
 counted by torch.utils.flop_counter.FlopCounterMode) and the GFLOP/s achieved (FLOPs / wall
 time). On a machine with CUDA the same is timed on the GPU, naming the card.
 
+On a GPU, --tf32 adds a row per table with TF32 matmuls on (the reference and every run here
+compute in FP32), and --no-cpu leaves the CPU out.
+
 Usage: python benchmarks/update_speed.py [--steps 20] [--repeats 5] [--threads 1,2]
-       [--ood-source cvae] [--generator G.pt] [--batch 512]    (~3 min on 2 cores)
+       [--ood-source cvae] [--generator G.pt] [--batch 512] [--no-cpu] [--tf32]
+       (~3 min on 2 cores)
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ import argparse
 import os
 import statistics
 import time
+from contextlib import contextmanager
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -188,9 +194,6 @@ def report(device: torch.device, label: str, variants: dict, config: CCACConfig,
                                   for name in variants if name != "chosen"))
 
 
-# The authors' code at 2 threads (docs/findings/recipe-speed.md): ms per pre-training step and per
-# policy-phase step (its policy update plus its generator step).
-REFERENCE_MS = {"pretrain": 36.0, "recipe": 128.0}
 RECIPE_STEPS = 200_000  # M and N of the reference schedule
 
 
@@ -206,12 +209,10 @@ def report_recipe(device: torch.device, label: str, args, steps: int) -> None:
         walls[name], cpu_ms = time_updates(make(), batches, steps, args.repeats, device)
         row(label, name, walls[name], cpu_ms, flops[name], device)
     hours = RECIPE_STEPS * (walls["pretrain"] + walls["recipe"]) / 3.6e6
-    reference = RECIPE_STEPS * sum(REFERENCE_MS.values()) / 3.6e6
     rate = gemm_rate(device)
     floor = RECIPE_STEPS * (flops["pretrain"] + flops["recipe"]) / rate / 1e9 / 3600
-    print(f"{'':<24}200k + 200k steps: {hours:.1f} h (the authors' code at 2 threads: "
-          f"{reference:.1f} h, {reference / hours:.2f}x this); a 512^3 matmul runs at "
-          f"{rate:.0f} GFLOP/s, so the FLOPs alone take {floor:.1f} h")
+    print(f"{'':<24}200k + 200k steps: {hours:.1f} h; a 512^3 matmul runs at {rate:.0f} "
+          f"GFLOP/s, so the FLOPs alone take {floor:.1f} h")
 
 
 def main() -> None:
@@ -226,6 +227,9 @@ def main() -> None:
     parser.add_argument("--flag-share", type=float, default=0.5,
                         help="share of generated pairs the fresh generator flags")
     parser.add_argument("--no-cuda", action="store_true", help="skip the GPU even if present")
+    parser.add_argument("--no-cpu", action="store_true", help="the GPU alone")
+    parser.add_argument("--tf32", action="store_true",
+                        help="on a GPU, a row with TF32 matmuls on as well")
     args = parser.parse_args()
 
     config = CCACConfig(batch_size=args.batch, ood_source=args.ood_source,
@@ -236,25 +240,42 @@ def main() -> None:
           f"torch {torch.__version__}, {os.cpu_count()} CPUs visible")
     header = f"{'device':<24}{'step':<10}{'wall ms':>9}{'CPU ms':>9}{'GFLOP':>9}{'GFLOP/s':>9}"
     variants = {"chosen": CCAC, "naive": NaiveCCAC, "plain": PlainCCAC}
-    devices = [(torch.device("cpu"), f"CPU, {t} thread(s)", t, args.steps)
-               for t in (int(t) for t in args.threads.split(","))]
+    devices = [] if args.no_cpu else [(torch.device("cpu"), f"CPU, {t} thread(s)", t,
+                                       args.steps, False)
+                                      for t in (int(t) for t in args.threads.split(","))]
     if torch.cuda.is_available() and not args.no_cuda:
         gpu = torch.device("cuda")
-        devices.append((gpu, torch.cuda.get_device_name(gpu)[:23], None, args.steps * 5))
+        name = torch.cuda.get_device_name(gpu)
+        devices.append((gpu, name[:23], None, args.steps * 5, False))
+        if args.tf32:
+            devices.append((gpu, f"{name[:17]}, TF32", None, args.steps * 5, True))
+    if not devices:
+        parser.error("nothing to time: --no-cpu without a CUDA device")
 
     print("\nThe policy update (generator frozen)")
     print(header)
     results: dict = {}
-    for device, label, threads, steps in devices:
-        if threads:
-            torch.set_num_threads(threads)
-        report(device, label, variants, config, args, results, steps)
+    for device, label, threads, steps, tf32 in devices:
+        with numerics(threads, tf32):
+            report(device, label, variants, config, args, results, steps)
     print("\nThe reference recipe: generator pre-training, then policy steps that fine-tune it")
     print(header)
-    for device, label, threads, steps in devices:
-        if threads:
-            torch.set_num_threads(threads)
-        report_recipe(device, label, args, steps)
+    for device, label, threads, steps, tf32 in devices:
+        with numerics(threads, tf32):
+            report_recipe(device, label, args, steps)
+
+
+@contextmanager
+def numerics(threads: int | None, tf32: bool):
+    """CPU threads (if given) and TF32 matmuls on a GPU, for one row; restored after it."""
+    if threads:
+        torch.set_num_threads(threads)
+    matmul, cudnn = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = tf32
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = matmul, cudnn
 
 
 if __name__ == "__main__":

@@ -13,6 +13,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+REPORTS = ("compile-graphs.txt", "stacked-loop.txt", "compile-default.txt", "algorithms.txt",
+           "ccac-recipe.txt", "stacked.txt", "rollout-fisor.txt", "rollout.txt")
+
+
 @pytest.mark.slow
 def test_device_benchmark_dry_mode_writes_every_report(tmp_path):
     env = {**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable,
@@ -20,20 +24,57 @@ def test_device_benchmark_dry_mode_writes_every_report(tmp_path):
     result = subprocess.run(["bash", str(REPO / "benchmarks" / "device.sh"), "--dry"],
                             cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
-    reports = {name: (tmp_path / name).read_text() for name in
-               ("env.txt", "algorithms.txt", "ccac-recipe.txt", "stacked.txt",
-                "stacked-compiled.txt", "rollout.txt")}
+    reports = {name: (tmp_path / name).read_text() for name in ("env.txt", *REPORTS)}
     assert reports["env.txt"].startswith("device: ")
     rows = [line.split()[0] for line in reports["algorithms.txt"].splitlines()[3:]]
     assert rows == ["bc_safe", "ccac", "coptidice"], reports["algorithms.txt"]
     assert "recipe" in reports["ccac-recipe.txt"] and "pretrain" in reports["ccac-recipe.txt"]
     assert "steps/s" in reports["rollout.txt"]
+    assert "fisor on cpu" in reports["rollout-fisor.txt"]
+    assert "whole loop:" in reports["stacked-loop.txt"]
     ks = [line.split()[line.split().index("bc_safe") + 1]
           for line in reports["stacked.txt"].splitlines() if " bc_safe " in line]
     assert ks == ["1", "2"], reports["stacked.txt"]
-    assert "compiled default" in reports["stacked-compiled.txt"], reports["stacked-compiled.txt"]
-    # Each report says which command wrote it.
+    assert "compiled reduce-overhead" in reports["compile-graphs.txt"]
+    assert "compiled default" in reports["compile-default.txt"]
+    # Each report says which command wrote it, and none failed.
     assert all(text.startswith("$ ") for name, text in reports.items() if name != "env.txt")
+    assert "FAILED" not in (tmp_path / "summary.txt").read_text()
+
+
+def test_a_failing_device_benchmark_fails_alone(tmp_path, make_dataset):
+    """A Python that fails the two benchmarks of stacked_speed.py and algorithm_speed.py and
+    stands in for the rest: every report is still written, the failures' reports say why, the
+    summary lists them, and the script exits non-zero only at its end."""
+    from ccac.data import dataset
+
+    data = tmp_path / "data.parquet"
+    dataset.save(make_dataset([[0.0] * 5, [1.0] * 5]), data)
+    shim = tmp_path / "python"
+    shim.write_text(f"""#!/usr/bin/env bash
+case "${{1:-}}" in
+  benchmarks/stacked_speed.py|benchmarks/algorithm_speed.py) echo "broken on purpose" >&2; exit 3;;
+  benchmarks/*) echo "ran $1"; exit 0;;
+  *) exec {sys.executable} "$@";;
+esac
+""")
+    shim.chmod(0o755)
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "PYTHON": str(shim), "DATA": str(data)}
+    result = subprocess.run(["bash", str(REPO / "benchmarks" / "device.sh"), "--dry"],
+                            cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1, result.stdout + result.stderr
+    out = tmp_path / "out"
+    failing = {"compile-graphs.txt", "compile-default.txt", "algorithms.txt", "stacked.txt"}
+    for name in REPORTS:
+        text = (out / name).read_text()
+        assert text.startswith("$ "), name
+        if name in failing:
+            assert "broken on purpose" in text and text.endswith("FAILED: exit 3\n"), name
+        else:
+            assert "ran benchmarks/" in text and "FAILED" not in text, name
+    summary = (out / "summary.txt").read_text()
+    assert sorted(line for line in summary.splitlines() if line.startswith("FAILED")) == sorted(
+        f"FAILED: {name} (exit 3)" for name in failing)
 
 
 def _compare_osrl():
