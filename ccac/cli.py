@@ -111,6 +111,9 @@ def _policy_option(p) -> None:
 
 def _device_option(p) -> None:
     p.add_argument("--device", default="auto", help=DEVICE_HELP)
+    p.add_argument("--tf32", action="store_true",
+                   help="on CUDA, TF32 matrix products (faster on Ampere and later, about 1e-3 "
+                   "relative precision); off by default, FP32 as the reference computes")
 
 
 def _settings_option(p, what: str) -> None:
@@ -739,6 +742,10 @@ def main(argv: list[str] | None = None) -> int:
     # SIGTERM (Snakemake, SLURM, `kill`) unwinds like Ctrl-C, so a stage's clean-up runs:
     # temporary files removed, an unfinished run folder cleared or its checkpoint kept.
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    if getattr(args, "tf32", False):
+        from ccac.runtime import allow_tf32
+
+        allow_tf32()
     try:
         args.handler(args)
     except (DatasetError, UnknownTaskError, CLIError, ValueError, FileNotFoundError,

@@ -53,10 +53,26 @@ def visible_gpu() -> str | None:
     return shutil.which("nvidia-smi")
 
 
+def allow_tf32() -> None:
+    """TF32 for CUDA matrix products and convolutions, for the rest of the process (the CLI's
+    ``--tf32``). Off unless asked: torch's default FP32 matmuls are what the reference code
+    computes with; the device line says when it is on."""
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+
+
 def resolve_device(device: str) -> tuple[torch.device, str]:
     """The torch device for ``device`` (``auto``, ``cpu``, ``cuda`` or ``cuda:N``) and a line
-    saying which was chosen and why; a GPU torch cannot use makes that line a warning. A CUDA
-    device asked for by name that torch cannot use is an error."""
+    saying which was chosen and why (and, on CUDA, whether TF32 is on); a GPU torch cannot use
+    makes that line a warning. A CUDA device asked for by name that torch cannot use is an
+    error."""
+    chosen, line = _resolve_device(device)
+    if chosen.type == "cuda" and torch.backends.cuda.matmul.allow_tf32:
+        line += "; TF32 matmuls on (--tf32)"
+    return chosen, line
+
+
+def _resolve_device(device: str) -> tuple[torch.device, str]:
     cuda = torch.cuda.is_available()
     if device == "auto":
         if cuda:

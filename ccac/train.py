@@ -32,7 +32,7 @@ from ccac.algos.base import Algorithm, get_algorithm
 from ccac.algos.registry import DEFAULT_STEPS, STACKED
 from ccac.config import apply_overrides
 from ccac.data import dataset
-from ccac.data.sampling import stack_batches
+from ccac.data.sampling import TransitionSampler, stack_batches
 from ccac.io import save_torch, write_csv, write_text
 from ccac.runtime import (ResumeError, TrainingLoop, check_positive, flush_denormals, plain,
                           resolve_device, rng_state, seed_everything, set_rng_state,
@@ -307,13 +307,19 @@ def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[in
             cleanup.enter_context(unfinished_run_removed_on_failure(out))
         flush_denormals()
         agents, samplers, loops, rngs, evals = [], [], [], [], []
+        shared = None  # (training data, its sampler): runs on the same data share the tensors
         for k, (seed, out) in enumerate(zip(seeds, outs)):
             generator = None if generators is None else generators[k]
             seed_everything(seed)  # each run is built as it would be alone
             agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
             attach_generator(agent, generator, data)
             train_data = agent.prepare_data(data, source=str(data_path))
-            sampler = agent.make_sampler(train_data, torch_device, seed)
+            if shared is not None and train_data.same_transitions(shared[0]):
+                sampler = shared[1].reseeded(seed)
+            else:
+                sampler = agent.make_sampler(train_data, torch_device, seed)
+                if type(sampler) is TransitionSampler:  # a subclass may sample otherwise
+                    shared = (train_data, sampler)
             run = run_record(cls, config, task, data, train_data, data_path, budget, seed,
                              steps, generator, torch_device)
             loop = run_loop(cls, out, run, steps, log_every, checkpoint_every, progress)

@@ -126,3 +126,28 @@ def test_a_seeded_fork_restores_the_cpu_stream_and_forks_every_cuda_device(monke
     with forked_global_rng(seed=1):
         pass
     assert forked == [[0, 1]]
+
+
+@pytest.fixture
+def tf32_restored():
+    """torch's TF32 switches (module-level flags, not plain attributes) as they were."""
+    matmul, cudnn = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = matmul, cudnn
+
+
+def test_tf32_is_off_unless_asked_and_the_device_line_says_when_it_is_on(monkeypatch,
+                                                                         tf32_restored):
+    from ccac import cli
+    from ccac.runtime import allow_tf32
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda index=0: "a test GPU")
+    assert not torch.backends.cuda.matmul.allow_tf32  # torch's default, FP32
+    assert "TF32" not in resolve_device("auto")[1]
+    assert cli.build_parser().parse_args(["train", "--algo", "bc_safe", "--data", "d",
+                                          "--out", "o"]).tf32 is False
+    allow_tf32()
+    assert torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32
+    assert resolve_device("auto")[1].endswith("; TF32 matmuls on (--tf32)")
+    assert "TF32" not in resolve_device("cpu")[1]  # the CPU has no TF32 to speak of

@@ -246,3 +246,29 @@ def test_stacked_generators_resume_and_a_run_resumes_alone(tmp_path, data_file):
     train_generator(out=alone, seed=0, steps=60, **common)
     for name, value in _generator_weights(whole[0]).items():
         assert _relative(_generator_weights(alone)[name], value) < 1e-5, name
+
+
+def test_stacked_runs_on_one_dataset_hold_it_on_the_device_once(tmp_path, data_file,
+                                                                 monkeypatch):
+    """The K samplers share one copy of the transitions; each still draws the batches a run
+    alone draws (a reseeded sampler against a fresh one of the same seed)."""
+    from ccac.data.sampling import TransitionSampler
+
+    built = []
+    original = TransitionSampler.__init__
+
+    def counting(self, *args, **kwargs):
+        built.append(self)
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(TransitionSampler, "__init__", counting)
+    train_stacked("bc_safe", data_file, [tmp_path / f"run{s}" for s in SEEDS], list(SEEDS),
+                  steps=2, overrides=SMALL, device="cpu", progress=False, log_every=1)
+    assert len(built) == 1
+    data = dataset.load(data_file)
+    first = TransitionSampler(data, "cpu", seed=0)
+    shared, alone = first.reseeded(5), TransitionSampler(data, "cpu", seed=5)
+    assert shared.tensors["obs"] is first.tensors["obs"]
+    for _ in range(3):
+        a, b = shared.sample(8), alone.sample(8)
+        assert torch.equal(a.obs, b.obs) and torch.equal(a.kappa, b.kappa)

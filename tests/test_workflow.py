@@ -282,6 +282,19 @@ def test_a_cpu_grid_holds_no_gpu(tmp_path):
     assert "gpu=1" not in output and "--device cpu " in output
 
 
+def test_tf32_reaches_every_torch_stage_only_when_the_grid_asks(tmp_path):
+    stages = ("ccac train ", "ccac train-generator ", "ccac rollout ")
+    for tf32 in (None, True):
+        changes = {} if tf32 is None else {"train.tf32": tf32}
+        result = dry_run(tmp_path, write_config(tmp_path / "grid.yaml", **changes))
+        output = result.stdout + result.stderr
+        assert result.returncode == 0, output[-3000:]
+        commands = [line for line in output.splitlines()
+                    if any(stage in line for stage in stages)]
+        assert {stage for stage in stages for line in commands if stage in line} == set(stages)
+        assert all(("--tf32" in line) == bool(tf32) for line in commands), commands
+
+
 def test_dry_run_lists_the_papers_full_grid(tmp_path):
     paper = REPO / "config" / "paper.yaml"
     # As a cluster user types it: the grid file alone, no --replace-workflow-config.

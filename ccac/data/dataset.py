@@ -159,6 +159,12 @@ class Dataset:
             metadata=dict(metadata),
         )
 
+    def same_transitions(self, other: "Dataset") -> bool:
+        """Whether both hold the same transitions, row for row (metadata aside)."""
+        return self is other or all(
+            np.array_equal(getattr(self, f.name), getattr(other, f.name))
+            for f in fields(self) if f.name != "metadata")
+
     # -- sizes ----------------------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self.rewards)

@@ -113,6 +113,15 @@ class TransitionSampler(_SeededSampler):
                               device=self.device)
         return Batch(**{f.name: self.tensors[f.name][index] for f in fields(Batch)})
 
+    def reseeded(self, seed: int) -> TransitionSampler:
+        """A sampler of the same transitions, drawing with its own generator seeded ``seed``:
+        the draws of ``TransitionSampler(data, device, seed)`` without a second copy of the
+        data on the device (K stacked runs on one dataset hold it once)."""
+        other = object.__new__(TransitionSampler)
+        other.device, other.tensors, other.size = self.device, self.tensors, self.size
+        other._seed(self.device, seed)
+        return other
+
 
 @dataclass(frozen=True)
 class SequenceBatch:

@@ -296,6 +296,11 @@ def torch_device():
     return config.get("train", {}).get("device", "auto")
 
 
+def device_options():
+    """`--device` of every torch stage, and `--tf32` where the grid turns it on."""
+    return f"--device {torch_device()}" + (" --tf32" if config["train"].get("tf32") else "")
+
+
 def gpu_count(wildcards=None):
     """The `gpu` resource of a torch job: 1 unless the grid runs on the CPU, so
     `--resources gpu=N` bounds the jobs on N GPUs at once, and Slurm asks for one per job."""
@@ -397,7 +402,7 @@ def train_options(wildcards):
     """Optional `ccac train` flags from the config's train section and the method's
     `eval_every` (omitted when unset)."""
     train = config.get("train", {})
-    options = [f"--device {torch_device()}"]
+    options = [device_options()]
     for key, flag in (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every")):
         if train.get(key) is not None:
             options.append(f"{flag} {int(train[key])}")

@@ -17,7 +17,7 @@ rule train_generator:
     params:
         steps=config["generator"]["steps"],
         overrides=set_options(config["generator"].get("overrides")),
-        device=torch_device(),
+        device=device_options(),
         checkpoint=generator_checkpoint_option(),
     priority: generator_priority
     threads: 1
@@ -29,7 +29,7 @@ rule train_generator:
     shell:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac train-generator --data {input.data:q} --out {output:q} --steps {params.steps} "
-        "--seed {wildcards.seed} --device {params.device} {params.checkpoint} "
+        "--seed {wildcards.seed} {params.device} {params.checkpoint} "
         "{params.overrides} --quiet "
         "> {log:q} 2>&1"
 
@@ -53,7 +53,7 @@ for _seeds in seed_groups():
             seeds=",".join(map(str, _seeds)),
             steps=config["generator"]["steps"],
             overrides=set_options(config["generator"].get("overrides")),
-            device=torch_device(),
+            device=device_options(),
             checkpoint=generator_checkpoint_option(),
         priority: seed_group_priority(_seeds, generator_priority)
         threads: 1
@@ -65,6 +65,6 @@ for _seeds in seed_groups():
         shell:
             "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
             "ccac train-generator --data {input.data:q} {params.outs} --steps {params.steps} "
-            "--seeds {params.seeds} --device {params.device} {params.checkpoint} "
+            "--seeds {params.seeds} {params.device} {params.checkpoint} "
             "{params.overrides} --quiet "
             "> {log:q} 2>&1"

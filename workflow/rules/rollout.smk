@@ -17,7 +17,7 @@ rule rollout:
         episodes=config["rollout"]["episodes"],
         seed=lambda wildcards: config["rollout"]["seed_offset"] + int(wildcards.seed),
         reference=reference_option,
-        device=torch_device(),
+        device=device_options(),
     threads: 1
     resources:
         gpu=gpu_count,
@@ -28,7 +28,7 @@ rule rollout:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac rollout --policy {params.run_dir:q} --task {wildcards.task} "
         "--budgets {params.budgets} --episodes {params.episodes} --seed {params.seed} "
-        "--out {output:q} {params.reference} --device {params.device} --quiet > {log:q} 2>&1"
+        "--out {output:q} {params.reference} {params.device} --quiet > {log:q} 2>&1"
 
 
 rule rollout_switch:
@@ -49,7 +49,7 @@ rule rollout_switch:
         episodes=config["rollout"]["episodes"],
         seed=lambda wildcards: config["rollout"]["seed_offset"] + int(wildcards.seed),
         reference=reference_option,
-        device=torch_device(),
+        device=device_options(),
     threads: 1
     resources:
         gpu=gpu_count,
@@ -60,5 +60,5 @@ rule rollout_switch:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac rollout --policy {params.run_dir:q} --task {wildcards.task} {params.switch} "
         "--episodes {params.episodes} --seed {params.seed} --out {output.episodes:q} "
-        "--trace-out {output.trace:q} {params.reference} --device {params.device} --quiet "
+        "--trace-out {output.trace:q} {params.reference} {params.device} --quiet "
         "> {log:q} 2>&1"

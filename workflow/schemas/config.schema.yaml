@@ -202,6 +202,12 @@ properties:
         type: string
         pattern: "^(auto|cpu|cuda(:[0-9]+)?)$"
         default: auto
+      tf32:
+        description: >
+          TF32 matrix products on CUDA in every torch stage (`--tf32`: faster on Ampere and
+          later, about 1e-3 relative precision). Absent or false: FP32, as the reference
+          computes.
+        type: boolean
       log_every:
         description: Steps between train_log.csv rows (`ccac train --log-every`; null = its default).
         type: [integer, "null"]
