@@ -133,6 +133,9 @@ def _loop_options(p, log_what: str, checkpoint_what: str) -> None:
     p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
                    help=f"save {checkpoint_what} every K steps; rerunning the command resumes "
                    "from it")
+    p.add_argument("--keep-checkpoint", action="store_true",
+                   help="keep the checkpoint once the run has finished (by default it is "
+                   "deleted then: the outputs and logs hold what the run made)")
 
 
 
@@ -244,6 +247,7 @@ def cmd_train(args) -> None:
                       checkpoint_every=args.checkpoint_every, eval_every=args.eval_every,
                       eval_episodes=args.eval_episodes, eval_budgets=args.eval_budgets,
                       generators=args.generator)
+        _finished(args, [Path(out) / "checkpoint.pt" for out in args.out])
         return
     if len(args.out) != 1:
         raise ValueError(f"{len(args.out)} --out folders for one run; several runs take --seeds")
@@ -257,6 +261,16 @@ def cmd_train(args) -> None:
           generator=None if args.generator is None else args.generator[0],
           eval_every=args.eval_every, eval_episodes=args.eval_episodes,
           eval_budgets=args.eval_budgets)
+    _finished(args, [Path(args.out[0]) / "checkpoint.pt"])
+
+
+def _finished(args, checkpoints: list[Path]) -> None:
+    """A finished run's checkpoints go unless --keep-checkpoint: ~10-30 MB each that no one
+    reads once the policy is written (a rerun of a finished job would start afresh anyway)."""
+    if args.keep_checkpoint:
+        return
+    for path in checkpoints:
+        path.unlink(missing_ok=True)
 
 
 def _provenance(args):
@@ -349,7 +363,8 @@ def cmd_settings(args) -> None:
 
 
 def cmd_train_generator(args) -> None:
-    from ccac.algos.ccac.generator import DEFAULT_STEPS, train_generator, train_generators
+    from ccac.algos.ccac.generator import (DEFAULT_STEPS, checkpoint_path, train_generator,
+                                           train_generators)
 
     common = dict(data_path=args.data, steps=DEFAULT_STEPS if args.steps is None else args.steps,
                   overrides=args.set, device=args.device, progress=not args.quiet,
@@ -358,11 +373,13 @@ def cmd_train_generator(args) -> None:
         if args.snapshot_every is not None:
             raise ValueError("--snapshot-every is for one run; drop --seeds")
         train_generators(outs=args.out, seeds=args.seeds, **common)
-        return
-    if len(args.out) != 1:
-        raise ValueError(f"{len(args.out)} --out files for one run; several runs take --seeds")
-    train_generator(out=args.out[0], seed=args.seed, snapshot_every=args.snapshot_every,
-                    **common)
+    else:
+        if len(args.out) != 1:
+            raise ValueError(f"{len(args.out)} --out files for one run; several runs take "
+                             "--seeds")
+        train_generator(out=args.out[0], seed=args.seed, snapshot_every=args.snapshot_every,
+                        **common)
+    _finished(args, [checkpoint_path(out) for out in args.out])
 
 
 def cmd_rollout(args) -> None:

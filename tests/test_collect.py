@@ -102,6 +102,14 @@ def test_collect_writes_a_valid_reproducible_dataset(tmp_path, capsys):
         np.testing.assert_array_equal(getattr(first, name), getattr(again, name))
     assert np.abs(loaded.actions).max() <= 1.0
     assert (tmp_path / "a.collect_log.csv").exists()
+    assert "asked for" not in capsys.readouterr().out  # 1200 is three whole epochs of 400
+
+
+def test_steps_rounded_up_to_whole_epochs_are_said(tmp_path, capsys):
+    collect(get_task("BallRun"), steps=500, seed=0, out=tmp_path / "a.parquet", config=TINY,
+            progress=False)
+    assert ("collect BallRun: 500 steps asked for, 800 collected (whole epochs of 400 steps: "
+            "2 envs x 200" in capsys.readouterr().out)
 
 
 def test_collected_observations_are_the_states_the_actions_were_taken_in(tmp_path):

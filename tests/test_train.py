@@ -203,6 +203,26 @@ def test_cli_train_writes_run_directory(tmp_path, data_file):
     assert "step 25/25" in (out / "train.log").read_text()
 
 
+@pytest.mark.parametrize("keep", [False, True])
+def test_a_finished_cli_run_deletes_its_checkpoint_unless_kept(tmp_path, data_file, keep):
+    from ccac.algos.ccac.generator import checkpoint_path
+
+    out = tmp_path / "run"
+    flags = ["--keep-checkpoint"] if keep else []
+    assert cli.main(["train", "--algo", "bc_safe", "--data", str(data_file), "--out", str(out),
+                     "--steps", "6", "--set", "batch_size=32", "--log-every", "3",
+                     "--checkpoint-every", "3", "--quiet", *flags]) == 0
+    assert (out / "checkpoint.pt").exists() == keep
+    assert {"policy.pt", "config.json", "train_log.csv", "train.log"} <= {
+        p.name for p in out.iterdir()}
+    generator = tmp_path / "G.pt"
+    assert cli.main(["train-generator", "--data", str(data_file), "--out", str(generator),
+                     "--steps", "4", "--checkpoint-every", "2", "--log-every", "2",
+                     "--set", "hidden_dim=16", "--set", "latent_dim=4", "--quiet",
+                     *flags]) == 0
+    assert generator.exists() and checkpoint_path(generator).exists() == keep
+
+
 def test_cli_train_reports_bad_settings(tmp_path, data_file, capsys):
     argv = ["train", "--algo", "bc_safe", "--data", str(data_file), "--out", str(tmp_path / "r"),
             "--steps", "5", "--quiet"]

@@ -205,6 +205,12 @@ def collect(task: Task, steps: int, seed: int, out: str | Path, config: CollectC
     log_rows = []
     started = time.time()
     total_steps = epochs * horizon_steps * n_envs
+    if total_steps != steps:
+        # The learner updates once per epoch of horizon_steps x n_envs steps: whole epochs only.
+        message = (f"collect {task.name}: {steps} steps asked for, {total_steps} collected "
+                   f"(whole epochs of {horizon_steps * n_envs} steps: {n_envs} envs x "
+                   f"{horizon_steps}; collect's steps_per_epoch sets it)")
+        print(message, flush=True)  # before the progress bar starts
     report_every = max(1, epochs // 20)
     bar = _progress_bar(total_steps, progress, task.name)
     try:

@@ -402,10 +402,7 @@ def train_options(wildcards):
     """Optional `ccac train` flags from the config's train section and the method's
     `eval_every` (omitted when unset)."""
     train = config.get("train", {})
-    options = [device_options()]
-    for key, flag in (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every")):
-        if train.get(key) is not None:
-            options.append(f"{flag} {int(train[key])}")
+    options = [device_options(), loop_options()]
     every = method_eval_every(wildcards.method)
     if every:
         options.append(f"--eval-every {int(every)}")
@@ -417,10 +414,17 @@ def train_options(wildcards):
     return " ".join(options)
 
 
-def generator_checkpoint_option():
-    """`--checkpoint-every K` for the generator stage, from train.checkpoint_every (if set)."""
-    every = config.get("train", {}).get("checkpoint_every")
-    return f"--checkpoint-every {int(every)}" if every else ""
+def loop_options():
+    """`--log-every`, `--checkpoint-every` and `--keep-checkpoint` of the training and
+    generator stages, from train.log_every, checkpoint_every and keep_checkpoints (each
+    omitted when unset)."""
+    train = config.get("train", {})
+    options = [f"{flag} {int(train[key])}" for key, flag in
+               (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every"))
+               if train.get(key) is not None]
+    if train.get("keep_checkpoints"):
+        options.append("--keep-checkpoint")
+    return " ".join(options)
 
 
 def method_setting(wildcards, key, default=None):

@@ -18,7 +18,7 @@ rule train_generator:
         steps=config["generator"]["steps"],
         overrides=set_options(config["generator"].get("overrides")),
         device=device_options(),
-        checkpoint=generator_checkpoint_option(),
+        loop=loop_options(),
     priority: generator_priority
     threads: 1
     resources:
@@ -29,7 +29,7 @@ rule train_generator:
     shell:
         "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
         "ccac train-generator --data {input.data:q} --out {output:q} --steps {params.steps} "
-        "--seed {wildcards.seed} {params.device} {params.checkpoint} "
+        "--seed {wildcards.seed} {params.device} {params.loop} "
         "{params.overrides} --quiet "
         "> {log:q} 2>&1"
 
@@ -54,7 +54,7 @@ for _seeds in seed_groups():
             steps=config["generator"]["steps"],
             overrides=set_options(config["generator"].get("overrides")),
             device=device_options(),
-            checkpoint=generator_checkpoint_option(),
+            loop=loop_options(),
         priority: seed_group_priority(_seeds, generator_priority)
         threads: 1
         resources:
@@ -65,6 +65,6 @@ for _seeds in seed_groups():
         shell:
             "export OMP_NUM_THREADS={threads} MKL_NUM_THREADS={threads}; "
             "ccac train-generator --data {input.data:q} {params.outs} --steps {params.steps} "
-            "--seeds {params.seeds} {params.device} {params.checkpoint} "
+            "--seeds {params.seeds} {params.device} {params.loop} "
             "{params.overrides} --quiet "
             "> {log:q} 2>&1"

@@ -209,7 +209,9 @@ properties:
           computes.
         type: boolean
       log_every:
-        description: Steps between train_log.csv rows (`ccac train --log-every`; null = its default).
+        description: >
+          Steps between log rows of the training and generator jobs (`--log-every` of
+          `ccac train` and `ccac train-generator`; null = their default).
         type: [integer, "null"]
         minimum: 1
         default: null
@@ -230,6 +232,12 @@ properties:
         type: [integer, "null"]
         minimum: 1
         default: null
+      keep_checkpoints:
+        description: >
+          Keep each training and generator job's checkpoint once the job has finished
+          (`--keep-checkpoint`). Absent or false: a finished job deletes it (a CCAC run's is
+          ~27 MB, a generator's ~11 MB); a failed or interrupted job always keeps its own.
+        type: boolean
       eval_every:
         description: >
           Steps between periodic evaluations into eval_log.csv (`ccac train --eval-every`;
