@@ -282,17 +282,53 @@ def test_a_cpu_grid_holds_no_gpu(tmp_path):
     assert "gpu=1" not in output and "--device cpu " in output
 
 
-def test_tf32_reaches_every_torch_stage_only_when_the_grid_asks(tmp_path):
-    stages = ("ccac train ", "ccac train-generator ", "ccac rollout ")
+def _jobs(output: str, rule: str) -> list[tuple[str, str]]:
+    """(resources line, shell command) of each job of ``rule`` in a dry run's printout."""
+    jobs, current = [], None
+    for line in output.splitlines():
+        stripped = line.strip()
+        if stripped.startswith("rule "):
+            current = stripped == f"rule {rule}:"
+            resources = None
+        elif current and stripped.startswith("resources:"):
+            resources = stripped
+        elif current and stripped.startswith("Shell command:"):
+            jobs.append((resources, stripped))
+    return jobs
+
+
+def _planner(command: str) -> bool:
+    return "/fisor/" in command or "/trebi/" in command
+
+
+def test_tf32_reaches_every_torch_stage_on_the_device_only_when_the_grid_asks(tmp_path):
     for tf32 in (None, True):
-        changes = {} if tf32 is None else {"train.tf32": tf32}
+        changes = {"train.device": "auto"} | ({} if tf32 is None else {"train.tf32": tf32})
         result = dry_run(tmp_path, write_config(tmp_path / "grid.yaml", **changes))
         output = result.stdout + result.stderr
         assert result.returncode == 0, output[-3000:]
-        commands = [line for line in output.splitlines()
-                    if any(stage in line for stage in stages)]
-        assert {stage for stage in stages for line in commands if stage in line} == set(stages)
-        assert all(("--tf32" in line) == bool(tf32) for line in commands), commands
+        device_jobs = _jobs(output, "train") + _jobs(output, "train_generator")
+        assert device_jobs and all(("--tf32" in command) == bool(tf32)
+                                   for _, command in device_jobs)
+        assert all("--device cpu" in command and "--tf32" not in command
+                   for _, command in _jobs(output, "rollout") if not _planner(command))
+
+
+def test_only_the_planners_rollouts_hold_a_gpu(tmp_path):
+    """A diffusion planner acts on the GPU; every other policy's rollout runs on the CPU,
+    holds no GPU, and shares a cluster job with other rollouts (group `rollouts`)."""
+    result = dry_run(tmp_path, write_config(tmp_path / "grid.yaml", **{"train.device": "auto"}))
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    rollouts = _jobs(output, "rollout")
+    planners = [job for job in rollouts if _planner(job[1])]
+    others = [job for job in rollouts if not _planner(job[1])]
+    assert len(planners) == 2 and others  # the smoke grid's FISOR and TREBI
+    assert all("gpu=1" in resources and "--device auto" in command
+               for resources, command in planners)
+    assert all("gpu=0" in resources and "--device cpu" in command
+               for resources, command in others)
+    assert all("gpu=1" in resources for resources, _ in _jobs(output, "train"))
 
 
 def test_dry_run_lists_the_papers_full_grid(tmp_path):

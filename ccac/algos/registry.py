@@ -82,6 +82,9 @@ BUDGET_ADAPTIVE = _with_variants({"ccac", "cdt", "cql_saute", "trebi"})
 
 # The CCAC family: they train beside a generator (unless their settings say otherwise).
 CCAC_FAMILY = _with_variants({"ccac"})
+# The diffusion planners, which sample at every step: their rollouts act on the GPU, every
+# other policy is a few small layers that a CPU core runs faster than a kernel launch.
+ACTS_ON_DEVICE = frozenset({"fisor", "trebi"})
 # The algorithms with a stacked form (several seeds in one process: `ccac train --seeds`, the
 # workflow's `train.runs_per_job`); the class says so too (``Algorithm.Stacked``), tested.
 STACKED = _with_variants({"bc_safe", "bcq_lag"}) | {"ccac"}  # not CCAC's variants

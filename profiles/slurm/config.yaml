@@ -16,6 +16,11 @@ printshellcmds: true
 # generator jobs resume from their checkpoint (train.checkpoint_every), and each attempt's
 # time limit is the estimate times the attempt's number (workflow/rules/common.smk).
 retries: 2
+# The CPU rollouts (a few minutes each; 3600 of them in the paper grid) go to the cluster 16 to
+# a job (16 cores and 16 x 4 GB, side by side, about one rollout's time); a planner's rollout (FISOR,
+# TREBI: hours on a GPU) is a job of its own.
+group-components:
+  - rollouts=16
 
 # Per job unless the rule sizes it: mem_mb in MiB, runtime in minutes. The torch rules
 # (train, train_generator, rollout, rollout_switch) and the collection size their runtime from

@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import yaml
 
-from ccac.algos.registry import BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
+from ccac.algos.registry import ACTS_ON_DEVICE, BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
 from ccac.provenance import grid_digest
 from ccac.tasks import TASKS, get_task
 
@@ -299,6 +299,27 @@ def torch_device():
 def device_options():
     """`--device` of every torch stage, and `--tf32` where the grid turns it on."""
     return f"--device {torch_device()}" + (" --tf32" if config["train"].get("tf32") else "")
+
+
+def acts_on_device(wildcards):
+    """Whether the method's policy acts on the GPU in a rollout (the diffusion planners)."""
+    return config["methods"][wildcards.method]["algo"] in ACTS_ON_DEVICE
+
+
+def rollout_device_options(wildcards):
+    """A planner's rollout takes the grid's device; every other policy acts on the CPU, so
+    its rollout holds no GPU."""
+    return device_options() if acts_on_device(wildcards) else "--device cpu"
+
+
+def rollout_gpu_count(wildcards):
+    return gpu_count() if acts_on_device(wildcards) else 0
+
+
+def rollout_group(wildcards):
+    """The CPU rollouts share cluster jobs (the profile's `group-components` sets how many);
+    a planner's rollout, long and on a GPU, is a job of its own."""
+    return None if acts_on_device(wildcards) else "rollouts"
 
 
 def gpu_count(wildcards=None):

@@ -17,10 +17,12 @@ rule rollout:
         episodes=config["rollout"]["episodes"],
         seed=lambda wildcards: config["rollout"]["seed_offset"] + int(wildcards.seed),
         reference=reference_option,
-        device=device_options(),
+        device=rollout_device_options,
+    group:
+        rollout_group
     threads: 1
     resources:
-        gpu=gpu_count,
+        gpu=rollout_gpu_count,
         runtime=rollout_runtime,
     conda:
         "../envs/ccac.yaml"
@@ -49,10 +51,12 @@ rule rollout_switch:
         episodes=config["rollout"]["episodes"],
         seed=lambda wildcards: config["rollout"]["seed_offset"] + int(wildcards.seed),
         reference=reference_option,
-        device=device_options(),
+        device=rollout_device_options,
+    group:
+        rollout_group
     threads: 1
     resources:
-        gpu=gpu_count,
+        gpu=rollout_gpu_count,
         runtime=switch_runtime,
     conda:
         "../envs/ccac.yaml"
