@@ -66,6 +66,9 @@ include: "workflow/rules/rollout.smk"
 include: "workflow/rules/report.smk"
 
 
+warn_of_rollouts_over_the_limit()
+
+
 # The grid's own rule files (`extra_rules`, docs/reference/extending.md): a table or a figure
 # over chosen entries, added without touching the workflow.
 for extra_rules in config["extra_rules"]:

@@ -18,13 +18,13 @@ Usage: python benchmarks/grid_cost.py [config/paper.yaml] [--markdown]
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections import defaultdict
 from pathlib import Path
 
 import yaml
 
+from ccac import costs as job_costs
 from ccac.algos.registry import get_config_class
 from ccac.config import apply_overrides
 from ccac.tasks import get_task
@@ -77,10 +77,6 @@ def resized(entry: dict) -> bool:
                for key, value in (entry.get("overrides") or {}).items())
 
 
-def gpu_update_ms(costs: dict, ops: float, gflop: float) -> float:
-    return max(ops * costs["gpu_launch_us"] / 1000, gflop / costs["gpu_tflops"])
-
-
 def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
     """One row per method (plus the generators and the collection): jobs, steps per job,
     memory requested per job, CPU-hours and estimated GPU-hours of training and of rollouts."""
@@ -96,15 +92,10 @@ def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
         row.update(method=name, algo=algo, steps=steps, mem_mb=memory.get("train"),
                    resized=resized(entry) and "update_ms" not in own)
         row["jobs"] = int(row["jobs"]) + 1
-        row["train_cpu_h"] += steps * own.get("update_ms", costs["update_ms"][algo]) / 3.6e6
-        row["train_gpu_h"] += steps * gpu_update_ms(costs, costs["update_ops"][algo],
-                                                    costs["update_gflop"][algo]) / 3.6e6
-        # The evaluation rollouts: every budget's episodes step together through the horizon.
-        horizon = get_task(task).horizon
-        steps_per_rollout = rollout_budgets(grid, task) * horizon
-        act_ms = own.get("act_ms", costs["act_ms"][algo]) * math.ceil(episodes / 10)
-        env_ms = episodes * costs["env_step_ms"][task]
-        row["rollout_cpu_h"] += steps_per_rollout * (act_ms + env_ms) / 3.6e6
+        row["train_cpu_h"] += steps * job_costs.update_ms(costs, entry) / 3.6e6
+        row["train_gpu_h"] += steps * job_costs.update_ms(costs, entry, on_gpu=True) / 3.6e6
+        row["rollout_cpu_h"] += job_costs.rollout_ms(costs, entry, task,
+                                                     rollout_budgets(grid, task), episodes) / 3.6e6
         if needs_generator(entry):
             generators.add((task, data, fraction, seed))
     table = [dict(row) for row in rows.values()]
@@ -112,10 +103,11 @@ def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
         steps = int(grid["generator"]["steps"])
         table.append({"method": "(generators)", "algo": "ccac", "steps": steps,
                       "jobs": len(generators), "mem_mb": memory.get("train_generator"),
-                      "train_cpu_h": len(generators) * steps * costs["generator_update_ms"] / 3.6e6,
-                      "train_gpu_h": len(generators) * steps * gpu_update_ms(
-                          costs, costs["generator_update_ops"], costs["generator_update_gflop"])
-                      / 3.6e6, "rollout_cpu_h": 0.0})
+                      "train_cpu_h": len(generators) * steps
+                      * job_costs.generator_update_ms(costs) / 3.6e6,
+                      "train_gpu_h": len(generators) * steps
+                      * job_costs.generator_update_ms(costs, on_gpu=True) / 3.6e6,
+                      "rollout_cpu_h": 0.0})
     collect = grid["data"]["collect"]
     n_runs = int(collect.get("runs", 1))
     collect_h = sum(n_runs * int((collect.get("steps") or {}).get(task, collect["default_steps"]))

@@ -187,10 +187,12 @@ def test_dry_run_of_the_default_grid(tmp_path):
     assert f"--checkpoint-every {config['train']['checkpoint_every']}" in output
     # The paper's normalisation always takes its reward range from the unfiltered data.
     assert output.count("--reference-data results/data/") == n_runs + n_switch
-    # Every torch stage takes train.device, and holds one `gpu` (--resources gpu=N bounds them).
-    torch_jobs = n_runs + n_generators + n_runs + n_switch
-    assert output.count(f"--device {config['train']['device']} ") == torch_jobs
-    assert output.count("resources: tmpdir=/tmp, gpu=1") == torch_jobs
+    # The training and generator jobs take train.device and hold one `gpu` each
+    # (--resources gpu=N bounds them); the rollouts act on the CPU (no planner here).
+    device_jobs = n_runs + n_generators
+    assert output.count(f"--device {config['train']['device']} ") == device_jobs
+    assert output.count("resources: tmpdir=/tmp, gpu=1") == device_jobs
+    assert output.count("--device cpu ") == n_runs + n_switch
 
 
 def test_job_time_limits_follow_steps_and_measured_costs(tmp_path):
@@ -203,14 +205,7 @@ def test_job_time_limits_follow_steps_and_measured_costs(tmp_path):
     result = dry_run(tmp_path, DEFAULT_CONFIG)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
-    limits = {}
-    for block in output.split("\n\n"):
-        rule = re.search(r"rule (\w+):", block)
-        runtime = re.search(r"resources: .*runtime=(\d+)", block)
-        method = re.search(r"method=(\w+)", block)
-        if rule and runtime:
-            limits.setdefault((rule.group(1), method.group(1) if method else None),
-                              set()).add(int(runtime.group(1)))
+    limits = _limits(output)
 
     def expected(work_ms):
         return math.ceil(costs["start_minutes"] + costs["margin"] * work_ms / 60000)
@@ -223,6 +218,46 @@ def test_job_time_limits_follow_steps_and_measured_costs(tmp_path):
     assert limits[("train_generator", None)] == {expected(work)}
     work = config["data"]["collect"]["steps"]["BallRun"] * costs["collect_step_ms"]["BallRun"]
     assert limits[("dataset_collect_run", None)] == {expected(work)}
+
+
+def _limits(output: str) -> dict[tuple, set[int]]:
+    """{(rule, method): the runtimes its jobs ask for} of a dry run's printout."""
+    limits = {}
+    for block in output.split("\n\n"):
+        rule = re.search(r"rule (\w+):", block)
+        runtime = re.search(r"resources: .*runtime=(\d+)", block)
+        method = re.search(r"method=(\w+)", block)
+        if rule and runtime:
+            limits.setdefault((rule.group(1), method.group(1) if method else None),
+                              set()).add(int(runtime.group(1)))
+    return limits
+
+
+def test_a_partitions_limit_caps_every_job_and_gpu_jobs_are_sized_from_gpu_figures(tmp_path):
+    """Under `cluster.max_runtime` no job asks for more (the long ones run as chains of
+    attempts); on `train.device: cuda` a training job is sized from the GPU estimate."""
+    import math
+
+    costs = yaml.safe_load((REPO / "workflow" / "costs.yaml").read_text())
+    config = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    capped = tmp_path / "capped.yaml"
+    capped.write_text(yaml.safe_dump({"cluster": {"max_runtime": 30}}))
+    result = dry_run(tmp_path, DEFAULT_CONFIG, "--configfile", str(DEFAULT_CONFIG), str(capped))
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    limits = _limits(output)
+    assert max(max(v) for v in limits.values()) == 30  # CCAC's run alone needs far more
+    gpu = tmp_path / "gpu.yaml"
+    gpu.write_text(yaml.safe_dump({"train": {**config["train"], "device": "cuda"}}))
+    result = dry_run(tmp_path, DEFAULT_CONFIG, "--configfile", str(DEFAULT_CONFIG), str(gpu))
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    entry = config["methods"]["ccac"]
+    launch_ms = costs["update_ops"]["ccac"] * costs["gpu_launch_us"] / 1000
+    flop_ms = costs["update_gflop"]["ccac"] / costs["gpu_tflops"]
+    expected = math.ceil(costs["start_minutes"]
+                         + costs["margin"] * entry["steps"] * max(launch_ms, flop_ms) / 60000)
+    assert _limits(output)[("train", "ccac")] == {expected}
 
 
 def test_the_longest_chain_of_work_is_scheduled_first(tmp_path):

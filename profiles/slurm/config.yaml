@@ -14,7 +14,10 @@ rerun-incomplete: true
 printshellcmds: true
 # A job killed at its time limit (or preempted) is submitted again, up to twice. Training and
 # generator jobs resume from their checkpoint (train.checkpoint_every), and each attempt's
-# time limit is the estimate times the attempt's number (workflow/rules/common.smk).
+# time limit is the estimate times the attempt's number (workflow/rules/common.smk). Where a
+# partition caps the time limit, say so in a grid add-on, `cluster: {max_runtime: MINUTES}`:
+# no job then asks for more, and a training or generator job estimated longer runs as a chain
+# of attempts, its rule's retries raised to what the chain needs, plus these 2.
 retries: 2
 # The CPU rollouts (a few minutes each; 3600 of them in the paper grid) go to the cluster 16 to
 # a job (16 cores and 16 x 4 GB, side by side, about one rollout's time); a planner's rollout (FISOR,

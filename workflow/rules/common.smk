@@ -11,6 +11,7 @@ from types import SimpleNamespace
 
 import yaml
 
+from ccac import costs
 from ccac.algos.registry import ACTS_ON_DEVICE, BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
 from ccac.provenance import grid_digest
 from ccac.tasks import TASKS, get_task
@@ -135,10 +136,11 @@ def seed_group_priority(seeds, priority):
     return lambda wildcards: priority(_with_seed(wildcards, seeds[0]))
 
 
-def seed_group_runtime(seeds, runtime):
-    """A stacked job's minutes: its K runs', as on a CPU (a GPU does them in less)."""
-    return lambda wildcards, attempt: sum(runtime(_with_seed(wildcards, seed), attempt)
-                                          for seed in seeds)
+def seed_group_runtime(seeds, work_ms):
+    """A stacked job's minutes: its K runs' work together, as on a CPU (a GPU does them in
+    less), under one limit."""
+    return lambda wildcards, attempt: _minutes(
+        sum(work_ms(_with_seed(wildcards, seed)) for seed in seeds), attempt)
 
 
 def stacked_outputs(seeds, name):
@@ -339,41 +341,74 @@ with open(COSTS_FILE) as _costs_file:
     COSTS = yaml.safe_load(_costs_file)
 
 
+# A partition's longest time limit in minutes (`cluster.max_runtime`; unset: none). A training
+# or generator job whose estimate is longer runs as a chain of attempts of at most this, each
+# resuming from the checkpoint the last one left (train.checkpoint_every): the work lost per
+# attempt is what came after its last checkpoint, since the job relies on that interval rather
+# than on a signal before the limit.
+MAX_RUNTIME = (config.get("cluster") or {}).get("max_runtime")
+# Retries on top of the attempts a chain needs, for preemption and the like (the profile's own).
+SPARE_RETRIES = 2
+
+
+def on_gpu():
+    """Whether the torch jobs are sized from GPU figures: when `train.device` names CUDA.
+    `auto` and `cpu` are sized from the CPU's, an upper bound on a GPU."""
+    return torch_device().startswith("cuda")
+
+
 def _minutes(milliseconds, attempt):
-    """A job's time limit: the measured work times the margin for a slower CPU, plus start-up;
-    each retry of a job killed at its limit gets the limit again on top (it resumes from its
-    checkpoint, so the retry finishes what is left)."""
-    margin, floor = COSTS["margin"], COSTS["start_minutes"]
-    return int(math.ceil((floor + margin * milliseconds / 60000) * attempt))
-
-
-def method_cost(method, key):
-    """ms of one update (`update_ms`) or one `act` call (`act_ms`): the method's own `costs`
-    where its overrides resize it, else the measured figure of its algorithm."""
-    entry = config["methods"][method]
-    return (entry.get("costs") or {}).get(key, COSTS[key][entry["algo"]])
+    return costs.job_minutes(COSTS, milliseconds, attempt, MAX_RUNTIME)
 
 
 def _rollout_ms(method, task, budgets, episodes):
-    """One rollout's work: every budget's episodes step together through the horizon."""
-    horizon = get_task(task).horizon
-    act = method_cost(method, "act_ms") * math.ceil(episodes / 10)
-    return budgets * horizon * (act + episodes * COSTS["env_step_ms"][task])
+    return costs.rollout_ms(COSTS, config["methods"][method], task, budgets, episodes)
 
 
-def train_runtime(wildcards, attempt):
+def train_ms(wildcards):
+    """The work of one training run (its updates and periodic evaluations), in ms."""
     steps = int(config["methods"][wildcards.method]["steps"])
-    work = steps * method_cost(wildcards.method, "update_ms")
+    work = steps * costs.update_ms(COSTS, config["methods"][wildcards.method], on_gpu())
     every = method_eval_every(wildcards.method)
     if every:
         budgets = len(config["train"].get("eval_budgets") or [None])
         episodes = int(config["train"].get("eval_episodes") or 5)
-        work += (steps // every) * _rollout_ms(wildcards.method, wildcards.task, budgets, episodes)
-    return _minutes(work, attempt)
+        work += (steps // every) * _rollout_ms(wildcards.method, wildcards.task, budgets,
+                                              episodes)
+    return work
+
+
+def train_runtime(wildcards, attempt):
+    return _minutes(train_ms(wildcards), attempt)
+
+
+def generator_ms(wildcards=None):
+    """The work of one generator's pre-training, in ms (the same for every dataset)."""
+    return int(config["generator"]["steps"]) * costs.generator_update_ms(COSTS, on_gpu())
 
 
 def generator_runtime(wildcards, attempt):
-    return _minutes(int(config["generator"]["steps"]) * COSTS["generator_update_ms"], attempt)
+    return _minutes(generator_ms(), attempt)
+
+
+def chained_retries(works_ms):
+    """`retries` of resumable jobs under `cluster.max_runtime`, the attempts the longest job
+    needs, less the first, plus the spare ones; None (the profile's retries) without a limit."""
+    if MAX_RUNTIME is None:
+        return None
+    longest = max(works_ms, default=0.0)
+    return costs.attempts_needed(COSTS, longest, MAX_RUNTIME) - 1 + SPARE_RETRIES
+
+
+def train_retries(runs_per_job=1):
+    """`retries` of the training rules: enough for the grid's longest job of
+    ``runs_per_job`` runs."""
+    return chained_retries([runs_per_job * train_ms(SimpleNamespace(**run))
+                            for run in grid_runs()])
+
+
+def generator_retries(runs_per_job=1):
+    return chained_retries([runs_per_job * generator_ms()])
 
 
 def collect_runtime(wildcards, attempt):
@@ -618,3 +653,29 @@ def experiment_targets():
         if convergence_run_dirs():
             targets.append("results/figures/ccac-convergence.png")
     return targets
+
+
+def over_the_limit():
+    """The methods whose rollouts are estimated over `cluster.max_runtime`, as (method, the
+    longest estimate in minutes, the tasks): a rollout does not checkpoint, so it cannot
+    finish as a chain of attempts."""
+    if MAX_RUNTIME is None:
+        return []
+    over = {}
+    for run in grid_runs():
+        wildcards = SimpleNamespace(**run)
+        budgets = len(rollout_budgets(wildcards).split(","))
+        work = _rollout_ms(run["method"], run["task"], budgets, int(config["rollout"]["episodes"]))
+        minutes = costs.job_minutes(COSTS, work)
+        if minutes > MAX_RUNTIME:
+            longest, tasks = over.get(run["method"], (0, set()))
+            over[run["method"]] = (max(longest, minutes), tasks | {run["task"]})
+    return [(method, longest, sorted(tasks)) for method, (longest, tasks) in over.items()]
+
+
+def warn_of_rollouts_over_the_limit():
+    for method, longest, tasks in over_the_limit():
+        print(f"warning: rollouts of {method} on {len(tasks)} task(s) ({', '.join(tasks)}) are "
+              f"estimated at up to {longest} minutes, over cluster.max_runtime ({MAX_RUNTIME}); "
+              "a rollout does not resume, so such a job stops at the limit: give it a "
+              "partition that allows that long, or fewer budgets or episodes", file=sys.stderr)

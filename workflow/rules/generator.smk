@@ -20,6 +20,7 @@ rule train_generator:
         device=device_options(),
         loop=loop_options(),
     priority: generator_priority
+    retries: generator_retries()
     threads: 1
     resources:
         gpu=gpu_count,
@@ -56,10 +57,11 @@ for _seeds in seed_groups():
             device=device_options(),
             loop=loop_options(),
         priority: seed_group_priority(_seeds, generator_priority)
+        retries: generator_retries(len(_seeds))
         threads: 1
         resources:
             gpu=gpu_count,
-            runtime=seed_group_runtime(_seeds, generator_runtime),
+            runtime=seed_group_runtime(_seeds, generator_ms),
         conda:
             "../envs/ccac.yaml"
         shell:

@@ -24,6 +24,7 @@ rule train:
         options=train_options,
         generator=generator_option,
     priority: train_priority
+    retries: train_retries()
     threads: 1
     resources:
         gpu=gpu_count,
@@ -68,10 +69,11 @@ for _seeds in seed_groups() if STACKED_METHODS else []:
             generators=lambda wildcards, input: " ".join(
                 f"--generator {shlex.quote(path)}" for path in input.generators),
         priority: train_priority
+        retries: train_retries(len(_seeds))
         threads: 1
         resources:
             gpu=gpu_count,
-            runtime=seed_group_runtime(_seeds, train_runtime),
+            runtime=seed_group_runtime(_seeds, train_ms),
         conda:
             "../envs/ccac.yaml"
         shell:

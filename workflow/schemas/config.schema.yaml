@@ -302,6 +302,21 @@ properties:
     type: array
     items: {type: string}
     default: []
+  cluster:
+    description: >
+      What a cluster's partitions allow (optional; absent: no limit). Usually given with the
+      profile: `--config 'cluster={max_runtime: 4320}'`, or an add-on grid file.
+    type: object
+    additionalProperties: false
+    properties:
+      max_runtime:
+        description: >
+          The longest time limit a job may ask for, in minutes (a partition's MaxTime). A
+          training or generator job estimated longer runs as a chain of attempts of at most
+          this, each resuming from the last checkpoint (set train.checkpoint_every well below
+          it); its rule's retries are as many as the chain needs, plus 2.
+        type: integer
+        minimum: 1
   report:
     type: object
     additionalProperties: false
