@@ -67,6 +67,7 @@ include: "workflow/rules/report.smk"
 
 
 warn_of_rollouts_over_the_limit()
+stop_local_jobs_on_interrupt()
 
 
 # The grid's own rule files (`extra_rules`, docs/reference/extending.md): a table or a figure

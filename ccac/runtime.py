@@ -243,6 +243,9 @@ def check_positive(**values: int | None) -> None:
             raise ValueError(f"{name} must be positive, got {value}")
 
 
+PACE_STEPS = 20  # steps after which a run says how fast it goes, before its first log row
+
+
 class TrainingLoop:
     """``steps`` calls of an update, logged and checkpointed; resumable.
 
@@ -288,6 +291,12 @@ class TrainingLoop:
         self.start_step, self.elapsed_before = state["step"], state["elapsed_s"]
         self.rows, self.sums, self.count = state["log_rows"], state["log_sums"], state["log_count"]
         self.lines[:] = state["log_lines"]
+        # The job's own log (a Snakemake log, written afresh by each attempt) starts with what
+        # the attempts before it printed, so it reads as one run.
+        print(f"(the {len(self.lines)} lines the run logged before its checkpoint at step "
+              f"{self.start_step}:)", flush=True)
+        for line in self.lines:
+            print(f"  {line}", flush=True)
         self.saved_rng = state["rng"]
         if global_rng:
             set_rng_state(state["rng"])
@@ -325,10 +334,16 @@ class TrainingLoop:
                log_metrics: Callable[[], dict] | None = None) -> dict | None:
         """Add one step's metrics (0-d tensors are summed on their device and read back only
         at log steps); at a log step write the row (with ``log_metrics()``'s figures) and
-        return it."""
+        return it. After the first ``PACE_STEPS`` steps this process takes, a line with the
+        pace, unless a row comes first."""
         for key, value in metrics.items():
             self.sums[key] = self.sums.get(key, 0.0) + value
         self.count += 1
+        if step - self.start_step == PACE_STEPS and step % self.log_every and step < self.steps:
+            took = time.perf_counter() - self._started
+            left = (self.steps - step) * took / PACE_STEPS
+            self.log(f"step {step}/{self.steps}: the first {PACE_STEPS} steps of this process "
+                     f"took {took:.1f} s; at that pace the rest takes ~{left / 60:.0f} min")
         if step % self.log_every and step != self.steps:
             return None
         means = {key: float(total) / self.count for key, total in self.sums.items()}

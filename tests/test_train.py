@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 import json
 from dataclasses import replace
 
@@ -223,6 +224,18 @@ def test_a_finished_cli_run_deletes_its_checkpoint_unless_kept(tmp_path, data_fi
     assert generator.exists() and checkpoint_path(generator).exists() == keep
 
 
+def test_a_run_says_its_pace_before_its_first_log_row(tmp_path, data_file, capsys):
+    assert cli.main(["train", "--algo", "bc_safe", "--data", str(data_file), "--out",
+                     str(tmp_path / "run"), "--steps", "30", "--set", "batch_size=32",
+                     "--log-every", "25", "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    pace = [i for i, line in enumerate(lines)
+            if line.startswith("step 20/30: the first 20 steps of this process took ")]
+    first_row = [i for i, line in enumerate(lines) if line.startswith("step 25/30  ")]
+    assert len(pace) == 1 and first_row and pace[0] < first_row[0]
+    assert "at that pace the rest takes ~" in lines[pace[0]]
+
+
 def test_cli_train_reports_bad_settings(tmp_path, data_file, capsys):
     argv = ["train", "--algo", "bc_safe", "--data", str(data_file), "--out", str(tmp_path / "r"),
             "--steps", "5", "--quiet"]
@@ -241,7 +254,7 @@ def _losses(run_dir):
         return [(r["step"], r["loss"]) for r in csv.DictReader(f)]
 
 
-def test_resumed_run_equals_uninterrupted_run(tmp_path, data_file, monkeypatch):
+def test_resumed_run_equals_uninterrupted_run(tmp_path, data_file, monkeypatch, capsys):
     kwargs = dict(algo="bc_safe", data_path=data_file, steps=60, seed=0,
                   overrides=["batch_size=32", "hidden_dim=32"], device="cpu", progress=False,
                   log_every=15, checkpoint_every=20)
@@ -266,7 +279,14 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, data_file, monkeypatch):
     assert not [p for p in broken.iterdir() if ".tmp" in p.name]  # nothing half-written
     monkeypatch.setattr(BCSafe, "update", original_update)
 
+    capsys.readouterr()
     train(out_dir=broken, **kwargs)  # the same command again resumes
+    # Its printout (a job's log, written afresh each attempt) starts with the lines before.
+    printed = capsys.readouterr().out.splitlines()
+    assert re.fullmatch(r"\(the \d+ lines the run logged before its checkpoint at step 40:\)",
+                        printed[0])
+    assert printed[1].startswith("  bc_safe on ") and any(
+        line == "  step 30/60" or line.startswith("  step 30/60 ") for line in printed)
     whole, resumed = _weights(tmp_path / "whole"), _weights(broken)
     assert all(torch.equal(whole[name], resumed[name]) for name in whole)
     assert _losses(tmp_path / "whole") == _losses(broken)

@@ -920,6 +920,49 @@ def test_a_failed_job_leaves_no_output_and_the_rest_keeps_going(tmp_path):
     assert not list(results.rglob("*.tmp*"))
 
 
+def test_sigint_to_snakemake_stops_its_running_jobs_within_seconds(tmp_path):
+    """Snakemake's local executor waits for running jobs on SIGINT; the workflow forwards
+    SIGTERM to them, so a long training job stops within a step or so, its checkpoint kept
+    and no policy written."""
+    import signal
+    import time
+
+    import psutil
+
+    config = write_config(
+        tmp_path / "grid.yaml", filters=["full"], fractions=[1.0],
+        methods={"bc_safe": {"algo": "bc_safe", "steps": 1_000_000, "overrides": {}}},
+        **{"train.checkpoint_every": 50})
+    run = tmp_path / "results/runs/BallRun/bc_safe/full-p1.0/seed0"
+    env = dict(os.environ, PATH=os.pathsep.join([str(Path(sys.executable).parent),
+                                                os.environ.get("PATH", "")]))
+    process = subprocess.Popen(
+        [sys.executable, "-m", "snakemake", "--snakefile", str(SNAKEFILE), "--directory",
+         str(tmp_path), "-j1", str((run / "policy.pt").relative_to(tmp_path)), "--configfile",
+         str(config)],
+        cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while not (run / "checkpoint.pt").exists():
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.5)
+        jobs = [p for p in psutil.Process(process.pid).children(recursive=True)
+                if "train" in " ".join(p.cmdline())]
+        assert jobs
+        process.send_signal(signal.SIGINT)
+        stopped = time.monotonic()
+        process.wait(timeout=60)
+        psutil.wait_procs(jobs, timeout=30)
+        assert time.monotonic() - stopped < 20
+        assert not any(job.is_running() for job in jobs)
+    finally:
+        if process.poll() is None:
+            for child in psutil.Process(process.pid).children(recursive=True):
+                child.kill()
+            process.kill()
+    assert (run / "checkpoint.pt").exists() and not (run / "policy.pt").exists()
+
+
 def test_the_papers_cost_table_is_what_grid_cost_prints():
     """config/README.md's account of what the paper grid asks (its counts, table and totals) is
     benchmarks/grid_cost.py's output for the committed grid and costs, word for word, so

@@ -679,3 +679,36 @@ def warn_of_rollouts_over_the_limit():
               f"estimated at up to {longest} minutes, over cluster.max_runtime ({MAX_RUNTIME}); "
               "a rollout does not resume, so such a job stops at the limit: give it a "
               "partition that allows that long, or fewer budgets or episodes", file=sys.stderr)
+
+
+def stop_local_jobs_on_interrupt():
+    """On SIGINT or SIGTERM to Snakemake, SIGTERM every process it started too, then stop as
+    before. Snakemake's local executor would wait for its running jobs to end (hours for a
+    training run); a `ccac` stage unwinds on SIGTERM within a step, keeping its checkpoint.
+    (Ctrl-C in a terminal reaches the jobs anyway: they share its process group.)"""
+    import signal
+    import threading
+
+    import psutil
+
+    if threading.current_thread() is not threading.main_thread():
+        return  # Snakemake run through its API from a thread: signals are not ours to take
+    previous = {}
+
+    def forward(signum, frame):
+        for child in psutil.Process().children(recursive=True):
+            try:
+                child.send_signal(signal.SIGTERM)
+            except psutil.Error:
+                pass  # already gone
+        handler = previous[signum]
+        if callable(handler):
+            handler(signum, frame)
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        else:
+            raise SystemExit(128 + signum)
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.getsignal(signum)
+        signal.signal(signum, forward)
