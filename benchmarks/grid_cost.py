@@ -12,7 +12,7 @@ each job with the measured costs in workflow/costs.yaml:
   diffusion planner's rollout is left unpriced on a GPU (its act calls were not counted);
 - memory: what profiles/slurm/config.yaml requests per job of the rule.
 
-Usage: python benchmarks/grid_cost.py [config/paper.yaml] [--markdown]
+Usage: python benchmarks/grid_cost.py [config/paper.yaml] [--runs-per-job K]
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 import yaml
 
 from ccac import costs as job_costs
-from ccac.algos.registry import get_config_class
+from ccac.algos.registry import STACKED, get_config_class
 from ccac.config import apply_overrides
 from ccac.tasks import get_task
 
@@ -77,9 +77,14 @@ def resized(entry: dict) -> bool:
                for key, value in (entry.get("overrides") or {}).items())
 
 
-def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
+def price(grid: dict, costs: dict, profile: dict, runs_per_job: int | None = None
+          ) -> list[dict]:
     """One row per method (plus the generators and the collection): jobs, steps per job,
-    memory requested per job, CPU-hours and estimated GPU-hours of training and of rollouts."""
+    memory requested per job, CPU-hours and estimated GPU-hours of training and of rollouts.
+    ``runs_per_job`` (default the grid's `train.runs_per_job`) runs of a method with a stacked
+    form share one batched update on a GPU, so each takes a K-th of its launches."""
+    if runs_per_job is None:
+        runs_per_job = int((grid.get("train") or {}).get("runs_per_job") or 1)
     memory = {rule: spec.get("mem_mb") for rule, spec in profile["set-resources"].items()}
     rows: dict[str, dict] = defaultdict(lambda: defaultdict(float))
     generators = set()
@@ -93,7 +98,8 @@ def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
                    resized=resized(entry) and "update_ms" not in own)
         row["jobs"] = int(row["jobs"]) + 1
         row["train_cpu_h"] += steps * job_costs.update_ms(costs, entry) / 3.6e6
-        row["train_gpu_h"] += steps * job_costs.update_ms(costs, entry, on_gpu=True) / 3.6e6
+        k = runs_per_job if algo in STACKED else 1
+        row["train_gpu_h"] += steps * job_costs.update_ms(costs, entry, True, k) / k / 3.6e6
         row["rollout_cpu_h"] += job_costs.rollout_ms(costs, entry, task,
                                                      rollout_budgets(grid, task), episodes) / 3.6e6
         if needs_generator(entry):
@@ -106,7 +112,8 @@ def price(grid: dict, costs: dict, profile: dict) -> list[dict]:
                       "train_cpu_h": len(generators) * steps
                       * job_costs.generator_update_ms(costs) / 3.6e6,
                       "train_gpu_h": len(generators) * steps
-                      * job_costs.generator_update_ms(costs, on_gpu=True) / 3.6e6,
+                      * job_costs.generator_update_ms(costs, True, runs_per_job) / runs_per_job
+                      / 3.6e6,
                       "rollout_cpu_h": 0.0})
     collect = grid["data"]["collect"]
     n_runs = int(collect.get("runs", 1))
@@ -161,9 +168,11 @@ def main() -> int:
     parser.add_argument("grid", nargs="?", default=str(ROOT / "config" / "paper.yaml"))
     parser.add_argument("--costs", default=str(ROOT / "workflow" / "costs.yaml"))
     parser.add_argument("--profile", default=str(ROOT / "profiles" / "slurm" / "config.yaml"))
+    parser.add_argument("--runs-per-job", type=int, default=None, metavar="K",
+                        help="runs stacked per GPU job (default: the grid's train.runs_per_job)")
     args = parser.parse_args()
     print(markdown(price(load(Path(args.grid)), load(Path(args.costs)),
-                         load(Path(args.profile)))))
+                         load(Path(args.profile)), args.runs_per_job)))
     return 0
 
 

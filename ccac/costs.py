@@ -20,23 +20,25 @@ def gpu_update_ms(costs: dict, ops: float, gflop: float) -> float:
     return max(ops * costs["gpu_launch_us"] / 1000, gflop / costs["gpu_tflops"])
 
 
-def update_ms(costs: dict, entry: dict, on_gpu: bool = False) -> float:
-    """ms of one training update of a grid entry: its own measured ``costs`` where it resizes
-    its algorithm (``update_ms``, on a GPU ``update_ops`` and ``update_gflop``), else its
-    algorithm's."""
+def update_ms(costs: dict, entry: dict, on_gpu: bool = False, runs: int = 1) -> float:
+    """ms of one training update of ``runs`` runs of a grid entry (several: stacked, one
+    batched update for all): its own measured ``costs`` where it resizes its algorithm
+    (``update_ms``, on a GPU ``update_ops`` and ``update_gflop``), else its algorithm's. On
+    the CPU the runs' updates cost what they cost apart; on a GPU the stacked update launches
+    what one run's does, over ``runs`` times the FLOPs."""
     algo, own = entry["algo"], entry.get("costs") or {}
     if on_gpu:
         return gpu_update_ms(costs, own.get("update_ops", costs["update_ops"][algo]),
-                             own.get("update_gflop", costs["update_gflop"][algo]))
-    return own.get("update_ms", costs["update_ms"][algo])
+                             runs * own.get("update_gflop", costs["update_gflop"][algo]))
+    return runs * own.get("update_ms", costs["update_ms"][algo])
 
 
-def generator_update_ms(costs: dict, on_gpu: bool = False) -> float:
-    """ms of one generator pre-training step."""
+def generator_update_ms(costs: dict, on_gpu: bool = False, runs: int = 1) -> float:
+    """ms of one generator pre-training step of ``runs`` generators (stacked as above)."""
     if on_gpu:
         return gpu_update_ms(costs, costs["generator_update_ops"],
-                             costs["generator_update_gflop"])
-    return costs["generator_update_ms"]
+                             runs * costs["generator_update_gflop"])
+    return runs * costs["generator_update_ms"]
 
 
 def rollout_ms(costs: dict, entry: dict, task: str, budgets: int, episodes: int) -> float:

@@ -48,3 +48,14 @@ def test_a_rollout_steps_every_budgets_episodes_through_the_horizon():
     horizon = get_task("BallRun").horizon
     assert costs.rollout_ms(COSTS, {"algo": "bc_safe"}, "BallRun", budgets=2,
                             episodes=20) == pytest.approx(2 * horizon * 1.4)
+
+
+def test_stacked_runs_on_a_gpu_share_their_launches_and_add_their_flops():
+    # 16 bc_safe runs stacked: 80 launches (0.8 ms) against 16 x 0.2 GFLOP (0.16 ms): still
+    # launch-bound, so the 16 runs cost what one does; on the CPU 16 times one.
+    entry = {"algo": "bc_safe"}
+    assert costs.update_ms(COSTS, entry, on_gpu=True, runs=16) == pytest.approx(0.8)
+    assert costs.update_ms(COSTS, entry, runs=16) == 16 * 6.0
+    # 100 runs: 20 GFLOP at 20 TFLOP/s, 1 ms: FLOP-bound.
+    assert costs.update_ms(COSTS, entry, on_gpu=True, runs=100) == pytest.approx(1.0)
+    assert costs.generator_update_ms(COSTS, on_gpu=True, runs=2) == pytest.approx(5.0)

@@ -428,7 +428,8 @@ def assert_reference_ccac(output: str, config: dict) -> None:
 
 
 # Add-ons: files that add entries to the grid given before them, not grids of their own.
-ADDONS = ["config/experiments/corrected_baselines.yaml", "docs/examples/ablation.yaml"]
+ADDONS = ["config/experiments/corrected_baselines.yaml", "docs/examples/ablation.yaml",
+          "config/experiments/gpu.yaml"]
 
 
 @pytest.mark.parametrize("grid", ["smoke.yaml", *sorted(
@@ -445,7 +446,21 @@ def test_a_grid_file_is_the_whole_grid(tmp_path, grid):
     assert_lists_exactly_its_runs(output, yaml.safe_load(path.read_text()))
 
 
-@pytest.mark.parametrize("addon", ADDONS)
+def test_the_gpu_addon_stacks_the_seeds_and_puts_the_torch_jobs_on_cuda(tmp_path):
+    default = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    result = dry_run(tmp_path, DEFAULT_CONFIG, "--configfile", str(DEFAULT_CONFIG),
+                     str(REPO / "config/experiments/gpu.yaml"))
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    seeds = ",".join(str(s) for s in default["seeds"][:3])
+    stacked = [line for line in output.splitlines() if "ccac train --algo ccac " in line]
+    assert stacked and all(f"--seeds {seeds} " in line and "--device cuda" in line
+                           for line in stacked)
+    assert all("--device cpu" in command for _, command in _jobs(output, "rollout"))
+
+
+@pytest.mark.parametrize("addon", [a for a in ADDONS if "methods" in yaml.safe_load(
+    (REPO / a).read_text())])
 def test_an_addon_adds_its_entries_to_the_default_grid(tmp_path, addon):
     """`--configfile config/config.yaml ADDON`: the default grid's runs, reused as they are,
     and the add-on's entries beside them."""

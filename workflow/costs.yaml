@@ -59,9 +59,11 @@ act_ms:
   voce: 0.3
 
 # One update's operators that launch work and its matrix-product GFLOP (algorithm_speed.py's
-# ops and GFLOP columns; CCAC's recipe: the policy update with offline OOD pairs, 417 ops and
-# 4.26 GFLOP, plus a generator step, 178 ops and 3.57 GFLOP, and its decoded pairs, about 8.43
-# GFLOP in all). No GPU has been measured: benchmarks/grid_cost.py estimates a GPU update as
+# ops and GFLOP columns). CCAC's recipe step, counted on the path a GPU takes (no gathering
+# of flagged rows, no once-per-budget multiplier: benchmarks/update_speed.py's step with
+# gather_ood and dedupe_kappa off, a fresh generator): 563 ops (552 on the CPU's path); about
+# 8.43 GFLOP in all (the policy update with offline OOD pairs 4.26, the generator step 3.57,
+# and the decoding of the OOD pairs). No GPU has been measured: benchmarks/grid_cost.py estimates a GPU update as
 # launch-bound, ops x gpu_launch_us, or FLOP-bound at gpu_tflops, whichever is longer.
 update_ops:
   bc_safe: 78
@@ -69,9 +71,9 @@ update_ops:
   bcq_lag_fixed: 574  # as bcq_lag's
   bear_lag: 653
   bear_lag_fixed: 653  # as bear_lag's
-  ccac: 650
-  ccac_variant: 650
-  ccac_tuned: 650
+  ccac: 563
+  ccac_variant: 563
+  ccac_tuned: 563  # as ccac's, an upper bound (its generator is frozen)
   cdt: 901
   coptidice: 519
   coptidice_fixed: 519  # as coptidice's

@@ -137,10 +137,10 @@ def seed_group_priority(seeds, priority):
 
 
 def seed_group_runtime(seeds, work_ms):
-    """A stacked job's minutes: its K runs' work together, as on a CPU (a GPU does them in
-    less), under one limit."""
-    return lambda wildcards, attempt: _minutes(
-        sum(work_ms(_with_seed(wildcards, seed)) for seed in seeds), attempt)
+    """A stacked job's minutes: the work of its K runs in one process (`work_ms(wildcards,
+    runs)`: on a CPU K runs' worth, on a GPU one batched update's), under one limit."""
+    return lambda wildcards, attempt: _minutes(work_ms(_with_seed(wildcards, seeds[0]),
+                                                       len(seeds)), attempt)
 
 
 def stacked_outputs(seeds, name):
@@ -365,16 +365,17 @@ def _rollout_ms(method, task, budgets, episodes):
     return costs.rollout_ms(COSTS, config["methods"][method], task, budgets, episodes)
 
 
-def train_ms(wildcards):
-    """The work of one training run (its updates and periodic evaluations), in ms."""
+def train_ms(wildcards, runs=1):
+    """The work of ``runs`` training runs of one job (their updates, stacked when several, and
+    their periodic evaluations), in ms."""
     steps = int(config["methods"][wildcards.method]["steps"])
-    work = steps * costs.update_ms(COSTS, config["methods"][wildcards.method], on_gpu())
+    work = steps * costs.update_ms(COSTS, config["methods"][wildcards.method], on_gpu(), runs)
     every = method_eval_every(wildcards.method)
     if every:
         budgets = len(config["train"].get("eval_budgets") or [None])
         episodes = int(config["train"].get("eval_episodes") or 5)
-        work += (steps // every) * _rollout_ms(wildcards.method, wildcards.task, budgets,
-                                              episodes)
+        work += runs * (steps // every) * _rollout_ms(wildcards.method, wildcards.task,
+                                                     budgets, episodes)
     return work
 
 
@@ -382,9 +383,10 @@ def train_runtime(wildcards, attempt):
     return _minutes(train_ms(wildcards), attempt)
 
 
-def generator_ms(wildcards=None):
-    """The work of one generator's pre-training, in ms (the same for every dataset)."""
-    return int(config["generator"]["steps"]) * costs.generator_update_ms(COSTS, on_gpu())
+def generator_ms(wildcards=None, runs=1):
+    """The work of ``runs`` generators' pre-training in one job, in ms (the same for every
+    dataset)."""
+    return int(config["generator"]["steps"]) * costs.generator_update_ms(COSTS, on_gpu(), runs)
 
 
 def generator_runtime(wildcards, attempt):
@@ -403,12 +405,12 @@ def chained_retries(works_ms):
 def train_retries(runs_per_job=1):
     """`retries` of the training rules: enough for the grid's longest job of
     ``runs_per_job`` runs."""
-    return chained_retries([runs_per_job * train_ms(SimpleNamespace(**run))
+    return chained_retries([train_ms(SimpleNamespace(**run), runs_per_job)
                             for run in grid_runs()])
 
 
 def generator_retries(runs_per_job=1):
-    return chained_retries([runs_per_job * generator_ms()])
+    return chained_retries([generator_ms(runs=runs_per_job)])
 
 
 def collect_runtime(wildcards, attempt):
