@@ -9,7 +9,8 @@
 # scaled to this machine (the training rules at 2 threads); the rest of it (retries,
 # keep-going, memory per rule, the rules' own runtimes) is as written. It checks that each
 # train job was submitted with its threads as --cpus-per-task, and that a job killed at its
-# time limit is retried and resumes from its checkpoint.
+# time limit is retried and resumes from its checkpoint, and that a job longer than the
+# partition's limit (cluster.max_runtime) runs as a chain of attempts to the unbroken result.
 set -euo pipefail
 
 repo=$(cd "$(dirname "$0")/../.." && pwd)
@@ -155,3 +156,43 @@ grep -q "resumed from .*checkpoint.pt at step" "$work/$run/train.log" \
 test -s "$work/$run/policy.pt" || { echo "the retried run did not finish" >&2; exit 1; }
 grep "resumed from" "$work/$run/train.log"
 echo "ok: killed at its 1-minute limit, retried with 2 minutes, resumed, finished"
+
+# --- a job longer than the partition's limit runs as a chain of attempts -------------------------
+# The same run under `cluster.max_runtime: 1` with the real cost table: its estimate is about 20
+# minutes, so every attempt asks for 1 minute and the rule's retries cover the chain; each
+# attempt resumes from the last checkpoint. The finished policy equals an unbroken run's.
+cat > "$work/chain-grid.yaml" <<'YAML'
+cluster:
+  max_runtime: 1
+YAML
+rm -rf "$work/$run" "$work/results/logs/train/BallRun/bc_safe_long"
+start=$(date +%s)
+snakemake --snakefile "$repo/Snakefile" --directory "$work" "$run/policy.pt" \
+    --configfile "$repo/config/smoke.yaml" "$work/retry-grid.yaml" "$work/chain-grid.yaml" \
+    --profile "$profile" --jobs 1 --verbose > "$work/chain.log" 2>&1 \
+    || { tail -50 "$work/chain.log"; exit 1; }
+echo "chained run under Slurm: $(( $(date +%s) - start )) s"
+attempts=$(grep "sbatch call:" "$work/chain.log" | grep -c "rule_train_wildcards" || true)
+! grep "sbatch call:" "$work/chain.log" | grep "rule_train_wildcards" | grep -v -q -- "-t 1 " \
+    || { echo "an attempt asked for more than the 1-minute limit" >&2; exit 1; }
+resumes=$(grep -c "resumed from .*checkpoint.pt at step" "$work/$run/train.log" || true)
+test "$attempts" -ge 3 && test "$resumes" -ge 2 \
+    || { echo "expected a chain of 3+ attempts, each resuming ($attempts, $resumes)" >&2; exit 1; }
+# The unbroken run on this machine: the job's algorithm, data, steps, seed and budget.
+(cd "$work" && OMP_NUM_THREADS=$threads ccac train --algo bc_safe \
+    --data results/data/BallRun/full.parquet --out "$work/unbroken" --steps 30000 --seed 0 \
+    --budget 5 --device cpu --quiet)
+python - "$work/$run/policy.pt" "$work/unbroken/policy.pt" <<'PY'
+import sys
+
+import torch
+
+chained, unbroken = (torch.load(path, weights_only=True)["nets"] for path in sys.argv[1:])
+assert chained.keys() == unbroken.keys()
+for net in chained:
+    for name, value in chained[net].items():
+        assert torch.equal(value, unbroken[net][name]), f"{net}.{name} differs"
+print("ok: the chained run's policy equals the unbroken run's, tensor for tensor")
+PY
+ls -la "$work/$run"
+echo "ok: $attempts attempts of at most 1 minute, $resumes resumes, finished as if unbroken"
