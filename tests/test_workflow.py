@@ -349,6 +349,19 @@ def test_tf32_reaches_every_torch_stage_on_the_device_only_when_the_grid_asks(tm
                    for _, command in _jobs(output, "rollout") if not _planner(command))
 
 
+def test_a_dry_run_through_the_cluster_profile_shows_the_jobs_threads(tmp_path):
+    """The profile's set-threads (4 for training) reach the printed commands of a dry run,
+    which without a `cores` setting caps every job at one thread."""
+    result = snakemake("--snakefile", str(SNAKEFILE), "--directory", str(tmp_path), "-n", "-p",
+                       "all", "--configfile", str(write_config(tmp_path / "grid.yaml")),
+                       "--profile", str(REPO / "profiles" / "slurm"), cwd=tmp_path)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    threads = yaml.safe_load((REPO / "profiles/slurm/config.yaml").read_text())["set-threads"]
+    train = [command for _, command in _jobs(output, "train")]
+    assert train and all(f"OMP_NUM_THREADS={threads['train']} " in c for c in train)
+
+
 def test_only_the_planners_rollouts_hold_a_gpu(tmp_path):
     """A diffusion planner acts on the GPU; every other policy's rollout runs on the CPU,
     holds no GPU, and shares a cluster job with other rollouts (group `rollouts`)."""

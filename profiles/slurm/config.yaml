@@ -8,6 +8,9 @@
 # tests/slurm/smoke-grid.sh runs the smoke grid with this profile on a one-node Slurm.
 executor: slurm
 jobs: 200                   # jobs queued at once
+# No cap on a job's threads: without it a dry run (-n) caps them at one core and prints
+# OMP_NUM_THREADS=1 for the training jobs that set-threads gives 4.
+cores: 1024
 keep-going: true            # a failed job leaves no output; the rest of the grid goes on
 latency-wait: 60            # seconds to wait for a job's outputs on a shared file system
 rerun-incomplete: true
