@@ -455,8 +455,10 @@ def plot_generator_warmup(curve, out: str | os.PathLike, task: str = "",
                                   (":", "action at the box's edge"))),
                        (axes[3], (("-", "at edge actions"), ("--", "at the data's action"),
                                   ("-.", "flag threshold 0.5")))):
+        # Below the panel: the lines cross every part of it.
         ax.legend([Line2D([], [], color="black" if style != "-." else "grey", linestyle=style)
-                   for style, _ in styles], [label for _, label in styles], fontsize="small")
+                   for style, _ in styles], [label for _, label in styles], fontsize="small",
+                  loc="upper center", bbox_to_anchor=(0.5, -0.18), ncols=len(styles))
     for ax in axes[1:]:
         ax.set_ylim(-0.03, 1.03)
     for ax in axes[:2]:
