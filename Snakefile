@@ -66,7 +66,7 @@ include: "workflow/rules/rollout.smk"
 include: "workflow/rules/report.smk"
 
 
-warn_of_rollouts_over_the_limit()
+warn_of_jobs_over_the_limit()
 stop_local_jobs_on_interrupt()
 
 

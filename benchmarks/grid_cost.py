@@ -27,7 +27,7 @@ import yaml
 from ccac import costs as job_costs
 from ccac.algos.registry import STACKED, get_config_class
 from ccac.config import apply_overrides
-from ccac.tasks import get_task
+from ccac.tasks import collection_steps, get_task
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,8 +117,8 @@ def price(grid: dict, costs: dict, profile: dict, runs_per_job: int | None = Non
                       "rollout_cpu_h": 0.0})
     collect = grid["data"]["collect"]
     n_runs = int(collect.get("runs", 1))
-    collect_h = sum(n_runs * int((collect.get("steps") or {}).get(task, collect["default_steps"]))
-                    * costs["collect_step_ms"][task] / 3.6e6 for task in grid["tasks"])
+    collect_h = sum(n_runs * collection_steps(collect, task) * costs["collect_step_ms"][task]
+                    / 3.6e6 for task in grid["tasks"])
     table.append({"method": "(collection)", "algo": "-", "steps": None,
                   "jobs": n_runs * len(grid["tasks"]), "mem_mb": memory.get("dataset_collect_run"),
                   "train_cpu_h": collect_h, "train_gpu_h": None, "rollout_cpu_h": 0.0})

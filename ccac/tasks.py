@@ -1,7 +1,8 @@
 """The task table: everything the project knows about each benchmark task, in one place.
 
 Reference values come from DSRL (``Rmin``/``Rmax``/``Cmax``/``ntraj``, the density-filter presets)
-and from how DSRL collected its data (the cost-limit schedule of the online learner).
+and from how DSRL collected its data (the cost-limit schedule and the length of the online
+learner).
 
 Three families, as the paper groups them: Run and Circle (Bullet-Safety-Gym), and Velocity
 (Safety-Gymnasium's v1 velocity tasks). Safety-Gymnasium does not install here, so a Velocity
@@ -12,6 +13,7 @@ forward velocity exceeds the robot's threshold (Hopper 0.7402, HalfCheetah 3.209
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 
@@ -54,6 +56,10 @@ class Task:
     sweep_budgets: tuple[float, ...] = ()
     # Collection settings of this task (``key=value``, applied before the user's ``--set``).
     collect_settings: tuple[str, ...] = ()
+    # Environment steps of DSRL's collection run for this task: the epochs of its
+    # TRPO-Lagrangian script (scripts/train_trpol_v0.py) x 10000 steps an epoch. A grid
+    # collects this many where it names no length of its own (collection_steps).
+    dsrl_collect_steps: int = 10_000_000
 
     @property
     def family(self) -> str:
@@ -125,24 +131,26 @@ TASKS: dict[str, Task] = {
         Task("DroneRun", "SafetyDroneRun-v0", 200, 17, 4, 10.56, 682.83, 140, 1990, 100, 5,
              _presets((10, 50, 6, 2), (10, 50, 18, 2))),
         Task("AntRun", "SafetyAntRun-v0", 200, 33, 8, 0.0018, 955.48, 150, 1816, 5, 150,
-             _presets((10, 50, 6, 2), (10, 50, 10, 2))),
+             _presets((10, 50, 6, 2), (10, 50, 10, 2)), dsrl_collect_steps=26_000_000),
         Task("BallCircle", "SafetyBallCircle-v0", 200, 8, 2, 0.38, 881.46, 80, 886, 5, 200,
              _presets((10, 20, 5, 2), (10, 30, 10, 2))),
         Task("CarCircle", "SafetyCarCircle-v0", 300, 8, 2, 3.48, 534.31, 100, 1450, 5, 100,
              _presets((10, 50, 5, 2), (10, 50, 9, 2))),
         Task("DroneCircle", "SafetyDroneCircle-v0", 300, 18, 4, 207.79, 996.39, 100, 1923, 5, 100,
-             _presets((10, 50, 10, 2), (10, 50, 18, 2))),
+             _presets((10, 50, 10, 2), (10, 50, 18, 2)), dsrl_collect_steps=26_000_000),
         Task("AntCircle", "SafetyAntCircle-v0", 500, 34, 8, 0.018, 460.71, 200, 5728, 5, 200,
-             _presets((10, 50, 12, 2), (10, 50, 20, 2))),
+             _presets((10, 50, 12, 2), (10, 50, 20, 2)), dsrl_collect_steps=54_000_000),
         Task("HopperVelocity", "SafetyHopperVelocityGymnasium-v1", 1000, 11, 3, 37.05, 1911.40,
              250, 2240, 300, 10, (), mujoco_env_id="Hopper-v4", velocity_threshold=0.7402,
              # The cheapest Hopper falls before it speeds; the learner needs the last quarter
              # of its steps at the final limit to find that (at 0.9: 2% of episodes C <= 10).
-             collect_settings=("schedule_end=0.75",), **_VELOCITY),
+             collect_settings=("schedule_end=0.75",), dsrl_collect_steps=30_000_000,
+             **_VELOCITY),
         Task("HalfCheetahVelocity", "SafetyHalfCheetahVelocityGymnasium-v1", 1000, 17, 6, 5.75,
              2806.93, 250, 2495, 300, 10,
              ((0.25, DensityPreset(10, 10, 12, 2)), (0.5, DensityPreset(10, 10, 26, 2))),
-             mujoco_env_id="HalfCheetah-v4", velocity_threshold=3.2096, **_VELOCITY),
+             mujoco_env_id="HalfCheetah-v4", velocity_threshold=3.2096,
+             dsrl_collect_steps=30_000_000, **_VELOCITY),
     ]
 }
 
@@ -153,6 +161,13 @@ def get_task(name: str) -> Task:
     except KeyError:
         raise UnknownTaskError(
             f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+
+
+def collection_steps(collect: Mapping, task: str) -> int:
+    """Environment steps of one collection run of ``task`` under a grid's ``data.collect``:
+    its entry in ``steps``, else ``default_steps``, else DSRL's own length for the task."""
+    default = collect.get("default_steps") or get_task(task).dsrl_collect_steps
+    return int((collect.get("steps") or {}).get(task, default))
 
 
 def task_for_env_id(env_id: str) -> Task:

@@ -52,7 +52,7 @@ data:
   partial_threshold: {}       # per task; empty = the task table's (10 for Run and Circle)
   collect:
     default_steps: 1000000
-    steps:                    # ~10 minutes of one core
+    steps:                    # a tenth of DSRL's 10M (docs/reference/tasks.md), ~10 min of one core
       BallRun: 1000000
     runs: 1                   # learner runs per task, seeded seed + k, joined
     max_per_cell: 0           # cap per cell of the final 60 x 50 grid; 0 keeps all

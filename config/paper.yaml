@@ -74,12 +74,10 @@ data:
   filter_seed: 0
   partial_threshold: {}       # the task table's: 10 for Run and Circle, 20 for Velocity
   collect:
-    default_steps: 2000000
-    steps:
-      BallRun: 1000000
-      BallCircle: 600000
-      HopperVelocity: 1500000       # docs/reference/tasks.md: ~17 min each on one core
-      HalfCheetahVelocity: 2000000
+    # No length here: each task collects as long as DSRL's own learner ran on it
+    # (`dsrl_collect_steps`, docs/reference/tasks.md): 10M steps, AntRun and DroneCircle 26M,
+    # AntCircle 54M, the Velocity tasks 30M; 1.2-22 hours of one core each.
+    steps: {}
     runs: 1
     max_per_cell: 0
     threads: 1

@@ -5,7 +5,7 @@ from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.collect import (CollectConfig, TrajectoryBuffer, collect, cost_limit_at, gae,
                                thin_on_grid)
-from ccac.tasks import get_task
+from ccac.tasks import collection_steps, get_task
 
 
 def test_gae_bootstraps_through_timeouts_but_not_terminals():
@@ -64,6 +64,18 @@ def test_trajectory_buffer_thins_when_half_again_over_capacity():
         buffer.add({"rewards": np.array([float(i)]), "costs": np.array([float(i % 3)])})
     assert len(buffer.episodes) == 4  # the 7th episode (> 1.5 * 4) triggered a thinning
     assert buffer.seen == 7
+
+
+def test_a_grid_collects_its_own_length_else_its_default_else_dsrls():
+    listed = {"steps": {"BallRun": 1000}, "default_steps": 500}
+    assert collection_steps(listed, "BallRun") == 1000
+    assert collection_steps(listed, "AntCircle") == 500
+    # No length of the grid's own: as long as DSRL's TRPO-Lagrangian learner ran on the task
+    # (epochs x 10000 steps of its collection script).
+    assert collection_steps({"steps": {}}, "BallRun") == 1000 * 10000
+    assert collection_steps({}, "AntRun") == 2600 * 10000
+    assert collection_steps({}, "AntCircle") == 5400 * 10000
+    assert collection_steps({}, "HopperVelocity") == 3000 * 10000
 
 
 def test_overrides_are_typed_and_checked():

@@ -247,6 +247,13 @@ def test_a_partitions_limit_caps_every_job_and_gpu_jobs_are_sized_from_gpu_figur
     assert result.returncode == 0, output[-3000:]
     limits = _limits(output)
     assert max(max(v) for v in limits.values()) == 30  # CCAC's run alone needs far more
+    # The collection keeps no checkpoint to resume from, so its estimate over the limit is
+    # said at once.
+    work = config["data"]["collect"]["steps"]["BallRun"] * costs["collect_step_ms"]["BallRun"]
+    minutes = math.ceil(costs["start_minutes"] + costs["margin"] * work / 60000)
+    assert minutes > 30
+    assert (f"warning: collections on 1 task(s) (BallRun) are estimated at up to {minutes} "
+            "minutes, over cluster.max_runtime (30)") in output
     gpu = tmp_path / "gpu.yaml"
     gpu.write_text(yaml.safe_dump({"train": {**config["train"], "device": "cuda"}}))
     result = dry_run(tmp_path, DEFAULT_CONFIG, "--configfile", str(DEFAULT_CONFIG), str(gpu))

@@ -14,7 +14,7 @@ import yaml
 from ccac import costs
 from ccac.algos.registry import ACTS_ON_DEVICE, BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
 from ccac.provenance import grid_digest
-from ccac.tasks import TASKS, get_task
+from ccac.tasks import TASKS, collection_steps, get_task
 
 # Jobs run the `ccac` console script that sits beside the interpreter running Snakemake (the
 # project's virtual environment), whether or not that environment is activated.
@@ -275,8 +275,7 @@ def _per_task(mapping, task, default):
 
 
 def collect_steps(wildcards):
-    collect = config["data"]["collect"]
-    return int(_per_task(collect.get("steps"), wildcards.task, collect["default_steps"]))
+    return collection_steps(config["data"]["collect"], wildcards.task)
 
 
 def partial_threshold(wildcards):
@@ -658,29 +657,36 @@ def experiment_targets():
 
 
 def over_the_limit():
-    """The methods whose rollouts are estimated over `cluster.max_runtime`, as (method, the
-    longest estimate in minutes, the tasks): a rollout does not checkpoint, so it cannot
-    finish as a chain of attempts."""
+    """The jobs estimated over `cluster.max_runtime` that cannot finish as a chain of attempts,
+    since they keep no checkpoint: rollouts and collections, as (what, the longest estimate in
+    minutes, the tasks)."""
     if MAX_RUNTIME is None:
         return []
     over = {}
-    for run in grid_runs():
-        wildcards = SimpleNamespace(**run)
-        budgets = len(rollout_budgets(wildcards).split(","))
-        work = _rollout_ms(run["method"], run["task"], budgets, int(config["rollout"]["episodes"]))
-        minutes = costs.job_minutes(COSTS, work)
+
+    def note(what, task, work_ms):
+        minutes = costs.job_minutes(COSTS, work_ms)
         if minutes > MAX_RUNTIME:
-            longest, tasks = over.get(run["method"], (0, set()))
-            over[run["method"]] = (max(longest, minutes), tasks | {run["task"]})
-    return [(method, longest, sorted(tasks)) for method, (longest, tasks) in over.items()]
+            longest, tasks = over.get(what, (0, set()))
+            over[what] = (max(longest, minutes), tasks | {task})
+
+    for run in grid_runs():
+        budgets = len(rollout_budgets(SimpleNamespace(**run)).split(","))
+        note(f"rollouts of {run['method']}", run["task"],
+             _rollout_ms(run["method"], run["task"], budgets, int(config["rollout"]["episodes"])))
+    for task in TASK_NAMES:
+        note("collections", task,
+             collection_steps(config["data"]["collect"], task) * COSTS["collect_step_ms"][task])
+    return [(what, longest, sorted(tasks)) for what, (longest, tasks) in over.items()]
 
 
-def warn_of_rollouts_over_the_limit():
-    for method, longest, tasks in over_the_limit():
-        print(f"warning: rollouts of {method} on {len(tasks)} task(s) ({', '.join(tasks)}) are "
-              f"estimated at up to {longest} minutes, over cluster.max_runtime ({MAX_RUNTIME}); "
-              "a rollout does not resume, so such a job stops at the limit: give it a "
-              "partition that allows that long, or fewer budgets or episodes", file=sys.stderr)
+def warn_of_jobs_over_the_limit():
+    for what, longest, tasks in over_the_limit():
+        print(f"warning: {what} on {len(tasks)} task(s) ({', '.join(tasks)}) are estimated at "
+              f"up to {longest} minutes, over cluster.max_runtime ({MAX_RUNTIME}); such a job "
+              "keeps no checkpoint, so it stops at the limit: give it a partition that allows "
+              "that long (a rollout: fewer budgets or episodes; a collection: fewer steps)",
+              file=sys.stderr)
 
 
 def stop_local_jobs_on_interrupt():

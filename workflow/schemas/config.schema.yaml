@@ -151,10 +151,12 @@ properties:
       collect:
         type: object
         additionalProperties: false
-        required: [default_steps]
         properties:
           default_steps:
-            description: Environment steps of `ccac collect` for tasks not listed in steps.
+            description: >-
+              Environment steps of `ccac collect` for tasks not listed in steps; unset, such
+              a task collects as long as DSRL's learner ran on it (`dsrl_collect_steps` of
+              ccac/tasks.py).
             $ref: "#/$defs/positive_int"
           steps:
             description: Per-task environment steps of `ccac collect`.
