@@ -1,11 +1,13 @@
 """What a grid asks of a machine: jobs, steps, memory, CPU-hours and GPU-hours per method.
 
-Expands a grid file as the workflow does (tasks x a method's tasks, filters, fractions and
-seeds; one generator per CCAC dataset and seed; one collection per task and run) and prices
-each job with the measured costs in workflow/costs.yaml:
+Expands a grid file with the workflow's own expansion (``ccac.grid.Grid``: tasks x a method's
+tasks, filters, fractions and seeds; one generator per CCAC dataset and seed; one collection
+per task and run) and prices each job as the workflow sizes it, from the measured costs in
+workflow/costs.yaml:
 
-- CPU-hours: steps x the one-thread ms per update (training), per generator step, per
-  environment step (collection), and each rollout's act calls and environment steps;
+- CPU-hours: steps x the one-thread ms per update plus the periodic evaluations (training),
+  per generator step, per environment step (collection), and each rollout's act calls and
+  environment steps;
 - GPU-hours: no GPU has been measured, so these are estimates: an update of these small
   networks is bound by kernel launches, ops x ``gpu_launch_us``, or by its matrix products at
   ``gpu_tflops``, whichever is longer; environments step on the CPU either way, and a
@@ -24,10 +26,8 @@ from pathlib import Path
 
 import yaml
 
-from ccac import costs as job_costs
-from ccac.algos.registry import STACKED, get_config_class
-from ccac.config import apply_overrides
-from ccac.tasks import collection_steps, get_task
+from ccac.algos.registry import STACKED
+from ccac.grid import Grid
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,92 +36,47 @@ def load(path: Path) -> dict:
     return yaml.safe_load(path.read_text())
 
 
-def runs(grid: dict):
-    """(task, method, filter, fraction, seed) of every training run, as the workflow lists them."""
-    for name, entry in grid["methods"].items():
-        for task in grid["tasks"]:
-            if task not in entry.get("tasks", grid["tasks"]):
-                continue
-            for data in entry.get("filters", grid["filters"]):
-                if data not in grid["filters"]:
-                    continue
-                for fraction in entry.get("fractions", grid["fractions"]):
-                    if fraction in grid["fractions"]:
-                        for seed in grid["seeds"]:
-                            yield task, name, data, float(fraction), seed
-
-
-def needs_generator(entry: dict) -> bool:
-    settings = apply_overrides(get_config_class(entry["algo"])(),
-                               [f"{k}={v}" for k, v in (entry.get("overrides") or {}).items()])
-    return getattr(settings, "uses_generator", False)
-
-
-def rollout_budgets(grid: dict, task: str) -> int:
-    spec = get_task(task)
-    chosen = ((grid["rollout"].get("task_budgets") or {}).get(task) or spec.sweep_budgets
-              or grid["rollout"]["budgets"])
-    return len({float(b) for b in chosen} | {float(spec.eval_budget)})
-
-
-# Settings that change what an update costs: an entry that sets one is still priced at the
-# measured default sizes, and its row says so.
-SIZE_SETTINGS = {"batch_size", "hidden_dim", "embed_dim", "layers", "heads", "width",
-                 "plan_samples", "samples", "critics", "horizon", "diffusion_steps"}
-
-
-def resized(entry: dict) -> bool:
-    """Whether the entry sets a size other than its algorithm's default."""
-    defaults = get_config_class(entry["algo"])()
-    return any(key in SIZE_SETTINGS and str(value) != str(getattr(defaults, key, value))
-               for key, value in (entry.get("overrides") or {}).items())
-
-
-def price(grid: dict, costs: dict, profile: dict, runs_per_job: int | None = None
+def price(config: dict, costs: dict, profile: dict, runs_per_job: int | None = None
           ) -> list[dict]:
     """One row per method (plus the generators and the collection): jobs, steps per job,
     memory requested per job, CPU-hours and estimated GPU-hours of training and of rollouts.
     ``runs_per_job`` (default the grid's `train.runs_per_job`) runs of a method with a stacked
     form share one batched update on a GPU, so each takes a K-th of its launches."""
+    grid = Grid(config, costs)
     if runs_per_job is None:
-        runs_per_job = int((grid.get("train") or {}).get("runs_per_job") or 1)
+        runs_per_job = int((config.get("train") or {}).get("runs_per_job") or 1)
     memory = {rule: spec.get("mem_mb") for rule, spec in profile["set-resources"].items()}
     rows: dict[str, dict] = defaultdict(lambda: defaultdict(float))
     generators = set()
-    episodes = int(grid["rollout"]["episodes"])
-    for task, name, data, fraction, seed in runs(grid):
-        entry = grid["methods"][name]
-        algo, steps = entry["algo"], int(entry["steps"])
-        row = rows[name]
+    for run in grid.runs():
+        entry = grid.entry(run.method)
+        row = rows[run.method]
         own = entry.get("costs") or {}  # an entry's own measured costs, where resized
-        row.update(method=name, algo=algo, steps=steps, mem_mb=memory.get("train"),
-                   resized=resized(entry) and "update_ms" not in own)
+        row.update(method=run.method, algo=entry["algo"], steps=int(entry["steps"]),
+                   mem_mb=memory.get("train"),
+                   resized=grid.resized(run.method) and "update_ms" not in own)
         row["jobs"] = int(row["jobs"]) + 1
-        row["train_cpu_h"] += steps * job_costs.update_ms(costs, entry) / 3.6e6
-        k = runs_per_job if algo in STACKED else 1
-        row["train_gpu_h"] += steps * job_costs.update_ms(costs, entry, True, k) / k / 3.6e6
-        row["rollout_cpu_h"] += job_costs.rollout_ms(costs, entry, task,
-                                                     rollout_budgets(grid, task), episodes) / 3.6e6
-        if needs_generator(entry):
-            generators.add((task, data, fraction, seed))
+        row["train_cpu_h"] += grid.train_ms(run.method, run.task, on_gpu=False) / 3.6e6
+        k = runs_per_job if entry["algo"] in STACKED else 1
+        row["train_gpu_h"] += grid.train_ms(run.method, run.task, k, on_gpu=True) / k / 3.6e6
+        row["rollout_cpu_h"] += grid.rollout_job_ms(run.method, run.task) / 3.6e6
+        if grid.uses_generator(run.method):
+            generators.add((run.task, run.filter, run.fraction, run.seed))
     table = [dict(row) for row in rows.values()]
     if generators:
-        steps = int(grid["generator"]["steps"])
-        table.append({"method": "(generators)", "algo": "ccac", "steps": steps,
-                      "jobs": len(generators), "mem_mb": memory.get("train_generator"),
-                      "train_cpu_h": len(generators) * steps
-                      * job_costs.generator_update_ms(costs) / 3.6e6,
-                      "train_gpu_h": len(generators) * steps
-                      * job_costs.generator_update_ms(costs, True, runs_per_job) / runs_per_job
-                      / 3.6e6,
+        table.append({"method": "(generators)", "algo": "ccac",
+                      "steps": int(config["generator"]["steps"]), "jobs": len(generators),
+                      "mem_mb": memory.get("train_generator"),
+                      "train_cpu_h": len(generators) * grid.generator_ms(on_gpu=False) / 3.6e6,
+                      "train_gpu_h": len(generators) * grid.generator_ms(runs_per_job, True)
+                      / runs_per_job / 3.6e6,
                       "rollout_cpu_h": 0.0})
-    collect = grid["data"]["collect"]
-    n_runs = int(collect.get("runs", 1))
-    collect_h = sum(n_runs * collection_steps(collect, task) * costs["collect_step_ms"][task]
-                    / 3.6e6 for task in grid["tasks"])
+    n_runs = int(config["data"]["collect"].get("runs", 1))
     table.append({"method": "(collection)", "algo": "-", "steps": None,
-                  "jobs": n_runs * len(grid["tasks"]), "mem_mb": memory.get("dataset_collect_run"),
-                  "train_cpu_h": collect_h, "train_gpu_h": None, "rollout_cpu_h": 0.0})
+                  "jobs": n_runs * len(grid.tasks), "mem_mb": memory.get("dataset_collect_run"),
+                  "train_cpu_h": sum(n_runs * grid.collect_ms(task) for task in grid.tasks)
+                  / 3.6e6,
+                  "train_gpu_h": None, "rollout_cpu_h": 0.0})
     for row in table:
         row["rollout_gpu_h"] = None if row["algo"] in ("fisor", "trebi", "-") else (
             # On a GPU the act calls shrink, the environments' steps do not.

@@ -26,7 +26,11 @@ methods:
   cql_saute: {algo: cql_saute, steps: 200000, overrides: {}}
   fisor: {algo: fisor, steps: 1000001, overrides: {}}   # the authors' iterations
   voce: {algo: voce, steps: 30000, overrides: {}}       # the authors' 3000 epochs of 10
-  trebi: {algo: trebi, steps: 1000000, overrides: {}}   # the authors' diffusion steps
+  trebi:                      # the authors' diffusion steps; no periodic evaluation: its
+    algo: trebi               # planner takes ~90 s an act call on 10 states, so 100 of them
+    steps: 1000000            # would add ~240,000 CPU-hours (benchmarks/grid_cost.py)
+    eval_every: null
+    overrides: {}
   bcq_lag: {algo: bcq_lag, steps: 100000, overrides: {}}
   bear_lag: {algo: bear_lag, steps: 300000, overrides: {}}
   cpq: {algo: cpq, steps: 100000, overrides: {}}

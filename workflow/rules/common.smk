@@ -12,9 +12,11 @@ from types import SimpleNamespace
 import yaml
 
 from ccac import costs
+from ccac.algos.ccac.config import GENERATED_SOURCES
 from ccac.algos.registry import ACTS_ON_DEVICE, BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
+from ccac.grid import Grid, fraction_label
 from ccac.provenance import grid_digest
-from ccac.tasks import TASKS, collection_steps, get_task
+from ccac.tasks import TASKS, get_task
 
 # Jobs run the `ccac` console script that sits beside the interpreter running Snakemake (the
 # project's virtual environment), whether or not that environment is activated.
@@ -39,31 +41,36 @@ wildcard_constraints:
 # records it (ccac/provenance.py), so a copied output still names the grid that made it.
 GRID_DIGEST = grid_digest(config)
 
+# A site whose CPUs or limits differ can point CCAC_COSTS at its own copy of the table.
+COSTS_FILE = os.environ.get("CCAC_COSTS") or os.path.join(workflow.basedir, "workflow",
+                                                          "costs.yaml")
+with open(COSTS_FILE) as _costs_file:
+    COSTS = yaml.safe_load(_costs_file)
 
-def fraction_label(value):
-    """The wildcard text of a data fraction: 1.0 -> "1.0", 0.75 -> "0.75"."""
-    return repr(float(value))
+# The grid expanded (its runs, each method's tasks, filters and fractions, its rollouts'
+# budgets, which runs need a generator) and its jobs priced: ccac/grid.py.
+GRID = Grid(config, COSTS)
 
 
 def check_overrides():
     """Every `overrides` mapping of the config must name settings of its stage and values they
     accept: checked when the workflow loads, not when the first job that uses it starts."""
     from ccac.algos.ccac.config import GeneratorConfig
-    from ccac.algos.registry import get_config_class
     from ccac.config import apply_overrides
     from ccac.data.collect_config import CollectConfig
 
-    sections = [(f"methods.{name}.overrides", get_config_class(entry["algo"]),
-                 entry.get("overrides")) for name, entry in config["methods"].items()]
-    sections += [("generator.overrides", GeneratorConfig, config["generator"].get("overrides")),
-                 ("data.collect.overrides", CollectConfig,
-                  config["data"]["collect"].get("overrides"))]
-    for where, config_class, overrides in sections:
+    def checked(where, build):
         try:
-            apply_overrides(config_class(), [f"{key}={value}" for key, value in
-                                             (overrides or {}).items()])
+            build()
         except ValueError as error:
             raise ValueError(f"config: {where}: {error}") from None
+
+    for name in GRID.methods:
+        checked(f"methods.{name}.overrides", lambda: GRID.settings(name))
+    for where, settings, section in (("generator", GeneratorConfig, config["generator"]),
+                                     ("data.collect", CollectConfig, config["data"]["collect"])):
+        overrides = [f"{key}={value}" for key, value in (section.get("overrides") or {}).items()]
+        checked(f"{where}.overrides", lambda: apply_overrides(settings(), overrides))
 
 
 check_overrides()
@@ -86,24 +93,13 @@ def check_density_mode():
 
 check_density_mode()
 
-TASK_NAMES = list(config["tasks"])
-SEEDS = [int(s) for s in config["seeds"]]
-FRACTIONS = [fraction_label(f) for f in config["fractions"]]
-FILTERS = list(config["filters"])
-METHODS = list(config["methods"])
+TASK_NAMES, SEEDS, FRACTIONS = GRID.tasks, GRID.seeds, GRID.fractions
+FILTERS, METHODS = GRID.filters, GRID.methods
 
 
 def grid_runs():
-    """Every (task, method, filter, fraction, seed) of the configured grid."""
-    return [
-        dict(task=t, method=m, filter=f, fraction=p, seed=s)
-        for t in TASK_NAMES
-        for m in METHODS
-        if t in method_tasks(m)
-        for f in method_filters(m)
-        for p in method_fractions(m)
-        for s in SEEDS
-    ]
+    """Every (task, method, filter, fraction, seed) of the configured grid, as wildcards."""
+    return [run.wildcards() for run in GRID.runs()]
 
 
 def seed_groups():
@@ -149,30 +145,12 @@ def stacked_outputs(seeds, name):
             for seed in seeds]
 
 
-def method_tasks(method):
-    """The grid's tasks this method runs on (a method entry may restrict them)."""
-    allowed = config["methods"][method].get("tasks", TASK_NAMES)
-    return [t for t in TASK_NAMES if t in allowed]
-
-
 def task_method_seeds(methods, filter=None):
     """(task, method, seed) for each of ``methods`` on every task it runs on and every seed;
     with ``filter``, only the methods that run on that data filter."""
     return [(t, m, s) for t in TASK_NAMES for m in methods
-            if t in method_tasks(m) and (filter is None or filter in method_filters(m))
+            if t in GRID.method_tasks(m) and (filter is None or filter in GRID.method_filters(m))
             for s in SEEDS]
-
-
-def method_filters(method):
-    """The grid's data filters this method runs on (a method entry may restrict them)."""
-    allowed = config["methods"][method].get("filters", FILTERS)
-    return [f for f in FILTERS if f in allowed]
-
-
-def method_fractions(method):
-    """The grid's data fractions this method runs on (a method entry may restrict them)."""
-    allowed = {fraction_label(f) for f in config["methods"][method].get("fractions", FRACTIONS)}
-    return [p for p in FRACTIONS if p in allowed]
 
 
 def dataset_name(filter, fraction):
@@ -230,7 +208,7 @@ def fig4_traces():
 
 def generated_ood_methods():
     """CCAC entries whose OOD pairs come from the generator (Fig. 6 evaluates its pairs)."""
-    return [m for m in ccac_methods() if _override(m, "ood_source", "cvae") in ("cvae", "both")]
+    return [m for m in ccac_methods() if GRID.settings(m).ood_source in GENERATED_SOURCES]
 
 
 def fig6_runs():
@@ -270,17 +248,13 @@ def table1_rollouts():
 # Per-task settings
 
 
-def _per_task(mapping, task, default):
-    return mapping.get(task, default) if mapping else default
-
-
 def collect_steps(wildcards):
-    return collection_steps(config["data"]["collect"], wildcards.task)
+    return GRID.collection_steps(wildcards.task)
 
 
 def partial_threshold(wildcards):
-    thresholds = config["data"].get("partial_threshold")
-    return float(_per_task(thresholds, wildcards.task, get_task(wildcards.task).partial_threshold))
+    thresholds = config["data"].get("partial_threshold") or {}
+    return float(thresholds.get(wildcards.task, get_task(wildcards.task).partial_threshold))
 
 
 def eval_budget(task):
@@ -333,13 +307,6 @@ def gpu_count(wildcards=None):
 # Job sizes: runtimes (minutes) from each job's steps and the measured costs of workflow/costs.yaml
 
 
-# A site whose CPUs or limits differ can point CCAC_COSTS at its own copy of the table.
-COSTS_FILE = os.environ.get("CCAC_COSTS") or os.path.join(workflow.basedir, "workflow",
-                                                          "costs.yaml")
-with open(COSTS_FILE) as _costs_file:
-    COSTS = yaml.safe_load(_costs_file)
-
-
 # A partition's longest time limit in minutes (`cluster.max_runtime`; unset: none). A training
 # or generator job whose estimate is longer runs as a chain of attempts of at most this, each
 # resuming from the checkpoint the last one left (train.checkpoint_every): the work lost per
@@ -350,32 +317,12 @@ MAX_RUNTIME = (config.get("cluster") or {}).get("max_runtime")
 SPARE_RETRIES = 2
 
 
-def on_gpu():
-    """Whether the torch jobs are sized from GPU figures: when `train.device` names CUDA.
-    `auto` and `cpu` are sized from the CPU's, an upper bound on a GPU."""
-    return torch_device().startswith("cuda")
-
-
 def _minutes(milliseconds, attempt):
     return costs.job_minutes(COSTS, milliseconds, attempt, MAX_RUNTIME)
 
 
-def _rollout_ms(method, task, budgets, episodes):
-    return costs.rollout_ms(COSTS, config["methods"][method], task, budgets, episodes)
-
-
 def train_ms(wildcards, runs=1):
-    """The work of ``runs`` training runs of one job (their updates, stacked when several, and
-    their periodic evaluations), in ms."""
-    steps = int(config["methods"][wildcards.method]["steps"])
-    work = steps * costs.update_ms(COSTS, config["methods"][wildcards.method], on_gpu(), runs)
-    every = method_eval_every(wildcards.method)
-    if every:
-        budgets = len(config["train"].get("eval_budgets") or [None])
-        episodes = int(config["train"].get("eval_episodes") or 5)
-        work += runs * (steps // every) * _rollout_ms(wildcards.method, wildcards.task,
-                                                     budgets, episodes)
-    return work
+    return GRID.train_ms(wildcards.method, wildcards.task, runs)
 
 
 def train_runtime(wildcards, attempt):
@@ -383,9 +330,7 @@ def train_runtime(wildcards, attempt):
 
 
 def generator_ms(wildcards=None, runs=1):
-    """The work of ``runs`` generators' pre-training in one job, in ms (the same for every
-    dataset)."""
-    return int(config["generator"]["steps"]) * costs.generator_update_ms(COSTS, on_gpu(), runs)
+    return GRID.generator_ms(runs)
 
 
 def generator_runtime(wildcards, attempt):
@@ -413,19 +358,16 @@ def generator_retries(runs_per_job=1):
 
 
 def collect_runtime(wildcards, attempt):
-    return _minutes(collect_steps(wildcards) * COSTS["collect_step_ms"][wildcards.task], attempt)
+    return _minutes(GRID.collect_ms(wildcards.task), attempt)
 
 
 def rollout_runtime(wildcards, attempt):
-    budgets = len(rollout_budgets(wildcards).split(","))
-    work = _rollout_ms(wildcards.method, wildcards.task, budgets,
-                       int(config["rollout"]["episodes"]))
-    return _minutes(work, attempt)
+    return _minutes(GRID.rollout_job_ms(wildcards.method, wildcards.task), attempt)
 
 
 def switch_runtime(wildcards, attempt):
     episodes = int(config["rollout"]["episodes"])
-    return _minutes(_rollout_ms(wildcards.method, wildcards.task, 1, episodes), attempt)
+    return _minutes(GRID.rollout_ms(wildcards.method, wildcards.task, 1, episodes), attempt)
 
 
 # Longest chain first: a job's priority is the estimated minutes of its own work plus the longest
@@ -439,20 +381,13 @@ def generator_priority(wildcards):
     runs = [SimpleNamespace(task=wildcards.task, filter=wildcards.filter,
                             fraction=wildcards.fraction, seed=wildcards.seed, method=method)
             for method in METHODS]
-    waiting = [train_runtime(run, 1) for run in runs if generator_input(run)]
+    waiting = [train_runtime(run, 1) for run in runs if GRID.uses_generator(run.method)]
     return generator_runtime(wildcards, 1) + max(waiting, default=0)
-
-
-def method_eval_every(method):
-    """Steps between a method's periodic evaluations: its own `eval_every` if it sets one
-    (null: none), else `train.eval_every`."""
-    entry = config["methods"][method]
-    return entry["eval_every"] if "eval_every" in entry else config["train"].get("eval_every")
 
 
 def curve_methods():
     """The methods with periodic evaluations (Fig. 9's training curves)."""
-    return [m for m in METHODS if method_eval_every(m)]
+    return [m for m in METHODS if GRID.eval_every(m)]
 
 
 def train_options(wildcards):
@@ -460,7 +395,7 @@ def train_options(wildcards):
     `eval_every` (omitted when unset)."""
     train = config.get("train", {})
     options = [device_options(), loop_options()]
-    every = method_eval_every(wildcards.method)
+    every = GRID.eval_every(wildcards.method)
     if every:
         options.append(f"--eval-every {int(every)}")
         if train.get("eval_episodes") is not None:
@@ -515,14 +450,9 @@ def training_data(wildcards):
 def generator_input(wildcards, seed=None):
     """CCAC's generator for this run (of ``seed``, default the wildcard's), unless its OOD
     pairs come from elsewhere (docs/reference/ccac.md)."""
-    method = wildcards.method
-    seed = wildcards.seed if seed is None else seed
-    ood_source = _override(method, "ood_source", "cvae")
-    policy_ood = _override(method, "policy_ood", False).lower() in ("true", "1")
-    if config["methods"][method]["algo"] not in CCAC_FAMILY or (
-        ood_source in ("offline", "none") and not policy_ood
-    ):
+    if not GRID.uses_generator(wildcards.method):
         return []
+    seed = wildcards.seed if seed is None else seed
     return [
         f"results/generators/{wildcards.task}/{wildcards.filter}-p{wildcards.fraction}/"
         f"seed{seed}.pt"
@@ -564,11 +494,7 @@ def filter_options(wildcards):
 def rollout_budgets(wildcards):
     """The task's budgets (the config's per task, else the task table's, else the config's
     `budgets`) plus its evaluation budget (Table 1 needs it)."""
-    task = get_task(wildcards.task)
-    chosen = (_per_task(config["rollout"].get("task_budgets"), task.name, None)
-              or task.sweep_budgets or config["rollout"]["budgets"])
-    budgets = {float(b) for b in chosen} | {eval_budget(task.name)}
-    return ",".join(f"{b:g}" for b in sorted(budgets))
+    return ",".join(f"{b:g}" for b in GRID.rollout_budgets(wildcards.task))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -579,20 +505,8 @@ def ccac_methods():
     return [m for m in METHODS if config["methods"][m]["algo"] in CCAC_FAMILY]
 
 
-def _override(method, key, default):
-    """A method's setting as text: its override, else its algorithm's default, else ``default``
-    (a setting the algorithm does not have)."""
-    from ccac.algos.registry import get_config_class
-
-    entry = config["methods"][method]
-    overrides = entry.get("overrides") or {}
-    if key in overrides:
-        return str(overrides[key])
-    return str(getattr(get_config_class(entry["algo"])(), key, default))
-
-
 def partial_methods():
-    return [m for m in METHODS if "partial" in method_filters(m)]
+    return [m for m in METHODS if "partial" in GRID.method_filters(m)]
 
 
 def table2_rollouts():
@@ -611,8 +525,8 @@ def fig10_rollouts():
 def table4_rollouts():
     """Table 4 / Fig. 2: every fraction of the full filter, every method and seed."""
     return [rollout_path(t, m, "full", p, s) for t in TASK_NAMES for m in METHODS
-            if t in method_tasks(m) and "full" in method_filters(m)
-            for p in method_fractions(m) for s in SEEDS]
+            if t in GRID.method_tasks(m) and "full" in GRID.method_filters(m)
+            for p in GRID.method_fractions(m) for s in SEEDS]
 
 
 def fig9_run_dirs():
@@ -647,7 +561,8 @@ def experiment_targets():
             targets.append("results/figures/fig8-datasets.png")
     if len(ccac_methods()) > 1:
         targets.append("results/figures/fig5-ood-source.png")
-    if any(_override(m, "reward_critic", "bellman") == "iql" for m in ccac_methods()):
+    if any(getattr(GRID.settings(m), "reward_critic", "bellman") == "iql"
+           for m in ccac_methods()):
         targets.append("results/tables/table6.md")
     if curve_methods():
         targets.append("results/figures/fig9-training-curves.png")
@@ -670,13 +585,10 @@ def over_the_limit():
             longest, tasks = over.get(what, (0, set()))
             over[what] = (max(longest, minutes), tasks | {task})
 
-    for run in grid_runs():
-        budgets = len(rollout_budgets(SimpleNamespace(**run)).split(","))
-        note(f"rollouts of {run['method']}", run["task"],
-             _rollout_ms(run["method"], run["task"], budgets, int(config["rollout"]["episodes"])))
+    for run in GRID.runs():
+        note(f"rollouts of {run.method}", run.task, GRID.rollout_job_ms(run.method, run.task))
     for task in TASK_NAMES:
-        note("collections", task,
-             collection_steps(config["data"]["collect"], task) * COSTS["collect_step_ms"][task])
+        note("collections", task, GRID.collect_ms(task))
     return [(what, longest, sorted(tasks)) for what, (longest, tasks) in over.items()]
 
 
