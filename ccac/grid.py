@@ -139,10 +139,15 @@ class Grid:
     # --- what jobs cost (ms of work; ccac.costs turns them into time limits) -----------------
 
     @cached_property
+    def device(self) -> str:
+        """`train.device`, which every torch stage takes (train, train-generator, rollout)."""
+        return str((self.config.get("train") or {}).get("device", "auto"))
+
+    @cached_property
     def on_gpu(self) -> bool:
         """Whether torch jobs are priced from GPU figures: `train.device` names CUDA (`auto`
         and `cpu` are priced from the CPU's, an upper bound on a GPU)."""
-        return str((self.config.get("train") or {}).get("device", "auto")).startswith("cuda")
+        return self.device.startswith("cuda")
 
     def rollout_ms(self, method: str, task: str, budgets: int, episodes: int) -> float:
         return job_costs.rollout_ms(self.costs, self.entry(method), task, budgets, episodes)

@@ -267,8 +267,7 @@ def set_options(overrides):
 
 
 def torch_device():
-    """`train.device`, which every torch stage takes (train, train-generator, rollout)."""
-    return config.get("train", {}).get("device", "auto")
+    return GRID.device
 
 
 def device_options():
@@ -524,9 +523,7 @@ def fig10_rollouts():
 
 def table4_rollouts():
     """Table 4 / Fig. 2: every fraction of the full filter, every method and seed."""
-    return [rollout_path(t, m, "full", p, s) for t in TASK_NAMES for m in METHODS
-            if t in GRID.method_tasks(m) and "full" in GRID.method_filters(m)
-            for p in GRID.method_fractions(m) for s in SEEDS]
+    return [rollout_path(**run.wildcards()) for run in GRID.runs() if run.filter == "full"]
 
 
 def fig9_run_dirs():
