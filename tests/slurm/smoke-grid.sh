@@ -68,8 +68,8 @@ sinfo
 
 # --- the smoke grid through Slurm ----------------------------------------------------------------
 # The cluster profile as written, scaled to this machine: no GPU (Slurm here has none to give),
-# the training rules at 2 threads (this node's cores), job states from squeue (no accounting
-# database), no account.
+# the training rules at 2 threads and groups of as many rollouts as the node has cores, job
+# states from squeue (no accounting database), no account.
 profile="$work/profile"
 mkdir -p "$profile"
 python - "$repo/profiles/slurm/config.yaml" "$profile/config.yaml" "$cpus" <<'PY'
@@ -78,8 +78,12 @@ import sys
 import yaml
 
 profile = yaml.safe_load(open(sys.argv[1]))
-threads = min(2, int(sys.argv[3]))
+cpus = int(sys.argv[3])
+threads = min(2, cpus)
 profile["set-threads"] = {rule: threads for rule in profile["set-threads"]}
+# A group of rollouts asks for one core per rollout: as many as the node has, not 16, or
+# Slurm holds the group pending forever.
+profile["group-components"] = [f"rollouts={cpus}"]
 profile.update({"slurm-status-command": "squeue", "slurm-no-account": True,
                 "slurm-keep-successful-logs": True,
                 "slurm-init-seconds-before-status-checks": 5})
