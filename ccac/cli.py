@@ -15,39 +15,12 @@ import sys
 from pathlib import Path
 
 from ccac.algos.registry import ALGORITHMS
+from ccac.spec import (DEVICE_HELP, RunSpec, non_negative_int, parse_budgets, parse_seeds,
+                        positive_int)
 
 
 class CLIError(ValueError):
     """A bad command-line value; reported as ``error: ...`` with exit status 2."""
-
-
-DEVICE_HELP = ("torch device: auto (the first CUDA device if torch can use one, else the CPU; "
-               "the log says which and why, and warns of a GPU torch cannot use), cpu, cuda "
-               "or cuda:N")
-
-
-def _seeds(text: str) -> list[int]:
-    try:
-        seeds = [int(part) for part in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}")
-    if len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"seeds must differ, got {text!r}")
-    return seeds
-
-
-def _budgets(text: str) -> list[float]:
-    parts = text.split(",")
-    if any(not part.strip() for part in parts):
-        raise argparse.ArgumentTypeError(f"budgets must be comma-separated numbers with none "
-                                         f"empty, got {text!r}")
-    try:
-        values = [float(part) for part in parts]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"budgets must be comma-separated numbers, got {text!r}")
-    if any(not math.isfinite(v) or v < 0 for v in values):
-        raise argparse.ArgumentTypeError(f"budgets must be finite numbers >= 0, got {text!r}")
-    return values
 
 
 def _switch(text: str) -> tuple[int, float]:
@@ -56,20 +29,6 @@ def _switch(text: str) -> tuple[int, float]:
         return int(step), float(budget)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--switch takes STEP:BUDGET, e.g. 50:10, got {text!r}")
-
-
-def _int_at_least(minimum: int, kind: str):
-    def parse(text: str) -> int:
-        value = int(text)
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {text}")
-        return value
-    parse.__name__ = f"{kind} integer"  # argparse's "invalid <name> value" for non-integers
-    return parse
-
-
-_positive_int = _int_at_least(1, "positive")
-_non_negative_int = _int_at_least(0, "non-negative")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -109,11 +68,13 @@ def _policy_option(p) -> None:
     p.add_argument("--policy", required=True, help="run directory written by `ccac train`")
 
 
+TF32_HELP = ("on CUDA, TF32 matrix products (faster on Ampere and later, about 1e-3 relative "
+             "precision); off by default, FP32 as the reference computes")
+
+
 def _device_option(p) -> None:
     p.add_argument("--device", default="auto", help=DEVICE_HELP)
-    p.add_argument("--tf32", action="store_true",
-                   help="on CUDA, TF32 matrix products (faster on Ampere and later, about 1e-3 "
-                   "relative precision); off by default, FP32 as the reference computes")
+    p.add_argument("--tf32", action="store_true", help=TF32_HELP)
 
 
 def _settings_option(p, what: str) -> None:
@@ -128,15 +89,18 @@ def _quiet_option(p) -> None:
 def _loop_options(p, log_what: str, checkpoint_what: str) -> None:
     """The training loop's: seed, log interval and checkpoints (ccac.runtime.TrainingLoop)."""
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--log-every", type=_positive_int, default=1000, metavar="K",
+    p.add_argument("--log-every", type=positive_int, default=1000, metavar="K",
                    help=f"write a log row ({log_what}) every K steps")
-    p.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="K",
+    p.add_argument("--checkpoint-every", type=positive_int, default=None, metavar="K",
                    help=f"save {checkpoint_what} every K steps; rerunning the command resumes "
                    "from it")
+    _keep_checkpoint_option(p)
+
+
+def _keep_checkpoint_option(p) -> None:
     p.add_argument("--keep-checkpoint", action="store_true",
                    help="keep the checkpoint once the run has finished (by default it is "
                    "deleted then: the outputs and logs hold what the run made)")
-
 
 
 # ------------------------------------------------------------------------------------------------
@@ -238,30 +202,11 @@ def cmd_dataset_merge(args) -> None:
 
 
 def cmd_train(args) -> None:
-    from ccac.train import train, train_stacked
+    from ccac.train import train_runs
 
-    if args.seeds is not None:
-        train_stacked(algo=args.algo, data_path=args.data, out_dirs=args.out, seeds=args.seeds,
-                      steps=args.steps, budget=args.budget, overrides=args.set,
-                      device=args.device, progress=not args.quiet, log_every=args.log_every,
-                      checkpoint_every=args.checkpoint_every, eval_every=args.eval_every,
-                      eval_episodes=args.eval_episodes, eval_budgets=args.eval_budgets,
-                      generators=args.generator)
-        _finished(args, [Path(out) / "checkpoint.pt" for out in args.out])
-        return
-    if len(args.out) != 1:
-        raise ValueError(f"{len(args.out)} --out folders for one run; several runs take --seeds")
-    if args.generator is not None and len(args.generator) != 1:
-        raise ValueError(f"{len(args.generator)} --generator files for one run; several runs "
-                         "take --seeds")
-    train(algo=args.algo, data_path=args.data, out_dir=args.out[0], steps=args.steps,
-          seed=args.seed, budget=args.budget, overrides=args.set, device=args.device,
-          progress=not args.quiet, log_every=args.log_every,
-          checkpoint_every=args.checkpoint_every,
-          generator=None if args.generator is None else args.generator[0],
-          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-          eval_budgets=args.eval_budgets)
-    _finished(args, [Path(args.out[0]) / "checkpoint.pt"])
+    spec = RunSpec.from_args(args)
+    train_runs(spec)
+    _finished(args, [Path(out) / "checkpoint.pt" for out in spec.outs])
 
 
 def _finished(args, checkpoints: list[Path]) -> None:
@@ -486,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="collect a DSRL-like dataset with an online Lagrangian "
                        "learner whose cost limit follows a schedule")
     p.add_argument("--task", required=True, help="task name, e.g. BallRun")
-    p.add_argument("--steps", type=_positive_int, required=True, help="environment steps")
+    p.add_argument("--steps", type=positive_int, required=True, help="environment steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output dataset (.parquet)")
     _settings_option(p, "the collection (`ccac settings collect`; a task's own "
@@ -543,39 +488,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "runs), optionally thinned on DSRL's final 60 x 50 grid")
     p.add_argument("inputs", nargs="+", help="datasets (.parquet), joined in this order")
     p.add_argument("--out", required=True, help="output dataset (.parquet)")
-    p.add_argument("--max-per-cell", type=_non_negative_int, default=0, metavar="N",
+    p.add_argument("--max-per-cell", type=non_negative_int, default=0, metavar="N",
                    help="keep at most N trajectories per cell of the (cost, reward) grid; "
                    "0 keeps every trajectory")
     p.add_argument("--seed", type=int, default=0, help="seed of the grid's random choices")
     p.set_defaults(handler=cmd_dataset_merge)
 
     p = sub.add_parser("train", help="train an offline policy")
-    p.add_argument("--algo", required=True, help="algorithm, e.g. bc_safe")
-    p.add_argument("--data", required=True, help="training dataset (.parquet)")
-    p.add_argument("--out", required=True, action="append",
-                   help="run directory (with --seeds, once per seed, in their order)")
-    p.add_argument("--steps", type=_positive_int, default=None,
-                   help="gradient steps (default: the algorithm's authors')")
-    _loop_options(p, "train_log.csv: mean update metrics", "checkpoint.pt")
-    p.add_argument("--seeds", type=_seeds, default=None, metavar="S,S,...",
-                   help="several runs in one process, their networks stacked (an algorithm "
-                   "with a stacked form: bc_safe, bcq_lag, ccac); each folder holds what a run "
-                   "alone writes")
-    p.add_argument("--budget", type=float, default=None,
-                   help="cost budget for fixed-threshold methods (default: the task's)")
-    p.add_argument("--generator", default=None, action="append", metavar="G.pt",
-                   help="generator file from `ccac train-generator` (CCAC's OOD pairs; needed "
-                   "unless --set ood_source=offline or none; with --seeds, once per seed)")
-    _device_option(p)
-    _settings_option(p, "the algorithm (`ccac settings ALGO` lists them)")
-    p.add_argument("--eval-every", type=_positive_int, default=None, metavar="K",
-                   help="roll the policy out every K steps into eval_log.csv (training curves "
-                   "only: the saved policy is always the final one)")
-    p.add_argument("--eval-episodes", type=_positive_int, default=5, metavar="N",
-                   help="episodes per budget of each periodic evaluation")
-    p.add_argument("--eval-budgets", type=_budgets, default=None, metavar="B,B,...",
-                   help="budgets of the periodic evaluation (default: the training budget)")
-    _quiet_option(p)
+    RunSpec.add_arguments(p)
+    p.add_argument("--tf32", action="store_true", help=TF32_HELP)
+    _keep_checkpoint_option(p)
     p.set_defaults(handler=cmd_train)
 
     p = sub.add_parser("diagnose", help="health of a trained CCAC policy's critics and actor "
@@ -585,9 +507,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "(with the run's generator) the OOD classifier's")
     _policy_option(p)
     p.add_argument("--data", required=True, help="its training dataset (.parquet)")
-    p.add_argument("--rows", type=_positive_int, default=4096, help="transitions to sample")
+    p.add_argument("--rows", type=positive_int, default=4096, help="transitions to sample")
     _device_option(p)
-    p.add_argument("--budgets", type=_budgets, default=[3.0, 5.0, 7.0, 9.0],
+    p.add_argument("--budgets", type=parse_budgets, default=[3.0, 5.0, 7.0, 9.0],
                    help="budgets of the start-state Q_c and classifier reports "
                    "(comma-separated)")
     p.set_defaults(handler=cmd_diagnose)
@@ -603,13 +525,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, action="append",
                    help="generator file, e.g. G.pt; the logs go beside it (G.train_log.csv, "
                    "G.train.log); with --seeds, once per seed, in their order")
-    p.add_argument("--steps", type=_positive_int, default=None,
+    p.add_argument("--steps", type=positive_int, default=None,
                    help="gradient steps (default: 200000, the reference M)")
     _loop_options(p, "mean train losses, held-out metrics", "G.checkpoint.pt beside --out")
-    p.add_argument("--seeds", type=_seeds, default=None, metavar="S,S,...",
+    p.add_argument("--seeds", type=parse_seeds, default=None, metavar="S,S,...",
                    help="several generators in one process, their networks stacked; each file "
                    "and log is what the seed alone writes")
-    p.add_argument("--snapshot-every", type=_positive_int, default=None, metavar="K",
+    p.add_argument("--snapshot-every", type=positive_int, default=None, metavar="K",
                    help="also write the generator every K steps as G.step<N>.pt beside --out "
                    "(a warm-up curve: `ccac report generator-warmup`)")
     _device_option(p)
@@ -620,8 +542,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("rollout", help="evaluate a policy at cost budgets")
     _policy_option(p)
     p.add_argument("--task", required=True)
-    p.add_argument("--budgets", type=_budgets, required=True, help="comma-separated, e.g. 3,5,7")
-    p.add_argument("--episodes", type=_positive_int, default=20, help="episodes per budget")
+    p.add_argument("--budgets", type=parse_budgets, required=True, help="comma-separated, e.g. 3,5,7")
+    p.add_argument("--episodes", type=positive_int, default=20, help="episodes per budget")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="one row per episode (.parquet)")
     p.add_argument("--reference-data", default=None,
@@ -691,11 +613,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="the dataset the generator was trained on")
     p.add_argument("--generators", nargs="+", required=True, metavar="FILE",
                    help="the run's snapshots, G.step<N>.pt")
-    p.add_argument("--budgets", type=_budgets, default=[3.0, 5.0, 7.0, 9.0],
+    p.add_argument("--budgets", type=parse_budgets, default=[3.0, 5.0, 7.0, 9.0],
                    metavar="B,B,...", help="budgets to decode and classify at")
-    p.add_argument("--after", type=_positive_int, default=20_000, metavar="STEP",
+    p.add_argument("--after", type=positive_int, default=20_000, metavar="STEP",
                    help="the step after which a measure still changing counts")
-    p.add_argument("--mark", type=_positive_int, nargs="*", default=[10_000, 20_000],
+    p.add_argument("--mark", type=positive_int, nargs="*", default=[10_000, 20_000],
                    metavar="STEP", help="steps drawn as vertical lines")
     p.add_argument("--check-out", required=True, metavar="MD",
                    help="each measure's settling step and the verdict (Markdown)")
@@ -735,8 +657,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = rsub.add_parser("fig6", help="Fig. 6: Q_c of in-distribution and of flagged OOD pairs "
                         "against the budget (CCAC runs with a generator; no rollouts)")
     _runs_option(p, "ccac train --algo ccac")
-    p.add_argument("--budgets", type=_budgets, required=True, help="comma-separated, e.g. 3,5,7")
-    p.add_argument("--samples", type=_positive_int, default=4096,
+    p.add_argument("--budgets", type=parse_budgets, required=True, help="comma-separated, e.g. 3,5,7")
+    p.add_argument("--samples", type=positive_int, default=4096,
                    help="dataset pairs and generated pairs per budget and run")
     _figures_option(p)
     _table_option(p, SEED_TABLE.format("budget"))

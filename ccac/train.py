@@ -21,7 +21,7 @@ import json
 import random
 import sys
 from contextlib import ExitStack, contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +34,10 @@ from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.sampling import TransitionSampler, stack_batches
 from ccac.io import save_torch, write_csv, write_text
-from ccac.runtime import (ResumeError, TrainingLoop, check_positive, flush_denormals, plain,
+from ccac.runtime import (ResumeError, TrainingLoop, flush_denormals, plain,
                           resolve_device, rng_state, seed_everything, set_rng_state,
                           torch_stream, with_torch_stream)
+from ccac.spec import RunSpec
 from ccac.tasks import get_task
 
 
@@ -141,58 +142,133 @@ RESUME_KEYS = ("algorithm", "config", "task", "budget", "seed", "data_resolved",
                "generator_resolved")
 
 
-def settle_run(cls, data_path, overrides, budget, steps, device, **positive):
-    """The run's settings, dataset, task, budget (default: the task's), steps (default: the
-    authors'), device; ``positive`` checked before any run folder exists (the loop checks its
-    own again when it starts)."""
-    config = apply_overrides(cls.Config(), list(overrides))
-    data = dataset.load(data_path)
-    task = get_task(data.task)
-    budget = task.eval_budget if budget is None else float(budget)
-    steps = DEFAULT_STEPS[cls.name] if steps is None else int(steps)
-    check_positive(steps=steps, **positive)
-    return (config, data, task, budget, steps, *resolve_device(device))
+@dataclass(frozen=True)
+class Job:
+    """What a spec settles to before any run folder exists: the algorithm, its config (the
+    spec's overrides applied), the dataset, its task, the budget (default: the task's), the
+    steps (default: the authors') and the device."""
+
+    cls: type
+    config: object
+    data: dataset.Dataset
+    task: object
+    budget: float
+    steps: int
+    device: torch.device
+    device_line: str
+
+    @classmethod
+    def settle(cls, spec: RunSpec) -> Job:
+        algorithm = get_algorithm(spec.algo)
+        if spec.stacked and algorithm.Stacked is None:
+            raise ValueError(f"{algorithm.name} trains one run per process: give it one seed "
+                             "(runs_per_job: 1); stacked runs: " + ", ".join(sorted(STACKED)))
+        config = apply_overrides(algorithm.Config(), list(spec.overrides))
+        data = dataset.load(spec.data)
+        task = get_task(data.task)
+        budget = task.eval_budget if spec.budget is None else float(spec.budget)
+        steps = DEFAULT_STEPS[algorithm.name] if spec.steps is None else spec.steps
+        return cls(algorithm, config, data, task, budget, steps, *resolve_device(spec.device))
 
 
-def run_record(cls, config, task, data, train_data, data_path, budget: float, seed: int,
-               steps: int, generator, torch_device) -> dict:
+class PolicyRun:
+    """Run ``k`` of a job, built as the run alone builds it: seeded, the agent (with its
+    generator), its training data and sampler (``shared``: a sampler of another run on the same
+    transitions, reseeded instead of copied), its loop restored from a checkpoint if there is
+    one (the global generators too when ``alone``), its header and config.json written, and
+    its periodic evaluation."""
+
+    def __init__(self, spec: RunSpec, job: Job, k: int, shared: tuple | None = None,
+                 alone: bool = True):
+        self.seed, self.out = spec.seeds[k], Path(spec.outs[k])
+        generator = None if spec.generators is None else spec.generators[k]
+        seed_everything(self.seed)
+        self.agent = agent = job.cls(job.config, job.data.obs_dim, job.data.act_dim, job.budget,
+                                     job.device)
+        attach_generator(agent, generator, job.data)
+        self.train_data = agent.prepare_data(job.data, source=spec.data)
+        self.shared = None
+        if shared is not None and self.train_data.same_transitions(shared[0]):
+            self.sampler = shared[1].reseeded(self.seed)
+        else:
+            self.sampler = agent.make_sampler(self.train_data, job.device, self.seed)
+            if type(self.sampler) is TransitionSampler:  # a subclass may sample otherwise
+                self.shared = (self.train_data, self.sampler)
+        self.record = run_record(job, self.train_data, spec.data, self.seed, generator)
+        self.loop = TrainingLoop(
+            desc=job.cls.name, steps=job.steps, log_every=spec.log_every,
+            checkpoint_every=spec.checkpoint_every, checkpoint_path=self.out / "checkpoint.pt",
+            csv_path=self.out / "train_log.csv", text_path=self.out / "train.log",
+            run=self.record, resume_keys=RESUME_KEYS, progress=spec.progress)
+        saved = self.loop.restore(global_rng=alone)
+        self.eval_rows: list[dict] = []
+        if saved is not None:
+            agent.load_state_dict(saved["algo"])
+            self.sampler.set_state(saved["sampler"])
+            self.eval_rows = saved["eval_rows"]
+        self.open(job)
+        self.evaluate = None
+        if spec.eval_every:
+            self.evaluate = PeriodicEvaluation(job.task, spec.eval_budgets or [job.budget],
+                                               spec.eval_episodes,
+                                               seed=EVAL_SEED_OFFSET + self.seed, data=job.data)
+        # The global generators' state the run would hold alone from here on (a stacked run's
+        # draws continue from it on a stream of its own).
+        self.rng = self.loop.saved_rng if saved is not None else rng_state()
+
+    def open(self, job: Job) -> None:
+        """The run's header lines and its config.json, once its checkpoint (if any) is loaded."""
+        loop, record = self.loop, self.record
+        if not loop.resumed:
+            loop.log(f"{record['algorithm']} on {record['data']} (task {record['task']}, budget "
+                     f"{record['budget']:g}, seed {record['seed']}, device {record['device']})")
+            loop.log(f"training on {self.train_data.n_episodes}/{job.data.n_episodes} "
+                     f"episodes, {len(self.train_data)} transitions; config "
+                     f"{json.dumps(record['config'])}")
+        else:
+            loop.log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
+        loop.log(job.device_line)
+        (self.out / "policy.pt").unlink(missing_ok=True)  # an earlier run's
+        write_text(self.out / "config.json", json.dumps(record, indent=2) + "\n")
+        loop.write_text_log()
+
+    def stage_state(self) -> dict:
+        return {"algo": self.agent.state_dict(optimizers=True),
+                "sampler": self.sampler.get_state(), "eval_rows": plain(self.eval_rows)}
+
+    def evaluate_at(self, step: int) -> None:
+        self.eval_rows.extend(self.evaluate(self.agent, step))
+        last = self.eval_rows[-1]
+        self.loop.log(f"eval at step {step}: budget {last['budget']:g}  "
+                      f"reward {last['reward_return']:.1f}  cost {last['cost_return']:.2f}")
+        write_csv(self.out / "eval_log.csv", self.eval_rows)
+
+    def finish(self) -> Algorithm:
+        """The final eval_log.csv and policy.pt, after the loop's own finish."""
+        if self.evaluate is not None:
+            self.evaluate.close()
+            write_csv(self.out / "eval_log.csv", self.eval_rows)
+        save_torch(self.agent.state_dict(optimizers=False), self.out / "policy.pt")
+        self.loop.log(f"wrote {self.out / 'policy.pt'}")
+        self.loop.write_text_log()
+        return self.agent
+
+
+def run_record(job: Job, train_data, data_path: str, seed: int, generator: str | None) -> dict:
     """What config.json says of a run."""
+    data = job.data
     return {
-        "algorithm": cls.name, "config": asdict(config), "task": task.name,
-        "obs_dim": data.obs_dim, "act_dim": data.act_dim, "budget": budget,
-        "budget_adaptive": cls.budget_adaptive, "seed": seed, "steps": steps,
+        "algorithm": job.cls.name, "config": asdict(job.config), "task": job.task.name,
+        "obs_dim": data.obs_dim, "act_dim": data.act_dim, "budget": job.budget,
+        "budget_adaptive": job.cls.budget_adaptive, "seed": seed, "steps": job.steps,
         "data": str(data_path), "data_resolved": str(Path(data_path).resolve()),
         "generator": None if generator is None else str(generator),
         "generator_resolved": None if generator is None else str(Path(generator).resolve()),
-        "device": str(torch_device), "torch": torch.__version__,
+        "device": str(job.device), "torch": torch.__version__,
         "dataset": {"episodes": data.n_episodes, "transitions": len(data),
                     "train_episodes": train_data.n_episodes,
                     "train_transitions": len(train_data)},
     }
-
-
-def run_loop(cls, out: Path, run: dict, steps: int, log_every: int,
-             checkpoint_every: int | None, progress: bool) -> TrainingLoop:
-    return TrainingLoop(desc=cls.name, steps=steps, log_every=log_every,
-                        checkpoint_every=checkpoint_every, checkpoint_path=out / "checkpoint.pt",
-                        csv_path=out / "train_log.csv", text_path=out / "train.log", run=run,
-                        resume_keys=RESUME_KEYS, progress=progress)
-
-
-def open_run(loop: TrainingLoop, out: Path, run: dict, device_line: str, train_data,
-             data) -> None:
-    """The run's header lines and its config.json, once its checkpoint (if any) is loaded."""
-    if not loop.resumed:
-        loop.log(f"{run['algorithm']} on {run['data']} (task {run['task']}, budget "
-                 f"{run['budget']:g}, seed {run['seed']}, device {run['device']})")
-        loop.log(f"training on {train_data.n_episodes}/{data.n_episodes} episodes, "
-                 f"{len(train_data)} transitions; config {json.dumps(run['config'])}")
-    else:
-        loop.log(f"resumed from {loop.checkpoint_path} at step {loop.start_step}")
-    loop.log(device_line)
-    (out / "policy.pt").unlink(missing_ok=True)  # an earlier run's; config.json is this one's
-    write_text(out / "config.json", json.dumps(run, indent=2) + "\n")
-    loop.write_text_log()
 
 
 def attach_generator(agent: Algorithm, generator: str | None, data) -> None:
@@ -204,197 +280,99 @@ def attach_generator(agent: Algorithm, generator: str | None, data) -> None:
     agent.attach_generator(generator, data)
 
 
-def train(algo: str, data_path: str, out_dir: str, steps: int | None = None, seed: int = 0,
-          budget: float | None = None, overrides: list[str] | tuple[str, ...] = (),
-          device: str = "auto", progress: bool = True, log_every: int = 1000,
-          checkpoint_every: int | None = None, generator: str | None = None,
-          eval_every: int | None = None, eval_episodes: int = 5,
-          eval_budgets: list[float] | None = None) -> Algorithm:
-    """Train ``algo`` on the dataset at ``data_path`` into ``out_dir``; returns the algorithm.
+def train_runs(spec: RunSpec) -> list[Algorithm]:
+    """Train the spec's runs; returns the trained agents, in the seeds' order.
 
-    ``steps`` defaults to the algorithm's ``DEFAULT_STEPS`` (registry), ``budget`` to the task's
-    evaluation budget; ``overrides`` are ``key=value`` settings of the algorithm's config.
-    ``generator`` is a generator file (``ccac train-generator``) for algorithms that use one
-    (CCAC); it is recorded in config.json, and a trained policy acts without it.
-    ``eval_every`` adds rollouts every K steps (``eval_episodes`` per budget of ``eval_budgets``,
-    default the training budget) to eval_log.csv, for training curves only.
-    """
-    cls = get_algorithm(algo)
-    config, data, task, budget, steps, torch_device, device_line = settle_run(
-        cls, data_path, overrides, budget, steps, device, log_every=log_every,
-        checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes)
-    out = Path(out_dir)
-    with unfinished_run_removed_on_failure(out):
-
-        flush_denormals()
-        seed_everything(seed)
-        agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
-        attach_generator(agent, generator, data)
-        train_data = agent.prepare_data(data, source=str(data_path))
-        sampler = agent.make_sampler(train_data, torch_device, seed)
-
-        run = run_record(cls, config, task, data, train_data, data_path, budget, seed, steps,
-                         generator, torch_device)
-        loop = run_loop(cls, out, run, steps, log_every, checkpoint_every, progress)
-        eval_rows: list[dict] = []
-        saved = loop.restore()
-        if saved is not None:
-            agent.load_state_dict(saved["algo"])
-            sampler.set_state(saved["sampler"])
-            eval_rows = saved["eval_rows"]
-
-        log = loop.log
-        open_run(loop, out, run, device_line, train_data, data)
-        evaluate = None
-        if eval_every:
-            evaluate = PeriodicEvaluation(task, eval_budgets or [budget], eval_episodes,
-                                          seed=EVAL_SEED_OFFSET + seed, data=data)
-
-        def after_step(step: int) -> None:
-            if evaluate is not None and (step % eval_every == 0 or step == steps):
-                eval_rows.extend(evaluate(agent, step))
-                last = eval_rows[-1]
-                log(f"eval at step {step}: budget {last['budget']:g}  "
-                    f"reward {last['reward_return']:.1f}  cost {last['cost_return']:.2f}")
-                write_csv(out / "eval_log.csv", eval_rows)
-
-        loop.run_steps(lambda: agent.update(sampler.sample(config.batch_size)),
-                       lambda: {"algo": agent.state_dict(optimizers=True),
-                                "sampler": sampler.get_state(), "eval_rows": plain(eval_rows)},
-                       after_step=after_step)
-        if evaluate is not None:
-            evaluate.close()
-            write_csv(out / "eval_log.csv", eval_rows)
-
-        save_torch(agent.state_dict(optimizers=False), out / "policy.pt")
-        log(f"wrote {out / 'policy.pt'}")
-        loop.write_text_log()
-        return agent
-
-
-def train_stacked(algo: str, data_path: str, out_dirs: list[str], seeds: list[int],
-                  steps: int | None = None, budget: float | None = None,
-                  overrides: list[str] | tuple[str, ...] = (), device: str = "auto",
-                  progress: bool = True, log_every: int = 1000,
-                  checkpoint_every: int | None = None, eval_every: int | None = None,
-                  eval_episodes: int = 5, eval_budgets: list[float] | None = None,
-                  generators: list[str] | None = None) -> list[Algorithm]:
-    """K runs of ``algo`` on one dataset in one process, seed ``seeds[k]`` into
-    ``out_dirs[k]`` (with generator file ``generators[k]`` where the algorithm uses one): the
-    algorithm's ``Stacked`` form steps them together (its networks' parameters stacked along
-    a run axis, one optimiser step for all), each run keeps its own sampler and random
-    streams, and each folder gets exactly what ``train`` writes for that seed alone (a run's
-    checkpoint resumes it in either). Same arguments as ``train`` otherwise; returns the K
-    trained agents."""
-    cls = get_algorithm(algo)
-    if len(out_dirs) != len(seeds) or not seeds:
-        raise ValueError(f"one run folder per seed: {len(seeds)} seeds, {len(out_dirs)} "
-                         "folders")
-    if generators is not None and len(generators) != len(seeds):
-        raise ValueError(f"one generator file per seed: {len(seeds)} seeds, "
-                         f"{len(generators)} generators")
-    if len(set(map(str, out_dirs))) != len(out_dirs):
-        raise ValueError("each run needs its own folder")
-    if cls.Stacked is None:
-        raise ValueError(f"{cls.name} trains one run per process: give it one seed "
-                         "(runs_per_job: 1); stacked runs: " + ", ".join(sorted(STACKED)))
-    config, data, task, budget, steps, torch_device, device_line = settle_run(
-        cls, data_path, overrides, budget, steps, device, log_every=log_every,
-        checkpoint_every=checkpoint_every, eval_every=eval_every, eval_episodes=eval_episodes)
-    outs = [Path(out) for out in out_dirs]
+    One run steps through its ``TrainingLoop``; several step together through the algorithm's
+    ``Stacked`` form (their networks' parameters stacked along a run axis, one optimiser step
+    for all), each run keeping its own sampler and random streams, so each folder gets exactly
+    what the run alone writes (and a run's checkpoint resumes it in either)."""
+    job = Job.settle(spec)
     with ExitStack() as cleanup:
-        for out in outs:
-            cleanup.enter_context(unfinished_run_removed_on_failure(out))
+        for out in spec.outs:
+            cleanup.enter_context(unfinished_run_removed_on_failure(Path(out)))
         flush_denormals()
-        agents, samplers, loops, rngs, evals = [], [], [], [], []
+        if not spec.stacked:
+            run = PolicyRun(spec, job, 0)
+            _step_alone(run, spec, job)
+            return [run.finish()]
+        runs: list[PolicyRun] = []
         shared = None  # (training data, its sampler): runs on the same data share the tensors
-        for k, (seed, out) in enumerate(zip(seeds, outs)):
-            generator = None if generators is None else generators[k]
-            seed_everything(seed)  # each run is built as it would be alone
-            agent = cls(config, data.obs_dim, data.act_dim, budget, torch_device)
-            attach_generator(agent, generator, data)
-            train_data = agent.prepare_data(data, source=str(data_path))
-            if shared is not None and train_data.same_transitions(shared[0]):
-                sampler = shared[1].reseeded(seed)
-            else:
-                sampler = agent.make_sampler(train_data, torch_device, seed)
-                if type(sampler) is TransitionSampler:  # a subclass may sample otherwise
-                    shared = (train_data, sampler)
-            run = run_record(cls, config, task, data, train_data, data_path, budget, seed,
-                             steps, generator, torch_device)
-            loop = run_loop(cls, out, run, steps, log_every, checkpoint_every, progress)
-            saved = loop.restore(global_rng=False)
-            eval_rows: list[dict] = []
-            if saved is not None:
-                agent.load_state_dict(saved["algo"])
-                sampler.set_state(saved["sampler"])
-                eval_rows = saved["eval_rows"]
-            open_run(loop, out, run, device_line, train_data, data)
-            evaluate = None
-            if eval_every:
-                evaluate = PeriodicEvaluation(task, eval_budgets or [budget], eval_episodes,
-                                              seed=EVAL_SEED_OFFSET + seed, data=data)
-            agents.append(agent)
-            samplers.append(sampler)
-            loops.append(loop)
-            # The generators' state the run would hold alone, saved in its checkpoints.
-            rngs.append(loop.saved_rng if saved is not None else rng_state())
-            evals.append((evaluate, eval_rows))
-        starts = {loop.start_step for loop in loops}
-        if len(starts) > 1:
-            raise ResumeError("the runs' checkpoints are at different steps ("
-                              + ", ".join(f"{o}: {l.start_step}" for o, l in zip(outs, loops))
-                              + "); resume them one at a time or delete the checkpoints")
-        # Each run's torch draws continue on its own generator, as they would on torch's
-        # global one were it alone (its other generators' states wait in rngs).
-        streams = [torch_stream(state, torch_device) for state in rngs]
-        stacked = cls.Stacked(agents, streams)
+        for k in range(len(spec.seeds)):
+            runs.append(PolicyRun(spec, job, k, shared, alone=False))
+            shared = shared or runs[-1].shared
+        _step_together(runs, spec, job)
+        for run in runs:
+            run.loop.finish()
+        return [run.finish() for run in runs]
 
-        def run_rng(k: int) -> dict:
-            return with_torch_stream(rngs[k], streams[k], torch_device)
 
-        def stage_state(k: int) -> dict:
-            return {"algo": agents[k].state_dict(optimizers=True),
-                    "sampler": samplers[k].get_state(), "eval_rows": plain(evals[k][1])}
+def _step_alone(run: PolicyRun, spec: RunSpec, job: Job) -> None:
+    every, sampler, batch_size = spec.eval_every, run.sampler, job.config.batch_size
 
-        for loop in loops:
-            loop.start()
-        bar = tqdm(total=steps, initial=loops[0].start_step, disable=not progress,
-                   desc=f"{cls.name} x{len(agents)}", dynamic_ncols=True)
-        for step in range(loops[0].start_step + 1, steps + 1):
-            batch = stack_batches([s.sample(config.batch_size) for s in samplers])
-            for loop, metrics in zip(loops, stacked.update(batch)):
-                loop.record(step, metrics)
-            bar.update(1)
-            # The runs share one schedule: they evaluate and checkpoint at the same steps.
-            evaluating = bool(eval_every) and (step % eval_every == 0 or step == steps)
-            checkpointing = loops[0].checkpoint_due(step)
-            if evaluating or checkpointing:
-                stacked.unstack()
-            for k, (evaluate, eval_rows) in enumerate(evals if evaluating else []):
-                # Run k's global generators, for a policy that draws as it acts (its stream
-                # goes on from there, as it would alone).
-                set_rng_state(run_rng(k))
-                eval_rows.extend(evaluate(agents[k], step))
-                rngs[k] = rng_state()
-                torch_stream(rngs[k], torch_device, streams[k])
-                last = eval_rows[-1]
-                loops[k].log(f"eval at step {step}: budget {last['budget']:g}  "
-                             f"reward {last['reward_return']:.1f}  cost "
-                             f"{last['cost_return']:.2f}")
-                write_csv(outs[k] / "eval_log.csv", eval_rows)
-            if checkpointing:
-                for k, loop in enumerate(loops):
-                    loop.save(step, stage_state(k), rng=run_rng(k))
-        bar.close()
-        stacked.unstack()
-        for k, (agent, loop, out) in enumerate(zip(agents, loops, outs)):
-            evaluate, eval_rows = evals[k]
-            if evaluate is not None:
-                evaluate.close()
-                write_csv(out / "eval_log.csv", eval_rows)
-            loop.finish()
-            save_torch(agent.state_dict(optimizers=False), out / "policy.pt")
-            loop.log(f"wrote {out / 'policy.pt'}")
-            loop.write_text_log()
-        return agents
+    def after_step(step: int) -> None:
+        if run.evaluate is not None and (step % every == 0 or step == job.steps):
+            run.evaluate_at(step)
+
+    run.loop.run_steps(lambda: run.agent.update(sampler.sample(batch_size)), run.stage_state,
+                       after_step=after_step)
+
+
+def _step_together(runs: list[PolicyRun], spec: RunSpec, job: Job) -> None:
+    loops = [run.loop for run in runs]
+    if len({loop.start_step for loop in loops}) > 1:
+        raise ResumeError("the runs' checkpoints are at different steps ("
+                          + ", ".join(f"{run.out}: {run.loop.start_step}" for run in runs)
+                          + "); resume them one at a time or delete the checkpoints")
+    # The generators' state each run would hold alone (saved in its checkpoints), and its
+    # torch draws on a generator of its own, as they would go on torch's global one.
+    rngs = [run.rng for run in runs]
+    streams = [torch_stream(state, job.device) for state in rngs]
+    stacked = job.cls.Stacked([run.agent for run in runs], streams)
+
+    def run_rng(k: int) -> dict:
+        return with_torch_stream(rngs[k], streams[k], job.device)
+
+    for loop in loops:
+        loop.start()
+    bar = tqdm(total=job.steps, initial=loops[0].start_step, disable=not spec.progress,
+               desc=f"{job.cls.name} x{len(runs)}", dynamic_ncols=True)
+    for step in range(loops[0].start_step + 1, job.steps + 1):
+        batch = stack_batches([run.sampler.sample(job.config.batch_size) for run in runs])
+        for loop, metrics in zip(loops, stacked.update(batch)):
+            loop.record(step, metrics)
+        bar.update(1)
+        # The runs share one schedule: they evaluate and checkpoint at the same steps.
+        evaluating = bool(spec.eval_every) and (step % spec.eval_every == 0
+                                                or step == job.steps)
+        checkpointing = loops[0].checkpoint_due(step)
+        if evaluating or checkpointing:
+            stacked.unstack()
+        for k, run in enumerate(runs if evaluating else []):
+            # Run k's global generators, for a policy that draws as it acts (its stream goes
+            # on from there, as it would alone).
+            set_rng_state(run_rng(k))
+            run.evaluate_at(step)
+            rngs[k] = rng_state()
+            torch_stream(rngs[k], job.device, streams[k])
+        if checkpointing:
+            for k, run in enumerate(runs):
+                run.loop.save(step, run.stage_state(), rng=run_rng(k))
+    bar.close()
+    stacked.unstack()
+
+
+def train(algo: str, data_path, out_dir, seed: int = 0, generator: str | None = None,
+          **settings) -> Algorithm:
+    """One run of ``algo`` on the dataset at ``data_path`` into ``out_dir``; ``settings`` are
+    any other :class:`~ccac.spec.RunSpec` field (``steps``, ``overrides``, ``eval_every``...).
+    Returns the trained algorithm."""
+    return train_runs(RunSpec.one(algo, data_path, out_dir, seed, generator, **settings))[0]
+
+
+def train_stacked(algo: str, data_path, out_dirs, seeds, generators=None,
+                  **settings) -> list[Algorithm]:
+    """K runs of ``algo`` in one process, seed ``seeds[k]`` into ``out_dirs[k]`` (with
+    ``generators[k]``); ``settings`` as for ``train``. Returns the K trained agents."""
+    return train_runs(RunSpec(algo=algo, data=data_path, outs=tuple(out_dirs),
+                              seeds=tuple(seeds), generators=generators, **settings))
