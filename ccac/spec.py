@@ -181,18 +181,18 @@ class RunSpec:
 
     @classmethod
     def flags(cls, **values) -> str:
-        """The command-line text that sets ``values`` (field names; None and defaults left
-        out), shell-quoted: what the workflow appends to ``ccac train``."""
+        """The command-line text that sets ``values`` (field names; None left out),
+        shell-quoted: what the workflow appends to ``ccac train``."""
         known = {spec_field.name: spec_field for spec_field in fields(cls)}
         words: list[str] = []
         for name, value in values.items():
             if name not in known:
                 raise ValueError(f"RunSpec has no field {name!r}; fields: {', '.join(known)}")
             spec_field = known[name]
-            if value is None or value == spec_field.default:
-                continue
             meta = spec_field.metadata
             flag, action = meta["flag"], meta["argparse"].get("action")
+            if value is None or (action == "store_false" and value):
+                continue
             if action == "store_false":
                 words.append(flag)
             elif action == "append":

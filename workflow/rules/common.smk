@@ -16,6 +16,7 @@ from ccac.algos.ccac.config import GENERATED_SOURCES
 from ccac.algos.registry import ACTS_ON_DEVICE, BUDGET_ADAPTIVE, CCAC_FAMILY, STACKED
 from ccac.grid import Grid, fraction_label
 from ccac.provenance import grid_digest
+from ccac.spec import RunSpec
 from ccac.tasks import TASKS, get_task
 
 # Jobs run the `ccac` console script that sits beside the interpreter running Snakemake (the
@@ -391,17 +392,15 @@ def curve_methods():
 
 def train_options(wildcards):
     """Optional `ccac train` flags from the config's train section and the method's
-    `eval_every` (omitted when unset)."""
+    `eval_every` (omitted when unset; the flags are the run spec's, ccac/spec.py)."""
     train = config.get("train", {})
     options = [device_options(), loop_options()]
     every = GRID.eval_every(wildcards.method)
     if every:
-        options.append(f"--eval-every {int(every)}")
-        if train.get("eval_episodes") is not None:
-            options.append(f"--eval-episodes {int(train['eval_episodes'])}")
-        if train.get("eval_budgets"):
-            options.append("--eval-budgets "
-                           + ",".join(f"{float(b):g}" for b in train["eval_budgets"]))
+        budgets = train.get("eval_budgets") or None
+        options.append(RunSpec.flags(
+            eval_every=int(every), eval_episodes=train.get("eval_episodes"),
+            eval_budgets=None if budgets is None else [float(b) for b in budgets]))
     return " ".join(options)
 
 
@@ -410,12 +409,11 @@ def loop_options():
     generator stages, from train.log_every, checkpoint_every and keep_checkpoints (each
     omitted when unset)."""
     train = config.get("train", {})
-    options = [f"{flag} {int(train[key])}" for key, flag in
-               (("log_every", "--log-every"), ("checkpoint_every", "--checkpoint-every"))
-               if train.get(key) is not None]
+    options = [RunSpec.flags(log_every=train.get("log_every"),
+                             checkpoint_every=train.get("checkpoint_every"))]
     if train.get("keep_checkpoints"):
         options.append("--keep-checkpoint")
-    return " ".join(options)
+    return " ".join(option for option in options if option)
 
 
 def method_setting(wildcards, key, default=None):
