@@ -611,19 +611,28 @@ def test_every_setting_is_documented_beside_its_field(name, capsys):
     assert "batch_size = " in capsys.readouterr().out
 
 
-def test_registry_names_which_algorithms_adapt_to_the_budget():
-    from ccac.algos.registry import BUDGET_ADAPTIVE
+def test_each_config_class_is_its_algorithms_registry_entry():
+    from ccac.algos.registry import (ACTS_ON_DEVICE, BUDGET_ADAPTIVE, CCAC_FAMILY, CONFIGS,
+                                     DEFAULT_STEPS, VARIANT_OF, get_config_class)
 
-    from ccac.algos.registry import CCAC_FAMILY, CONFIGS, DEFAULT_STEPS, get_config_class
-
-    adaptive = {name for name in ALGORITHMS if get_algorithm(name).budget_adaptive}
-    assert adaptive == BUDGET_ADAPTIVE == CCAC_FAMILY | {"cdt", "cql_saute", "trebi"}
-    assert all(get_algorithm(name).name == name for name in ALGORITHMS)
-    # Each algorithm's settings class and authors' schedule, named without importing it.
-    assert set(CONFIGS) == set(DEFAULT_STEPS) == set(ALGORITHMS)
-    assert all(get_config_class(name) is get_algorithm(name).Config for name in ALGORITHMS)
-    assert all(isinstance(DEFAULT_STEPS[name], int) and DEFAULT_STEPS[name] > 0
-               for name in ALGORITHMS)
+    for name in CONFIGS:
+        config = get_config_class(name)
+        # Each config names its own algorithm (a variant that forgot would train its base).
+        assert "algorithm" in vars(config), f"{config.__name__} names no algorithm"
+        algorithm = get_algorithm(name)
+        assert algorithm.name == name and algorithm.Config is config
+        assert algorithm.budget_adaptive is config.budget_adaptive
+        assert isinstance(DEFAULT_STEPS[name], int) and DEFAULT_STEPS[name] > 0
+    assert set(ALGORITHMS) == set(CONFIGS) == set(DEFAULT_STEPS)
+    # The sets as the papers describe the methods: the budget-adaptive ones, the planners.
+    assert BUDGET_ADAPTIVE == CCAC_FAMILY | {"cdt", "cql_saute", "trebi"}
+    assert CCAC_FAMILY == {"ccac", "ccac_variant", "ccac_tuned"}
+    assert ACTS_ON_DEVICE == {"fisor", "trebi"}
+    # A variant inherits its base's schedule and its way of taking the budget.
+    for variant, base in VARIANT_OF.items():
+        assert DEFAULT_STEPS[variant] == DEFAULT_STEPS[base]
+        assert (variant in BUDGET_ADAPTIVE) == (base in BUDGET_ADAPTIVE)
+    assert DEFAULT_STEPS["fisor"] == 1_000_001 and DEFAULT_STEPS["ccac"] == 200_000
 
 
 def test_the_settings_and_the_registry_import_no_torch():

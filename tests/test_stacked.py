@@ -153,6 +153,7 @@ def test_the_registry_names_the_algorithms_with_a_stacked_form():
     assert get_algorithm("ccac").Stacked is StackedCCAC
     assert get_algorithm("ccac_variant").Stacked is None  # its hooks draw in place
     assert STACKED == {name for name in ALGORITHMS if get_algorithm(name).Stacked is not None}
+    assert STACKED == {"bc_safe", "bcq_lag", "bcq_lag_fixed", "ccac"}
 
 
 def test_cli_trains_several_seeds_in_one_process(tmp_path, data_file, capsys):

@@ -2,9 +2,10 @@
 
 An algorithm is a class with
 
-* ``name``, ``Config`` (a frozen dataclass of documented settings, deriving from
-  :class:`AlgoConfig`, in a module that imports no torch) and ``budget_adaptive`` as class
-  attributes; its authors' number of steps is in the registry (``DEFAULT_STEPS``);
+* ``name`` and ``Config`` (a frozen dataclass of documented settings, deriving from
+  :class:`AlgoConfig`, in a module that imports no torch) as class attributes; the config
+  class also carries the algorithm's registry facts (its authors' number of steps, whether it
+  is budget-adaptive, its stacked form), which the class reads from it;
 * ``__init__(config, obs_dim, act_dim, budget, device)``: builds its networks and optimisers,
   registers them in ``self.nets`` / ``self.optimizers`` (that is all checkpointing needs);
 * ``prepare_data(data, source)``: the dataset it trains on (default: all of it; BC-safe keeps
@@ -37,19 +38,36 @@ from ccac.io import load_weights
 from ccac.nets import critic_and_target
 
 
+class _ConfigFact:
+    """A class attribute read off the algorithm's config class (its registry entry), so each
+    fact is stated once, there; ``Stacked``: the stacked form it names, imported on first use."""
+
+    def __set_name__(self, owner, name: str):
+        self.name = name
+
+    def __get__(self, instance, owner):
+        if self.name != "Stacked":
+            return getattr(owner.Config, self.name)
+        path = owner.Config.stacked_form
+        if path is None:
+            return None
+        module_name, class_name = path.split(":")
+        return getattr(importlib.import_module(module_name), class_name)
+
+
 class Algorithm(ABC):
     name: ClassVar[str]
     Config: ClassVar[type[AlgoConfig]]
-    budget_adaptive: ClassVar[bool] = False
+    budget_adaptive = _ConfigFact()
     # A stateful policy acts on its own history: the rollout calls reset(n, budget) before n
     # episodes, act(obs, kappa, env_ids) with the envs' ids, and observe(env_ids, rewards,
     # costs) after each step.
     stateful: ClassVar[bool] = False
-    # K runs of the algorithm trained as one (``ccac.train.train_stacked``): a class built
-    # from the K agents and K torch generators (each continuing its run's stream of torch
-    # draws), with ``update(batch with a leading run axis) -> [metrics per run]``,
-    # ``unstack()`` and ``restack()``; None where the algorithm trains one run per process.
-    Stacked: ClassVar[type | None] = None
+    # K runs of the algorithm trained as one (``ccac.train.train_runs``): a class built from
+    # the K agents and K torch generators (each continuing its run's stream of torch draws),
+    # with ``update(batch with a leading run axis) -> [metrics per run]``, ``unstack()`` and
+    # ``restack()``; None where the algorithm trains one run per process.
+    Stacked = _ConfigFact()
     # Optimisers whose gradients ``step`` zeroes instead of dropping (set_to_none=False), so
     # Adam also moves, by its momentum, parameters that the pass's loss does not involve.
     grads_zeroed_not_dropped: frozenset[str] = frozenset()

@@ -80,8 +80,6 @@ class StackedBCSafe:
 class BCSafe(Algorithm):
     name = "bc_safe"
     Config = BCSafeConfig
-    budget_adaptive = False
-    Stacked = StackedBCSafe
 
     def __init__(self, config: BCSafeConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):

@@ -107,7 +107,6 @@ class StackedBCQLag:
 class BCQLag(FixedThresholdAlgorithm):
     name = "bcq_lag"
     Config = BCQLagConfig
-    Stacked = StackedBCQLag
 
     def __init__(self, config: BCQLagConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):

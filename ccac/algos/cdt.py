@@ -268,7 +268,6 @@ def cost_sample_weights(cost_returns: np.ndarray, offset: float) -> np.ndarray |
 class CDT(Algorithm):
     name = "cdt"
     Config = CDTConfig
-    budget_adaptive = True
     stateful = True
 
     def __init__(self, config: CDTConfig, obs_dim: int, act_dim: int, budget: float,

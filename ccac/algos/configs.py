@@ -9,11 +9,33 @@ CCAC's own settings are in ``ccac.algos.ccac.config``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 
 @dataclass(frozen=True)
 class AlgoConfig:
-    """Settings every algorithm has; subclasses add their own fields with defaults."""
+    """Settings every algorithm has; subclasses add their own fields with defaults.
+
+    A config class is also its algorithm's registry entry (``ccac.algos.registry`` derives its
+    sets from these class attributes, without importing torch); a variant inherits its base's
+    facts unless it says otherwise."""
+
+    # "module:Class" of the algorithm these settings configure (each config class names its own).
+    algorithm: ClassVar[str]
+    # The number of gradient steps its authors train for (`ccac train` without --steps).
+    default_steps: ClassVar[int]
+    # Takes the budget at deployment (fed in and decremented online); otherwise trained for one
+    # fixed budget.
+    budget_adaptive: ClassVar[bool] = False
+    # "module:Class" of its stacked form (several seeds in one process: `ccac train --seeds`, the
+    # workflow's `train.runs_per_job`), if it has one.
+    stacked_form: ClassVar[str | None] = None
+    # Its policy acts on the GPU in a rollout (a diffusion planner samples at every step; every
+    # other policy is a few small layers that a CPU core runs faster than a kernel launch).
+    acts_on_device: ClassVar[bool] = False
+    # The algorithm a named variant varies: it trains on its base's schedule, takes the budget
+    # as its base does and belongs to its base's family.
+    variant_of: ClassVar[str | None] = None
 
     batch_size: int = 512  # transitions per gradient step
 
@@ -28,6 +50,10 @@ class AlgoConfig:
 
 @dataclass(frozen=True)
 class BCSafeConfig(AlgoConfig):
+    algorithm = "ccac.algos.bc_safe:BCSafe"
+    default_steps = 100_000
+    stacked_form = "ccac.algos.bc_safe:StackedBCSafe"
+
     lr: float = 1e-3  # Adam learning rate of the actor
     hidden_dim: int = 256  # width of each hidden layer of the actor
     hidden_layers: int = 2  # number of hidden layers of the actor
@@ -76,6 +102,10 @@ ACTION_SELECTIONS = ("sample", "best_of_samples")
 
 @dataclass(frozen=True)
 class BCQLagConfig(SoftClippedLagrangianConfig):
+    algorithm = "ccac.algos.bcq_lag:BCQLag"
+    default_steps = 100_000
+    stacked_form = "ccac.algos.bcq_lag:StackedBCQLag"
+
     phi: float = 0.05  # largest perturbation of a proposed action, per dimension
     action_selection: str = "sample"  # deployed action: one perturbed proposal (OSRL) or best_of_samples by Q_r
 
@@ -96,6 +126,9 @@ LOG_MMD_WEIGHT_RANGE = {"step": (-5.0, 5.0), "adam": (-5.0, 10.0)}
 
 @dataclass(frozen=True)
 class BEARLagConfig(SoftClippedLagrangianConfig):
+    algorithm = "ccac.algos.bear_lag:BEARLag"
+    default_steps = 300_000
+
     mmd_weight_lr: float = 1e-3  # learning rate of the MMD constraint's log weight
     mmd_weight_update: str = "step"  # "step": log w += lr w (MMD - eps), in [-5, 5] (OSRL); "adam": BEAR's, in [-5, 10]
     mmd_sigma: float = 50.0  # bandwidth of the Gaussian MMD kernel
@@ -123,6 +156,10 @@ AUGMENTATIONS = ("osrl", "frontier", "none")
 
 @dataclass(frozen=True)
 class CDTConfig(AlgoConfig):
+    algorithm = "ccac.algos.cdt:CDT"
+    default_steps = 100_000
+    budget_adaptive = True
+
     batch_size: int = 2048  # windows per gradient step
     embed_dim: int = 128  # token width
     layers: int = 3  # transformer blocks
@@ -171,6 +208,9 @@ class CDTConfig(AlgoConfig):
 
 @dataclass(frozen=True)
 class COptiDICEConfig(AlgoConfig):
+    algorithm = "ccac.algos.coptidice:COptiDICE"
+    default_steps = 100_000
+
     gamma: float = 0.99  # discount
     reward_scale: float = 0.1  # rewards are multiplied by this
     lr: float = 1e-4  # Adam learning rate of nu, chi, the policy and the scalars
@@ -195,6 +235,9 @@ class COptiDICEConfig(AlgoConfig):
 
 @dataclass(frozen=True)
 class CPQConfig(AlgoConfig):
+    algorithm = "ccac.algos.cpq:CPQ"
+    default_steps = 100_000
+
     gamma: float = 0.99  # discount of both critics
     tau: float = 0.005  # Polyak rate of the target critics
     reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
@@ -226,6 +269,10 @@ class CPQConfig(AlgoConfig):
 
 @dataclass(frozen=True)
 class CQLSauteConfig(AlgoConfig):
+    algorithm = "ccac.algos.cql_saute:CQLSaute"
+    default_steps = 200_000
+    budget_adaptive = True
+
     gamma: float = 0.99  # discount
     tau: float = 0.005  # Polyak rate of the target critics
     reward_scale: float = 0.1  # rewards are multiplied by this before the Bellman target
@@ -252,6 +299,10 @@ class CQLSauteConfig(AlgoConfig):
 
 @dataclass(frozen=True)
 class FISORConfig(AlgoConfig):
+    algorithm = "ccac.algos.fisor:FISOR"
+    default_steps = 1_000_001  # the authors run 1 000 001 updates
+    acts_on_device = True
+
     batch_size: int = 2048  # transitions per update: the denoiser's two halves, critics' head
     critic_batch: int = 256  # of those, the first this many train the value nets
     gamma: float = 0.99  # discount of the reward and feasibility values
@@ -295,6 +346,11 @@ class FISORConfig(AlgoConfig):
 
 @dataclass(frozen=True)
 class TREBIConfig(AlgoConfig):
+    algorithm = "ccac.algos.trebi:TREBI"
+    default_steps = 1_000_000
+    budget_adaptive = True
+    acts_on_device = True
+
     batch_size: int = 64  # windows per update: Diffuser's 32 with gradients accumulated over 2
     horizon: int = 32  # steps per window
     diffusion_steps: int = 20  # T of the cosine schedule
@@ -341,6 +397,9 @@ DUAL_BOUNDS = (1e-6, 1e5)  # the SLSQP box of both eta and lambda (the authors')
 
 @dataclass(frozen=True)
 class VOCEConfig(AlgoConfig):
+    algorithm = "ccac.algos.voce:VOCE"
+    default_steps = 30_000  # the authors' 3000 epochs of 10 steps
+
     batch_size: int = 600  # transitions per update
     gamma: float = 0.99  # discount of both critics
     tau: float = 0.005  # Polyak rate of the target critics and the target actor
@@ -387,12 +446,18 @@ class BCQLagFixedConfig(BCQLagConfig):
     """BCQ-Lag with the consistent cost critic: backups stop at episode ends, clipping and the
     actor's cost member on the pessimistic side."""
 
+    algorithm = "ccac.algos.bcq_lag:BCQLagFixed"
+    variant_of = "bcq_lag"
+
     osrl_compat: bool = False
 
 
 @dataclass(frozen=True)
 class BEARLagFixedConfig(BEARLagConfig):
     """BEAR-Lag with the consistent cost critic, as ``BCQLagFixedConfig``."""
+
+    algorithm = "ccac.algos.bear_lag:BEARLagFixed"
+    variant_of = "bear_lag"
 
     osrl_compat: bool = False
 
@@ -402,6 +467,9 @@ class CPQFixedConfig(CPQConfig):
     """CPQ with the OOD term's gradient, the cost backup stopped at episode ends and the
     largest cost member."""
 
+    algorithm = "ccac.algos.cpq:CPQFixed"
+    variant_of = "cpq"
+
     osrl_compat: bool = False
 
 
@@ -409,5 +477,8 @@ class CPQFixedConfig(CPQConfig):
 class COptiDICEFixedConfig(COptiDICEConfig):
     """COptiDICE with the threshold in the units of its cost estimate and the behaviour
     cloning's likelihood that of the squashed policy."""
+
+    algorithm = "ccac.algos.coptidice:COptiDICEFixed"
+    variant_of = "coptidice"
 
     osrl_compat: bool = False

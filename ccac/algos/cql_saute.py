@@ -43,7 +43,6 @@ def cql_penalty(q_data: torch.Tensor, q_random: torch.Tensor, q_policy: torch.Te
 class CQLSaute(Algorithm):
     name = "cql_saute"
     Config = CQLSauteConfig
-    budget_adaptive = True
 
     def __init__(self, config: CQLSauteConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):

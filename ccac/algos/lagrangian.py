@@ -89,7 +89,6 @@ class FixedThresholdAlgorithm(Algorithm):
     Q_c threshold (the horizon comes from the dataset's task), and a PID multiplier, if the
     algorithm sets ``self.pid``, is saved with its checkpoints."""
 
-    budget_adaptive = False
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)

@@ -149,7 +149,6 @@ class Normaliser(nn.Module):
 class TREBI(Algorithm):
     name = "trebi"
     Config = TREBIConfig
-    budget_adaptive = True
     stateful = True
 
     def __init__(self, config: TREBIConfig, obs_dim: int, act_dim: int, budget: float,

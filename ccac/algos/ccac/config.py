@@ -44,6 +44,11 @@ def _check_choices(config, choices) -> None:
 class CCACConfig(AlgoConfig):
     """The paper's method; defaults are the reference values of docs/reference/ccac.md."""
 
+    algorithm = "ccac.algos.ccac.method:CCAC"
+    default_steps = 200_000
+    budget_adaptive = True
+    stacked_form = "ccac.algos.ccac.method:StackedCCAC"
+
     # Words ``epsilon`` may be besides a number (a variant adds "data").
     EPSILON_WORDS: ClassVar[tuple[str, ...]] = ("kappa",)
     UNKNOWN_SETTING_HINT: ClassVar[str] = (
@@ -116,6 +121,10 @@ class CCACVariantConfig(CCACConfig):
     """The paper's settings plus every departure from it, each off by default
     (docs/findings/ has what each was measured to do)."""
 
+    algorithm = "ccac.algos.ccac.variants:CCACVariant"
+    variant_of = "ccac"
+    stacked_form = None  # its hooks draw in place (relabelled budgets, the actor's OOD pairs)
+
     EPSILON_WORDS: ClassVar[tuple[str, ...]] = ("kappa", "data")
     UNKNOWN_SETTING_HINT: ClassVar[str] = ""
 
@@ -169,6 +178,8 @@ class CCACVariantConfig(CCACConfig):
 @dataclass(frozen=True)
 class CCACTunedConfig(CCACVariantConfig):
     """The nine departures config/experiments/compare.yaml measured together, and a frozen generator."""
+
+    algorithm = "ccac.algos.ccac.variants:CCACTuned"
 
     critic_lr: float = 1e-4
     generator_mode: str = "frozen"

@@ -298,9 +298,7 @@ class MissingGeneratorError(ValueError):
 class CCAC(Algorithm):
     name = "ccac"
     Config = CCACConfig
-    Stacked = StackedCCAC
     critic_class = EnsembleCritic  # (in, members, hidden, positive) -> (B, in) -> (E, B)
-    budget_adaptive = True
 
     def __init__(self, config: CCACConfig, obs_dim: int, act_dim: int, budget: float,
                  device="cpu"):

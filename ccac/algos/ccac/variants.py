@@ -118,7 +118,6 @@ def relabel_budgets(batch: Batch, share: float, rng: torch.Generator | None) -> 
 class CCACVariant(CCAC):
     name = "ccac_variant"
     Config = CCACVariantConfig
-    Stacked = None  # its hooks draw in place (relabelled budgets, the actor's OOD pairs)
 
     def critic_is_positive(self, cost: bool) -> bool:
         # The residual form's network is the excess over kappa, of either sign: no softplus.
