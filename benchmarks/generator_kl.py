@@ -20,14 +20,8 @@ import torch
 from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.sampling import TransitionSampler
-from ccac.algos.ccac.generator import (
-    Generator,
-    GeneratorConfig,
-    GeneratorTrainer,
-    HoldoutSet,
-    gaussian_kl,
-    split_episodes,
-)
+from ccac.algos.ccac.generator import Generator, GeneratorConfig, GeneratorTrainer, gaussian_kl
+from ccac.algos.ccac.pretrain import HoldoutSet, split_episodes
 
 SPIKE = 1000.0  # a batch KL above this is a spike (a settled CVAE reads about 0.1-3)
 INTERVAL = 250

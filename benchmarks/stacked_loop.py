@@ -25,7 +25,8 @@ from pathlib import Path
 import torch
 
 from ccac.algos.base import get_algorithm
-from ccac.algos.ccac.generator import Generator, save_generator
+from ccac.algos.ccac.generator import Generator
+from ccac.algos.ccac.generator_file import save_generator
 from ccac.data import dataset
 from ccac.train import train_stacked
 

@@ -57,7 +57,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from ccac.algos.ccac.config import CCACConfig
 from ccac.algos.ccac.method import CCAC
 from ccac.data.sampling import Batch, random_batch
-from ccac.algos.ccac.generator import Generator, GeneratorTrainer, load_generator
+from ccac.algos.ccac.generator import Generator, GeneratorTrainer
+from ccac.algos.ccac.generator_file import load_generator
 from ccac.nets import LoopEnsembleCritic
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun

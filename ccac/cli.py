@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import sys
@@ -308,8 +307,8 @@ def cmd_settings(args) -> None:
 
 
 def cmd_train_generator(args) -> None:
-    from ccac.algos.ccac.generator import (DEFAULT_STEPS, checkpoint_path, train_generator,
-                                           train_generators)
+    from ccac.algos.ccac.pretrain import (DEFAULT_STEPS, checkpoint_path, train_generator,
+                                          train_generators)
 
     common = dict(data_path=args.data, steps=DEFAULT_STEPS if args.steps is None else args.steps,
                   overrides=args.set, device=args.device, progress=not args.quiet,

@@ -26,7 +26,8 @@ from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.sampling import Batch, TransitionSampler, random_batch
 from ccac.algos.ccac.diagnostics import cost_values_by_budget
-from ccac.algos.ccac.generator import Generator, GeneratorConfig, load_generator, save_generator
+from ccac.algos.ccac.generator import Generator, GeneratorConfig
+from ccac.algos.ccac.generator_file import load_generator, save_generator
 from ccac.nets import (
     EnsembleCritic,
     LoopEnsembleCritic,

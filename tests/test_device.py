@@ -71,7 +71,7 @@ def test_every_torch_stage_logs_its_device(tmp_path, make_dataset, no_cuda, monk
     import sys
 
     from ccac.data.dataset import save
-    from ccac.algos.ccac.generator import log_paths, train_generator
+    from ccac.algos.ccac.pretrain import log_paths, train_generator
     from ccac.train import train
 
     # Reward returns that differ, so the rollout's reward normalisation has a range.

@@ -14,22 +14,11 @@ from torch import nn
 from ccac import cli
 from ccac.data import dataset
 from ccac.data.sampling import TransitionSampler
-from ccac.algos.ccac.generator import (
-    Generator,
-    GeneratorConfig,
-    GeneratorError,
-    GeneratorTrainer,
-    checkpoint_path,
-    classifier_loss,
-    cvae_loss,
-    gaussian_kl,
-    load_generator,
-    log_paths,
-    ood_labels,
-    save_generator,
-    split_episodes,
-    train_generator,
-)
+from ccac.algos.ccac.generator import (Generator, GeneratorConfig, GeneratorError,
+                                       GeneratorTrainer, classifier_loss, cvae_loss, gaussian_kl,
+                                       ood_labels)
+from ccac.algos.ccac.generator_file import load_generator, save_generator
+from ccac.algos.ccac.pretrain import checkpoint_path, log_paths, split_episodes, train_generator
 from ccac.runtime import ResumeError
 
 OBS_DIM, ACT_DIM = 7, 2  # BallRun

@@ -13,13 +13,9 @@ from torch import nn
 
 from ccac import cli
 from ccac.algos.ccac.diagnostics import edge_actions, generator_warmup_metrics, rank_auc
-from ccac.algos.ccac.generator import (
-    Generator,
-    GeneratorConfig,
-    load_generator,
-    snapshot_path,
-    train_generator,
-)
+from ccac.algos.ccac.generator import Generator, GeneratorConfig
+from ccac.algos.ccac.generator_file import load_generator
+from ccac.algos.ccac.pretrain import snapshot_path, train_generator
 from ccac.data import dataset
 from ccac.report.warmup import (SettleRule, render_settle_markdown, settle_step, settle_table,
                                 warmup_curve)

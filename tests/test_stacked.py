@@ -9,9 +9,10 @@ import torch
 
 from ccac.algos.bc_safe import StackedBCSafe
 from ccac.algos.bcq_lag import StackedBCQLag
-from ccac.algos.ccac.generator import (Generator, GeneratorConfig, log_paths, read_generator_file,
-                                      save_generator, train_generator, train_generators)
-from ccac.algos.ccac.method import StackedCCAC
+from ccac.algos.ccac.generator import Generator, GeneratorConfig
+from ccac.algos.ccac.generator_file import read_generator_file, save_generator
+from ccac.algos.ccac.pretrain import log_paths, train_generator, train_generators
+from ccac.algos.ccac.stacked import StackedCCAC
 from ccac.data import dataset
 from ccac.io import load_weights
 from ccac.nets import EnsembleMLP, merge_adam_states, mlp, split_adam_state

@@ -206,7 +206,7 @@ def test_cli_train_writes_run_directory(tmp_path, data_file):
 
 @pytest.mark.parametrize("keep", [False, True])
 def test_a_finished_cli_run_deletes_its_checkpoint_unless_kept(tmp_path, data_file, keep):
-    from ccac.algos.ccac.generator import checkpoint_path
+    from ccac.algos.ccac.pretrain import checkpoint_path
 
     out = tmp_path / "run"
     flags = ["--keep-checkpoint"] if keep else []

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from ccac.algos.ccac.diagnostics import generator_warmup_metrics
-from ccac.algos.ccac.generator import load_generator, read_generator_file
+from ccac.algos.ccac.generator_file import load_generator, read_generator_file
 from ccac.data.dataset import Dataset
 from ccac.report.render import markdown_table
 

@@ -47,7 +47,7 @@ class CCACConfig(AlgoConfig):
     algorithm = "ccac.algos.ccac.method:CCAC"
     default_steps = 200_000
     budget_adaptive = True
-    stacked_form = "ccac.algos.ccac.method:StackedCCAC"
+    stacked_form = "ccac.algos.ccac.stacked:StackedCCAC"
 
     # Words ``epsilon`` may be besides a number (a variant adds "data").
     EPSILON_WORDS: ClassVar[tuple[str, ...]] = ("kappa",)

@@ -16,8 +16,9 @@ import torch
 
 from ccac.algos.base import load_policy, read_run_config, run_file
 from ccac.algos.registry import CCAC_FAMILY
-from ccac.algos.ccac.generator import (GeneratorError, HoldoutSet, load_generator,
-                                       split_episodes)
+from ccac.algos.ccac.generator import GeneratorError
+from ccac.algos.ccac.generator_file import load_generator
+from ccac.algos.ccac.pretrain import HoldoutSet, split_episodes
 from ccac.data import dataset
 from ccac.data.dataset import Dataset, discounted_to_go
 from ccac.data.sampling import TransitionSampler

@@ -52,15 +52,10 @@ import torch
 from torch import nn
 
 from ccac.algos.base import Algorithm
-from ccac.algos.stacking import StackedRuns
 from ccac.algos.ccac.config import GENERATED_SOURCES, CCACConfig
 from ccac.algos.ccac.diagnostics import evaluation_metrics
-from ccac.algos.ccac.generator import (
-    GeneratorTrainer,
-    check_matches,
-    load_generator,
-    stacked_generator_step,
-)
+from ccac.algos.ccac.generator import GeneratorTrainer
+from ccac.algos.ccac.generator_file import check_matches, load_generator
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import Batch
 from ccac.nets import (
@@ -234,61 +229,6 @@ class Draws(NamedTuple):
     partner: torch.Tensor | None    # (B,): the offline OOD pairs' partners            (self.rng)
     next_action: torch.Tensor       # (B, act): a' ~ pi(s', kappa') in the targets     (global)
     action: torch.Tensor            # (B, act): a~ ~ pi(s, kappa) in the actor's loss  (global)
-
-
-class StackedCCAC:
-    """K ``ccac`` runs stepped as one (``ccac.algos.stacking``): ``CCAC.update``'s passes in
-    its order (the fine-tuned generator's CVAE and classifier steps, the critics with
-    lambda_c, the actor with lambda_a, Polyak averaging), each run's draws made up front from
-    its own streams (``CCAC.draw``). Under vmap every row goes through with a mask, as on a
-    GPU, not gathered (a data-dependent number of rows cannot be batched); the losses are the
-    same. The named variants draw in their own hooks and train one run per process."""
-
-    def __init__(self, agents: list[CCAC], generators: list[torch.Generator]):
-        self.agents, self.generators = agents, generators
-        # A frozen generator is not among the nets (not trained, not saved), but is each run's.
-        self.runs = StackedRuns(agents, lambda agent: agent.nets if agent.generator is None
-                                else {**agent.nets, "generator": agent.generator})
-        self._targets = tuple(self.runs.tensors(params) for params in agents[0]._polyak_pairs)
-
-    def update(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
-        first = self.agents[0]
-        path = first.gather_ood, first.dedupe_kappa
-        first.gather_ood = first.dedupe_kappa = False  # the calls below run the first agent's code
-        try:
-            return self._update(batch)
-        finally:
-            first.gather_ood, first.dedupe_kappa = path
-
-    def _update(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
-        first, runs = self.agents[0], self.runs
-        rows = batch.obs.shape[1]
-        each = [agent.draw(rows, g) for agent, g in zip(self.agents, self.generators)]
-        draws = Draws(*(None if parts[0] is None else torch.stack(parts)
-                        for parts in zip(*each)))
-        metrics: dict[str, torch.Tensor] = {}
-        if first.generator_trainer is not None:
-            generator_metrics = stacked_generator_step(runs, first.generator_trainer, batch,
-                                                       draws.cvae, draws.pick, "generator_")
-            metrics.update({f"generator_{k}": v for k, v in generator_metrics.items()})
-        losses, critic_metrics = runs.call(
-            lambda b, d: first.critic_losses(b, first.policy_input(b), d), batch, draws)
-        runs.step(first.critic_optimizers, sum(losses.values()).sum())
-        actor_loss_sum, actor_metrics = runs.call(
-            lambda b, d: first.actor_losses(b, first.policy_input(b), d), batch, draws)
-        runs.step(("actor", first._multiplier_optimizers[1]), actor_loss_sum.sum())
-        with torch.no_grad():
-            torch._foreach_lerp_(*self._targets, first.config.tau)
-        metrics.update(critic_metrics)
-        metrics.update(actor_metrics)
-        return [{name: value[k] for name, value in metrics.items()}
-                for k in range(len(self.agents))]
-
-    def unstack(self) -> None:
-        self.runs.unstack()
-
-    def restack(self) -> None:
-        self.runs.restack()
 
 
 class MissingGeneratorError(ValueError):
