@@ -116,3 +116,20 @@ def data_file(tmp_path, make_dataset):
     path = tmp_path / "data.parquet"
     save_dataset(build_dataset(costs), path)
     return path
+
+
+@pytest.fixture
+def generator_file(tmp_path, data_file):
+    """A tiny CCAC generator file (untrained) for the dataset of ``data_file``."""
+    import torch
+    from ccac_support import TINY_GENERATOR
+
+    from ccac.algos.ccac.generator import Generator
+    from ccac.algos.ccac.generator_file import save_generator
+    from ccac.data import dataset
+
+    path = tmp_path / "G.pt"
+    torch.manual_seed(0)
+    save_generator(Generator.for_dataset(dataset.load(data_file), TINY_GENERATOR), path,
+                   data_path=data_file)
+    return path
