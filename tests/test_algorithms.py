@@ -41,7 +41,7 @@ from conftest import TINY_SETTINGS as TINY
 OBS_DIM, ACT_DIM = 7, 2  # BallRun
 
 # TINY: small networks so each algorithm trains in a moment (conftest.py); CCAC takes its OOD
-# pairs from the batch there, so it needs no generator file (tests/test_ccac.py covers that path).
+# pairs from the batch there, so it needs no generator file (tests/test_ccac_method.py covers that path).
 
 
 class Recorder:
