@@ -5,7 +5,7 @@
 #   bash tests/slurm/smoke-grid.sh [WORKDIR]      # outputs under WORKDIR/results/
 #
 # Not part of .ci/run: it needs root, and installing Slurm plus the grid's jobs (each waiting
-# for the executor's status checks) take about 30 minutes. The profile is used from a copy
+# for the executor's status checks) take about 40 minutes. The profile is used from a copy
 # scaled to this machine (the training rules at 2 threads); the rest of it (retries,
 # keep-going, memory per rule, the rules' own runtimes) is as written. It checks that each
 # train job was submitted with its threads as --cpus-per-task, and that a job killed at its
@@ -162,17 +162,28 @@ grep "resumed from" "$work/$run/train.log"
 echo "ok: killed at its 1-minute limit, retried with 2 minutes, resumed, finished"
 
 # --- a job longer than the partition's limit runs as a chain of attempts -------------------------
-# The same run under `cluster.max_runtime: 1` with the real cost table: its estimate is about 20
-# minutes, so every attempt asks for 1 minute and the rule's retries cover the chain; each
-# attempt resumes from the last checkpoint. The finished policy equals an unbroken run's.
+# A BC-safe run of 60000 steps (about 5 minutes here) under `cluster.max_runtime: 1` with the
+# real cost table: every attempt asks for 1 minute (Slurm stops a job up to about half a
+# minute past its limit), the rule's retries cover the chain, and each attempt resumes from
+# the last checkpoint. The finished policy equals an unbroken run's.
 cat > "$work/chain-grid.yaml" <<'YAML'
+methods:
+  bc_safe_chain:
+    algo: bc_safe
+    tasks: [BallRun]
+    filters: [full]
+    steps: 60000
+    eval_every: null
+    overrides: {}
+train:
+  checkpoint_every: 2000
 cluster:
   max_runtime: 1
 YAML
-rm -rf "$work/$run" "$work/results/logs/train/BallRun/bc_safe_long"
+run="results/runs/BallRun/bc_safe_chain/full-p1.0/seed0"
 start=$(date +%s)
 snakemake --snakefile "$repo/Snakefile" --directory "$work" "$run/policy.pt" \
-    --configfile "$repo/config/smoke.yaml" "$work/retry-grid.yaml" "$work/chain-grid.yaml" \
+    --configfile "$repo/config/smoke.yaml" "$work/chain-grid.yaml" \
     --profile "$profile" --jobs 1 --verbose > "$work/chain.log" 2>&1 \
     || { tail -50 "$work/chain.log"; exit 1; }
 echo "chained run under Slurm: $(( $(date +%s) - start )) s"
@@ -184,7 +195,7 @@ test "$attempts" -ge 3 && test "$resumes" -ge 2 \
     || { echo "expected a chain of 3+ attempts, each resuming ($attempts, $resumes)" >&2; exit 1; }
 # The unbroken run on this machine: the job's algorithm, data, steps, seed and budget.
 (cd "$work" && OMP_NUM_THREADS=$threads ccac train --algo bc_safe \
-    --data results/data/BallRun/full.parquet --out "$work/unbroken" --steps 30000 --seed 0 \
+    --data results/data/BallRun/full.parquet --out "$work/unbroken" --steps 60000 --seed 0 \
     --budget 5 --device cpu --quiet)
 python - "$work/$run/policy.pt" "$work/unbroken/policy.pt" <<'PY'
 import sys
