@@ -319,6 +319,9 @@ class TrainingLoop:
                     "log_sums": {key: float(value) for key, value in self.sums.items()},
                     "log_count": self.count, "stage": stage}, self.checkpoint_path)
 
+    def log_due(self, step: int) -> bool:
+        return step % self.log_every == 0 or step == self.steps
+
     def checkpoint_due(self, step: int) -> bool:
         return bool(self.checkpoint_every) and (step % self.checkpoint_every == 0
                                                 or step == self.steps)
@@ -344,7 +347,7 @@ class TrainingLoop:
             left = (self.steps - step) * took / PACE_STEPS
             self.log(f"step {step}/{self.steps}: the first {PACE_STEPS} steps of this process "
                      f"took {took:.1f} s; at that pace the rest takes ~{left / 60:.0f} min")
-        if step % self.log_every and step != self.steps:
+        if not self.log_due(step):
             return None
         means = {key: float(total) / self.count for key, total in self.sums.items()}
         if log_metrics is not None:
@@ -384,3 +387,41 @@ class TrainingLoop:
                 self.save(step, stage_state())
         bar.close()
         self.finish()
+
+
+def run_together(loops: list[TrainingLoop], update: Callable[[], list[dict]], stacked,
+                 stage_state: Callable[[int], dict], rng: Callable[[int], dict], *,
+                 progress: bool, desc: str,
+                 log_metrics: Callable[[int], dict] | None = None,
+                 weights_read: Callable[[int], bool] | None = None,
+                 after_step: Callable[[int], None] | None = None) -> None:
+    """``TrainingLoop.run_steps`` for K runs stepped as one (``ccac.algos.stacking``), on one
+    schedule: ``update()`` returns each run's metrics, which run k's loop records (adding
+    ``log_metrics(k)`` at a log step); ``after_step(step)`` runs after the records, and each
+    loop saves its checkpoint with ``stage_state(k)`` and run k's generators ``rng(k)``. The
+    stacked weights are written back into the K agents (``stacked.unstack()``) before anything
+    reads them: a log step's ``log_metrics``, a checkpoint, or a step ``weights_read(step)``
+    names (the caller's evaluations)."""
+    first = loops[0]
+    for loop in loops:
+        loop.start()
+    bar = tqdm(total=first.steps, initial=first.start_step, disable=not progress, desc=desc,
+               dynamic_ncols=True)
+    for step in range(first.start_step + 1, first.steps + 1):
+        metrics = update()
+        logging = log_metrics is not None and first.log_due(step)
+        checkpointing = first.checkpoint_due(step)
+        if logging or checkpointing or (weights_read is not None and weights_read(step)):
+            stacked.unstack()
+        for k, loop in enumerate(loops):
+            loop.record(step, metrics[k], (lambda k=k: log_metrics(k)) if logging else None)
+        bar.update(1)
+        if after_step is not None:
+            after_step(step)
+        if checkpointing:
+            for k, loop in enumerate(loops):
+                loop.save(step, stage_state(k), rng=rng(k))
+    bar.close()
+    stacked.unstack()
+    for loop in loops:
+        loop.finish()

@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ccac.algos.base import Algorithm, get_algorithm
 from ccac.algos.registry import DEFAULT_STEPS, STACKED
@@ -34,8 +33,8 @@ from ccac.config import apply_overrides
 from ccac.data import dataset
 from ccac.data.sampling import TransitionSampler, stack_batches
 from ccac.io import save_torch, write_csv, write_text
-from ccac.runtime import (ResumeError, TrainingLoop, flush_denormals, plain,
-                          resolve_device, rng_state, seed_everything, set_rng_state,
+from ccac.runtime import (ResumeError, TrainingLoop, flush_denormals, plain, resolve_device,
+                          rng_state, run_together, seed_everything, set_rng_state,
                           torch_stream, with_torch_stream)
 from ccac.spec import RunSpec
 from ccac.tasks import get_task
@@ -302,8 +301,6 @@ def train_runs(spec: RunSpec) -> list[Algorithm]:
             runs.append(PolicyRun(spec, job, k, shared, alone=False))
             shared = shared or runs[-1].shared
         _step_together(runs, spec, job)
-        for run in runs:
-            run.loop.finish()
         return [run.finish() for run in runs]
 
 
@@ -333,33 +330,26 @@ def _step_together(runs: list[PolicyRun], spec: RunSpec, job: Job) -> None:
     def run_rng(k: int) -> dict:
         return with_torch_stream(rngs[k], streams[k], job.device)
 
-    for loop in loops:
-        loop.start()
-    bar = tqdm(total=job.steps, initial=loops[0].start_step, disable=not spec.progress,
-               desc=f"{job.cls.name} x{len(runs)}", dynamic_ncols=True)
-    for step in range(loops[0].start_step + 1, job.steps + 1):
-        batch = stack_batches([run.sampler.sample(job.config.batch_size) for run in runs])
-        for loop, metrics in zip(loops, stacked.update(batch)):
-            loop.record(step, metrics)
-        bar.update(1)
-        # The runs share one schedule: they evaluate and checkpoint at the same steps.
-        evaluating = bool(spec.eval_every) and (step % spec.eval_every == 0
-                                                or step == job.steps)
-        checkpointing = loops[0].checkpoint_due(step)
-        if evaluating or checkpointing:
-            stacked.unstack()
-        for k, run in enumerate(runs if evaluating else []):
+    # The runs share one schedule: they evaluate and checkpoint at the same steps.
+    def evaluating(step: int) -> bool:
+        return bool(spec.eval_every) and (step % spec.eval_every == 0 or step == job.steps)
+
+    def evaluate(step: int) -> None:
+        for k, run in enumerate(runs if evaluating(step) else []):
             # Run k's global generators, for a policy that draws as it acts (its stream goes
             # on from there, as it would alone).
             set_rng_state(run_rng(k))
             run.evaluate_at(step)
             rngs[k] = rng_state()
             torch_stream(rngs[k], job.device, streams[k])
-        if checkpointing:
-            for k, run in enumerate(runs):
-                run.loop.save(step, run.stage_state(), rng=run_rng(k))
-    bar.close()
-    stacked.unstack()
+
+    def update() -> list[dict]:
+        return stacked.update(stack_batches([run.sampler.sample(job.config.batch_size)
+                                             for run in runs]))
+
+    run_together(loops, update, stacked, lambda k: runs[k].stage_state(), run_rng,
+                 progress=spec.progress, desc=f"{job.cls.name} x{len(runs)}",
+                 weights_read=evaluating, after_step=evaluate)
 
 
 def train(algo: str, data_path, out_dir, seed: int = 0, generator: str | None = None,

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ccac.algos.ccac.config import GeneratorConfig
 from ccac.algos.ccac.generator import (Generator, GeneratorTrainer, TrainerRuns, cvae_loss,
@@ -31,7 +30,7 @@ from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import TransitionSampler, stack_batches
 from ccac.runtime import (ResumeError, TrainingLoop, check_positive, flush_denormals,
-                          resolve_device, rng_state, seed_everything)
+                          resolve_device, rng_state, run_together, seed_everything)
 
 DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/reference/ccac.md)
 # Above this largest budget the training log notes that raw kappa can make the KL spike
@@ -246,27 +245,20 @@ def train_generators(data_path: str | Path, outs: list[str | Path], seeds: list[
     for run in runs:
         run.loop.log(device_line)
         run.loop.write_text_log()
-        run.loop.start()
-    bar = tqdm(total=steps, initial=runs[0].loop.start_step, disable=not progress,
-               desc=f"generator x{len(runs)}", dynamic_ncols=True)
-    for step in range(runs[0].loop.start_step + 1, steps + 1):
+
+    def update() -> list[dict]:
         batch = stack_batches([run.sampler.sample(config.batch_size) for run in runs])
         rows = batch.obs.shape[1]
         noise = torch.stack([run.generator.cvae.draw_noise(rows, run.rng, torch_device)
                              for run in runs])
         pick = torch.stack([run.trainer.draw_pick(rows, run.rng, torch_device) for run in runs])
         metrics = stacked_generator_step(stacked, first, batch, noise, pick)
-        logging = step % log_every == 0 or step == steps
-        if logging or runs[0].loop.checkpoint_due(step):
-            stacked.unstack()
-        for k, run in enumerate(runs):
-            run.loop.record(step, {name: value[k] for name, value in metrics.items()},
-                            run.evaluate if logging and run.holdout is not None else None)
-            if run.loop.checkpoint_due(step):
-                run.loop.save(step, run.stage_state(), rng=rngs[k])
-        bar.update(1)
-    bar.close()
-    stacked.unstack()
-    for run in runs:
-        run.loop.finish()
+        return [{name: value[k] for name, value in metrics.items()} for k in range(len(runs))]
+
+    def held_out(k: int) -> dict:
+        return {} if runs[k].holdout is None else runs[k].evaluate()
+
+    run_together([run.loop for run in runs], update, stacked, lambda k: runs[k].stage_state(),
+                 lambda k: rngs[k], progress=progress, desc=f"generator x{len(runs)}",
+                 log_metrics=held_out)
     return [run.finish(data_path, steps) for run in runs]
