@@ -1,7 +1,10 @@
 """The one training loop shared by every algorithm.
 
-``train`` loads a dataset, builds the algorithm, and runs ``steps`` gradient steps on uniform
-minibatches. The run directory gets
+``train_runs(spec)`` takes a :class:`~ccac.spec.RunSpec` whole: it settles the spec (``Job``:
+the algorithm's config, the dataset, budget, steps, device), builds each run as it would be
+built alone (``PolicyRun``), and runs ``steps`` gradient steps on uniform minibatches, one run
+through its ``TrainingLoop`` or K runs stacked through ``run_together``. ``train`` and
+``train_stacked`` are its keyword front doors for code. Each run directory gets
 
     config.json     what was run: algorithm, its config, task, budget, seed, steps, data, device
     train_log.csv   one row per log interval: step, elapsed seconds, mean update metrics
