@@ -24,7 +24,8 @@ printshellcmds: true
 retries: 2
 # The CPU rollouts (a few minutes each; 3600 of them in the paper grid) go to the cluster 16 to
 # a job (16 cores and 16 x 4 GB, side by side, about one rollout's time); a planner's rollout (FISOR,
-# TREBI: hours on a GPU) is a job of its own.
+# TREBI: hours on a GPU) is a job of its own. A group asks for one core per rollout: where
+# the partition's nodes have fewer than 16, give their count instead (a larger group pends).
 group-components:
   - rollouts=16
 
