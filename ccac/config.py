@@ -62,3 +62,10 @@ def describe(config_class) -> str:
     width = max(len(name) + len(default) for name, default, _ in rows) + 3
     return "\n".join((f"  {name} = {default}".ljust(width + 2) + f"  {comment}").rstrip()
                      for name, default, comment in rows)
+
+
+def check_positive(**values: int | None) -> None:
+    """ValueError naming the first of ``values`` (None: not set) that is not positive."""
+    for name, value in values.items():
+        if value is not None and value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")

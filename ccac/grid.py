@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 from functools import cached_property
 
 from ccac import costs as job_costs
-from ccac.algos.registry import CCAC_FAMILY, get_config_class
+from ccac.algos.registry import get_config_class
 from ccac.config import apply_overrides
 from ccac.tasks import collection_steps, get_task
 
@@ -105,8 +105,7 @@ class Grid:
     def uses_generator(self, method: str) -> bool:
         """Whether the method's runs train beside a pre-trained generator, as its algorithm's
         settings say (CCAC's, unless its OOD pairs come from elsewhere)."""
-        return (self.algo(method) in CCAC_FAMILY
-                and bool(getattr(self.settings(method), "uses_generator", False)))
+        return bool(getattr(self.settings(method), "uses_generator", False))
 
     def resized(self, method: str) -> bool:
         """Whether the entry sets a size other than its algorithm's default."""

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ccac.config import check_positive
 from ccac.io import load_checkpoint, save_torch, write_csv, write_text
 
 # ---------------------------------------------------------------------------------------------
@@ -234,13 +235,6 @@ def check_resumable(path: Path, saved: dict, current: dict, step: int, steps: in
 
 # ---------------------------------------------------------------------------------------------
 # The loop
-
-
-def check_positive(**values: int | None) -> None:
-    """ValueError naming the first of ``values`` (None: not set) that is not positive."""
-    for name, value in values.items():
-        if value is not None and value <= 0:
-            raise ValueError(f"{name} must be positive, got {value}")
 
 
 PACE_STEPS = 20  # steps after which a run says how fast it goes, before its first log row

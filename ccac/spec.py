@@ -11,8 +11,10 @@ from __future__ import annotations
 import argparse
 import math
 import shlex
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import Any
+
+from ccac.config import check_positive
 
 
 # ------------------------------------------------------------------------------------------------
@@ -119,15 +121,15 @@ class RunSpec:
     progress: bool = _option("--quiet", True, action="store_false", help="no progress bar")
 
     def __post_init__(self):
-        def seq(value):
-            return None if value is None else tuple(value)
+        def strings(value):
+            return None if value is None else tuple(map(str, value))
 
-        for name in ("outs", "seeds", "overrides", "generators", "eval_budgets"):
-            object.__setattr__(self, name, seq(getattr(self, name)))
-        object.__setattr__(self, "outs", tuple(map(str, self.outs)))
-        object.__setattr__(self, "data", str(self.data))
-        if self.generators is not None:
-            object.__setattr__(self, "generators", tuple(map(str, self.generators)))
+        for name, value in (("outs", strings(self.outs)), ("seeds", tuple(self.seeds)),
+                            ("overrides", tuple(self.overrides)),
+                            ("generators", strings(self.generators)),
+                            ("eval_budgets", None if self.eval_budgets is None
+                             else tuple(self.eval_budgets)), ("data", str(self.data))):
+            object.__setattr__(self, name, value)
         if not self.seeds or len(self.outs) != len(self.seeds):
             raise ValueError(f"one run folder per seed: {len(self.seeds)} seeds, "
                              f"{len(self.outs)} --out folders")
@@ -136,23 +138,18 @@ class RunSpec:
         if self.generators is not None and len(self.generators) != len(self.seeds):
             raise ValueError(f"one generator file per seed: {len(self.seeds)} seeds, "
                              f"{len(self.generators)} --generator files")
-        for name in ("steps", "log_every", "checkpoint_every", "eval_every", "eval_episodes"):
-            value = getattr(self, name)
+        counts = {name: getattr(self, name) for name in
+                  ("steps", "log_every", "checkpoint_every", "eval_every", "eval_episodes")}
+        for name, value in counts.items():
             if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
                 raise ValueError(f"{name} must be an integer, got {value!r}")
-            if value is not None and value < 1:
-                raise ValueError(f"{name} must be positive, got {value}")
+        check_positive(**counts)
 
     @classmethod
     def one(cls, algo: str, data, out, seed: int = 0, generator=None, **settings) -> RunSpec:
         """The spec of a single run (``settings``: any other field)."""
         return cls(algo=algo, data=data, outs=(out,), seeds=(seed,),
                    generators=None if generator is None else (generator,), **settings)
-
-    def run(self, k: int) -> RunSpec:
-        """Run ``k`` of this job as a job of its own."""
-        return replace(self, outs=(self.outs[k],), seeds=(self.seeds[k],),
-                       generators=None if self.generators is None else (self.generators[k],))
 
     @property
     def stacked(self) -> bool:

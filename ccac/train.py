@@ -209,14 +209,14 @@ class PolicyRun:
             self.sampler.set_state(saved["sampler"])
             self.eval_rows = saved["eval_rows"]
         self.open(job)
-        self.evaluate = None
+        self.evaluate, self.eval_every = None, spec.eval_every
         if spec.eval_every:
             self.evaluate = PeriodicEvaluation(job.task, spec.eval_budgets or [job.budget],
                                                spec.eval_episodes,
                                                seed=EVAL_SEED_OFFSET + self.seed, data=job.data)
-        # The global generators' state the run would hold alone from here on (a stacked run's
-        # draws continue from it on a stream of its own).
-        self.rng = self.loop.saved_rng if saved is not None else rng_state()
+        # A stacked run's draws continue on a stream of its own from the global generators'
+        # state it would hold alone from here on.
+        self.rng = None if alone else self.loop.saved_rng if saved is not None else rng_state()
 
     def open(self, job: Job) -> None:
         """The run's header lines and its config.json, once its checkpoint (if any) is loaded."""
@@ -237,6 +237,10 @@ class PolicyRun:
     def stage_state(self) -> dict:
         return {"algo": self.agent.state_dict(optimizers=True),
                 "sampler": self.sampler.get_state(), "eval_rows": plain(self.eval_rows)}
+
+    def evaluation_due(self, step: int) -> bool:
+        every = self.eval_every
+        return bool(every) and (step % every == 0 or step == self.loop.steps)
 
     def evaluate_at(self, step: int) -> None:
         self.eval_rows.extend(self.evaluate(self.agent, step))
@@ -308,10 +312,10 @@ def train_runs(spec: RunSpec) -> list[Algorithm]:
 
 
 def _step_alone(run: PolicyRun, spec: RunSpec, job: Job) -> None:
-    every, sampler, batch_size = spec.eval_every, run.sampler, job.config.batch_size
+    sampler, batch_size = run.sampler, job.config.batch_size
 
     def after_step(step: int) -> None:
-        if run.evaluate is not None and (step % every == 0 or step == job.steps):
+        if run.evaluation_due(step):
             run.evaluate_at(step)
 
     run.loop.run_steps(lambda: run.agent.update(sampler.sample(batch_size)), run.stage_state,
@@ -334,8 +338,7 @@ def _step_together(runs: list[PolicyRun], spec: RunSpec, job: Job) -> None:
         return with_torch_stream(rngs[k], streams[k], job.device)
 
     # The runs share one schedule: they evaluate and checkpoint at the same steps.
-    def evaluating(step: int) -> bool:
-        return bool(spec.eval_every) and (step % spec.eval_every == 0 or step == job.steps)
+    evaluating = runs[0].evaluation_due
 
     def evaluate(step: int) -> None:
         for k, run in enumerate(runs if evaluating(step) else []):

@@ -30,10 +30,6 @@ def test_the_command_line_fills_every_field_and_leaves_the_rest_at_their_default
                            generators=("g3.pt", "g4.pt"), eval_every=10,
                            eval_budgets=(5.0, 10.0), progress=False)
     assert spec.stacked and spec.budget is None and spec.log_every == 1000
-    assert spec.run(1) == RunSpec(algo="ccac", data="d.parquet", outs=("b",), seeds=(4,),
-                                  steps=20, overrides=("tau=0.01", "gamma=0.9"),
-                                  generators=("g4.pt",), eval_every=10,
-                                  eval_budgets=(5.0, 10.0), progress=False)
 
 
 def test_one_run_takes_seed_or_seeds_and_defaults_to_seed_0():

@@ -40,14 +40,20 @@ from ccac.nets import critic_and_target
 
 class _ConfigFact:
     """A class attribute read off the algorithm's config class (its registry entry), so each
-    fact is stated once, there; ``Stacked``: the stacked form it names, imported on first use."""
+    fact is stated once, there."""
 
     def __set_name__(self, owner, name: str):
         self.name = name
 
     def __get__(self, instance, owner):
-        if self.name != "Stacked":
-            return getattr(owner.Config, self.name)
+        return getattr(owner.Config, self.name)
+
+
+class _StackedForm:
+    """The stacked form the config names (``AlgoConfig.stacked_form``), imported on first use;
+    None where the algorithm has none."""
+
+    def __get__(self, instance, owner):
         path = owner.Config.stacked_form
         if path is None:
             return None
@@ -67,7 +73,7 @@ class Algorithm(ABC):
     # the K agents and K torch generators (each continuing its run's stream of torch draws),
     # with ``update(batch with a leading run axis) -> [metrics per run]``, ``unstack()`` and
     # ``restack()``; None where the algorithm trains one run per process.
-    Stacked = _ConfigFact()
+    Stacked = _StackedForm()
     # Optimisers whose gradients ``step`` zeroes instead of dropping (set_to_none=False), so
     # Adam also moves, by its momentum, parameters that the pass's loss does not involve.
     grads_zeroed_not_dropped: frozenset[str] = frozenset()

@@ -34,8 +34,11 @@ def get_config_class(name: str):
     return getattr(importlib.import_module(module_name), class_name)
 
 
+_CONFIG_CLASSES = {name: get_config_class(name) for name in CONFIGS}
+
+
 def _facts(fact: str) -> dict:
-    return {name: getattr(get_config_class(name), fact) for name in CONFIGS}
+    return {name: getattr(config, fact) for name, config in _CONFIG_CLASSES.items()}
 
 
 # name -> "module:Class", resolved by ``ccac.algos.base.get_algorithm``.

@@ -25,12 +25,12 @@ from ccac.algos.ccac.generator import (Generator, GeneratorTrainer, TrainerRuns,
                                        ood_labels, stacked_generator_step)
 from ccac.algos.ccac.generator_file import save_generator
 from ccac.algos.stacking import StackedRuns
-from ccac.config import apply_overrides
+from ccac.config import apply_overrides, check_positive
 from ccac.data import dataset as dataset_io
 from ccac.data.dataset import Dataset
 from ccac.data.sampling import TransitionSampler, stack_batches
-from ccac.runtime import (ResumeError, TrainingLoop, check_positive, flush_denormals,
-                          resolve_device, rng_state, run_together, seed_everything)
+from ccac.runtime import (ResumeError, TrainingLoop, flush_denormals, resolve_device, rng_state,
+                          run_together, seed_everything)
 
 DEFAULT_STEPS = 200_000  # the reference generator pre-training M (docs/reference/ccac.md)
 # Above this largest budget the training log notes that raw kappa can make the KL spike
